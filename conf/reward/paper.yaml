@@ -1,0 +1,9 @@
+# SPEC 6: r = a1 r_avoid + a2 r_nav + a3 r_formation, with the marked corrections.
+avoid_weight: 50.0        # a1
+nav_weight: 80.0          # a2 (also scales the goal bonus: 80 * 5 = 400)
+formation_weight: 30.0    # a3
+collision_penalty: 5.0    # r_collision
+danger_distance: 0.5      # delta: danger zone width between body boundaries
+danger_b: 0.5
+danger_c: 0.5
+goal_bonus: 5.0           # r_goal, once when all agents reach their slots

@@ -1,0 +1,41 @@
+"""Formation: multi-robot formation control with dynamic obstacle avoidance.
+
+`make_env` is the entry point for users who bring their own learner; `run.py` is the Hydra app.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import OmegaConf
+
+from formation.env import CAUSES, ConfigError, EnvConfig, FormationEnv, build_env_config
+from formation.env.config import CONF_DIR
+
+__all__ = ["CAUSES", "ConfigError", "EnvConfig", "FormationEnv", "load_env_config", "make_env"]
+
+
+def _group_file(group: str, name: str) -> Path:
+    path = CONF_DIR / group / f"{name}.yaml"
+    if not path.is_file():
+        options = sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
+        raise ConfigError(f"unknown {group} {name!r}; options: {', '.join(options)}")
+    return path
+
+
+def load_env_config(scenario: str = "dense", reward: str = "paper", env: str = "default", **overrides: Any) -> EnvConfig:
+    """EnvConfig from conf/ by group option names, with keyword overrides of env/scenario/reward keys."""
+    return build_env_config(OmegaConf.load(_group_file("env", env)), OmegaConf.load(_group_file("scenario", scenario)),
+                            OmegaConf.load(_group_file("reward", reward)), **overrides)
+
+
+def make_env(scenario: str = "dense", num_envs: int = 300, seed: int = 0, device: str | torch.device = "cpu",
+             **overrides: Any) -> FormationEnv:
+    """Batched environment of `num_envs` worlds of `scenario` (empty, sparse, medium, dense, extreme).
+
+    Overrides name keys of conf/env, conf/scenario or conf/reward, e.g. `make_env("sparse", num_dynamic=3,
+    max_dynamic=15, terminate_on_collision=False)`. Call `reset()` before stepping.
+    """
+    return FormationEnv(load_env_config(scenario, **overrides), num_envs=num_envs, seed=seed, device=device)

@@ -1,0 +1,226 @@
+"""The environment's configuration: one validated dataclass built from the Hydra groups env, scenario, reward.
+
+Every number of SPEC sections 1 to 6 comes from conf/ (no defaults here), so a user changes the world by
+editing YAML or passing an override, and a bad value fails at construction with one line naming it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from formation.env.geometry import regular_polygon_offsets
+
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot work; the message names it in one line."""
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    avoid_weight: float
+    nav_weight: float
+    formation_weight: float
+    collision_penalty: float
+    danger_distance: float
+    danger_b: float
+    danger_c: float
+    goal_bonus: float
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    scenario: str
+    num_agents: int
+    offsets: tuple[tuple[float, float], ...]  # canonical frame, agent 0 pointing along +x
+    field_half: float
+    bound: float
+    dt: float
+    max_steps: int
+    agent_radius: float
+    obstacle_radius: float
+    max_speed: float
+    goal_distance: float
+    start_box: float
+    goal_tolerance: float
+    consensus_gain: float
+    sensing_radius: float
+    max_entities: int
+    sense_walls: bool
+    speed_levels: tuple[float, ...]
+    num_directions: int
+    num_dynamic: int
+    num_static: int
+    max_dynamic: int
+    max_static: int
+    obstacle_speed_min: float
+    obstacle_speed_max: float
+    dyn_progress_range: tuple[float, float]
+    dyn_lateral: float
+    dyn_time_jitter: float
+    dyn_clear_start: float
+    dyn_clear_goal: float
+    dyn_clear_obstacle: float
+    static_progress_range: tuple[float, float]
+    static_lateral: float
+    static_clear_slot: float
+    static_clear_static: float
+    spawn_attempts: int
+    spawn_rounds: int
+    terminate_on_collision: bool
+    reward: RewardConfig
+
+    @property
+    def num_actions(self) -> int:
+        return len(self.speed_levels) * self.num_directions
+
+    @property
+    def max_obstacles(self) -> int:
+        return self.max_dynamic + self.max_static
+
+    def offsets_tensor(self) -> torch.Tensor:
+        return torch.tensor(self.offsets, dtype=torch.float64)
+
+
+def _as_dict(node: Any) -> dict:
+    if node is None:
+        return {}
+    try:
+        from omegaconf import DictConfig, OmegaConf
+
+        if isinstance(node, DictConfig):
+            return OmegaConf.to_container(node, resolve=True)  # type: ignore[return-value]
+    except ImportError:  # pragma: no cover
+        pass
+    return dict(node)
+
+
+def _offsets_from(formation: Mapping, num_agents: int) -> tuple[tuple[float, float], ...]:
+    shape = formation.get("shape", "regular_polygon")
+    if shape == "regular_polygon":
+        side = float(formation["side"])
+        if side <= 0:
+            raise ConfigError(f"env.formation.side={side}: must be > 0")
+        off = regular_polygon_offsets(num_agents, side)
+    elif shape == "offsets":
+        raw = formation.get("offsets")
+        if raw is None or len(raw) != num_agents:
+            got = None if raw is None else len(raw)
+            raise ConfigError(f"env.formation.offsets has {got} entries but env.num_agents={num_agents}")
+        off = torch.tensor([[float(x), float(y)] for x, y in raw], dtype=torch.float64)
+        off = off - off.mean(0)  # offsets are relative to the centroid by definition
+        if off[0].norm() < 1e-9:
+            raise ConfigError("env.formation.offsets: agent 0 sits on the centroid, so it cannot point at the goal")
+        angle = math.atan2(float(off[0, 1]), float(off[0, 0]))  # rotate agent 0 onto +x
+        c, s = math.cos(-angle), math.sin(-angle)
+        off = off @ torch.tensor([[c, s], [-s, c]], dtype=torch.float64)
+    else:
+        raise ConfigError(f"env.formation.shape={shape!r}: expected 'regular_polygon' or 'offsets'")
+    return tuple((float(x), float(y)) for x, y in off.tolist())
+
+
+def build_env_config(env: Any, scenario: Any, reward: Any, **overrides: Any) -> EnvConfig:
+    """Merge the three config groups (scenario may override env keys under `env:`) and validate."""
+    env_d = _as_dict(env)
+    scen_d = _as_dict(scenario)
+    env_d.update(_as_dict(scen_d.get("env")))
+    rew_d = _as_dict(reward)
+    counts = {"num_dynamic": scen_d.get("num_dynamic"), "num_static": scen_d.get("num_static")}
+    for key, value in overrides.items():
+        if key in ("num_dynamic", "num_static"):
+            counts[key] = value
+        elif key in rew_d:
+            rew_d[key] = value
+        elif key in env_d or key in ("max_dynamic", "max_static"):
+            env_d[key] = value
+        else:
+            raise ConfigError(f"make_env: unknown override {key!r}")
+    for key, value in counts.items():
+        if value is None:
+            raise ConfigError(f"scenario.{key} is missing")
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise ConfigError(f"scenario.{key}={value!r}: must be a non-negative integer")
+
+    n = env_d.get("num_agents")
+    if not isinstance(n, int) or n < 2:
+        raise ConfigError(f"env.num_agents={n!r}: must be an integer >= 2")
+    formation = env_d.pop("formation")
+    fields = {f.name for f in dataclasses.fields(EnvConfig)}
+    known = fields - {"scenario", "offsets", "num_dynamic", "num_static", "reward", "max_dynamic", "max_static"}
+    unknown = set(env_d) - known - {"max_dynamic", "max_static"}
+    if unknown:
+        raise ConfigError(f"env: unknown key(s) {sorted(unknown)}")
+    missing = known - set(env_d)
+    if missing:
+        raise ConfigError(f"env: missing key(s) {sorted(missing)}")
+    max_dyn = env_d.pop("max_dynamic", None)
+    max_sta = env_d.pop("max_static", None)
+    max_dyn = counts["num_dynamic"] if max_dyn is None else int(max_dyn)
+    max_sta = counts["num_static"] if max_sta is None else int(max_sta)
+    for tup in ("speed_levels", "dyn_progress_range", "static_progress_range"):
+        env_d[tup] = tuple(float(x) for x in env_d[tup])
+    rew_fields = {f.name for f in dataclasses.fields(RewardConfig)}
+    bad = set(rew_d) - rew_fields
+    if bad:
+        raise ConfigError(f"reward: unknown key(s) {sorted(bad)}")
+    if rew_fields - set(rew_d):
+        raise ConfigError(f"reward: missing key(s) {sorted(rew_fields - set(rew_d))}")
+
+    cfg = EnvConfig(
+        scenario=str(scen_d.get("name", "custom")),
+        offsets=_offsets_from(formation, n),
+        max_dynamic=max_dyn,
+        max_static=max_sta,
+        reward=RewardConfig(**{k: float(v) for k, v in rew_d.items()}),
+        **counts,
+        **env_d,
+    )
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: EnvConfig) -> None:
+    """Reject values that cannot describe a working world, each with a one-line message."""
+    positive = ["field_half", "bound", "dt", "agent_radius", "obstacle_radius", "max_speed", "goal_distance",
+                "start_box", "goal_tolerance", "sensing_radius"]
+    for name in positive:
+        if not getattr(cfg, name) > 0:
+            raise ConfigError(f"env.{name}={getattr(cfg, name)}: must be > 0")
+    for name in ("max_steps", "max_entities", "num_directions", "spawn_attempts", "spawn_rounds"):
+        v = getattr(cfg, name)
+        if not isinstance(v, int) or v < 1:
+            raise ConfigError(f"env.{name}={v!r}: must be an integer >= 1")
+    if cfg.bound > cfg.field_half:
+        raise ConfigError(f"env.bound={cfg.bound} exceeds env.field_half={cfg.field_half}")
+    if cfg.start_box >= cfg.bound:
+        raise ConfigError(f"env.start_box={cfg.start_box} must be inside env.bound={cfg.bound}")
+    if cfg.goal_distance > 2 * math.sqrt(2) * cfg.start_box:
+        raise ConfigError(f"env.goal_distance={cfg.goal_distance} cannot fit in a start box of half-size {cfg.start_box}")
+    if cfg.num_dynamic > cfg.max_dynamic or cfg.num_static > cfg.max_static:
+        raise ConfigError(
+            f"obstacle counts {cfg.num_dynamic}+{cfg.num_static} exceed capacity max_dynamic={cfg.max_dynamic}, "
+            f"max_static={cfg.max_static}")
+    if not 0 <= cfg.obstacle_speed_min <= cfg.obstacle_speed_max:
+        raise ConfigError(f"env.obstacle_speed range [{cfg.obstacle_speed_min}, {cfg.obstacle_speed_max}] is invalid")
+    for name in ("dyn_progress_range", "static_progress_range"):
+        lo, hi = getattr(cfg, name)
+        if not 0 <= lo <= hi <= 1:
+            raise ConfigError(f"env.{name}=[{lo}, {hi}]: must satisfy 0 <= low <= high <= 1")
+    if any(s < 0 for s in cfg.speed_levels) or max(cfg.speed_levels) > cfg.max_speed + 1e-9:
+        raise ConfigError(f"env.speed_levels={list(cfg.speed_levels)}: must lie in [0, max_speed={cfg.max_speed}]")
+    off = cfg.offsets_tensor()
+    if len(off) >= 2:
+        d = (off[:, None] - off[None]).norm(dim=-1) + torch.eye(len(off)) * 1e9
+        if d.min() < 2 * cfg.agent_radius:
+            raise ConfigError(f"env.formation: agents' desired slots overlap (closest pair {d.min():.3f} m apart "
+                              f"< 2 * agent_radius = {2 * cfg.agent_radius})")
+    if cfg.reward.danger_distance <= 0 or cfg.reward.danger_c <= 0:
+        raise ConfigError("reward.danger_distance and reward.danger_c must be > 0")

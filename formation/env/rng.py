@@ -1,0 +1,34 @@
+"""Counter-based random numbers: uniform draws as a pure function of (seed, episode, stream, index).
+
+Episode k of an evaluation with seed s must not depend on the batch size or on the method (SPEC 1). A
+stateful generator per world would need a Python loop over worlds at every reset; hashing the counters
+instead gives every world its own reproducible stream with batched tensor ops only.
+"""
+
+from __future__ import annotations
+
+import torch
+
+_M32 = 0xFFFFFFFF
+
+
+def _mix32(x: torch.Tensor) -> torch.Tensor:
+    """lowbias32 integer hash (C. Wellons), on int64 tensors holding uint32 values."""
+    x = x & _M32
+    x = x ^ (x >> 16)
+    x = (x * 0x7FEB352D) & _M32
+    x = x ^ (x >> 15)
+    x = (x * 0x846CA68B) & _M32  # product < 2^64; int64 wraps, the low 32 bits stay exact
+    x = x ^ (x >> 16)
+    return x
+
+
+def uniform(seed: int, episode: torch.Tensor, stream: int, count: int) -> torch.Tensor:
+    """float64 uniforms in (0, 1), shape [len(episode), count], a pure function of its arguments."""
+    episode = episode.to(torch.int64)
+    base = _mix32(torch.full_like(episode, (seed * 0x9E3779B9) & _M32) ^ _mix32(episode & _M32))
+    base = _mix32(base ^ _mix32(episode >> 32) ^ (stream * 0x85EBCA6B & _M32))
+    idx = torch.arange(count, dtype=torch.int64, device=episode.device)
+    h = _mix32(base.unsqueeze(-1) + idx * 0x2545F491)
+    h = _mix32(h ^ (h >> 7) ^ base.unsqueeze(-1))
+    return (h.to(torch.float64) + 0.5) / 4294967296.0

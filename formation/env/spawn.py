@@ -1,0 +1,171 @@
+"""Episode generation (SPEC 1): start/goal, rotated formation slots, aimed dynamic and corridor static obstacles.
+
+Everything is batched over the R worlds being reset; the only Python loops run over obstacle slots and
+rejection rounds. Draws come from `rng.uniform(seed, episode, stream, ...)`, so an episode is a pure
+function of (seed, episode id, obstacle counts).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from formation.env.config import ConfigError, EnvConfig
+from formation.env.rng import uniform
+
+FAR = 1.0e4  # inactive obstacle slots are parked here: never sensed, never hit
+
+
+class SpawnError(ConfigError):
+    """The scenario is too crowded to place an obstacle under the clearance rules."""
+
+
+@dataclass
+class Episode:
+    start_centroid: torch.Tensor  # [R, 2]
+    heading: torch.Tensor  # [R]
+    offsets: torch.Tensor  # [R, N, 2] desired offsets in world axes
+    start_pos: torch.Tensor  # [R, N, 2]
+    goal_pos: torch.Tensor  # [R, N, 2]
+    obs_pos: torch.Tensor  # [R, M, 2], dynamic slots first
+    obs_vel: torch.Tensor  # [R, M, 2]
+    obs_active: torch.Tensor  # [R, M] bool
+
+
+def fold(x: torch.Tensor, bound: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Map an unbounded straight-line coordinate to a centre reflecting at +-bound, and the sign of its
+    velocity there (the triangle wave of period 4*bound). Exact, however many reflections."""
+    period = 4.0 * bound
+    y = torch.remainder(x + bound, period)
+    up = y < 2.0 * bound
+    return torch.where(up, y - bound, 3.0 * bound - y), torch.where(up, 1.0, -1.0).to(x.dtype)
+
+
+def _first_valid(valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Index of the first True along the last dim and whether any exists."""
+    any_ok = valid.any(-1)
+    return valid.to(torch.int8).argmax(-1), any_ok
+
+
+def _pick(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """values [R, A, D] at index [R] -> [R, D]."""
+    return values.gather(1, index.view(-1, 1, 1).expand(-1, 1, values.shape[-1])).squeeze(1)
+
+
+def _min_dist(points: torch.Tensor, others: torch.Tensor, others_ok: torch.Tensor | None = None) -> torch.Tensor:
+    """points [R, A, 2], others [R, P, 2] -> distance to the nearest other, [R, A] (inf if none)."""
+    if others.shape[1] == 0:
+        return torch.full(points.shape[:2], math.inf, dtype=points.dtype, device=points.device)
+    d = (points.unsqueeze(2) - others.unsqueeze(1)).norm(dim=-1)
+    if others_ok is not None:
+        d = d.masked_fill(~others_ok.unsqueeze(1), math.inf)
+    return d.min(-1).values
+
+
+def spawn(cfg: EnvConfig, seed: int, episode: torch.Tensor, num_dynamic: torch.Tensor,
+          num_static: torch.Tensor) -> Episode:
+    """Generate episodes `episode` [R] (int64) with per-world obstacle counts [R]. float64 throughout."""
+    dev = episode.device
+    R = episode.shape[0]
+    A = cfg.spawn_attempts
+    f64 = torch.float64
+
+    def draws(stream: int, width: int, rnd: int) -> torch.Tensor:
+        return uniform(seed, episode, stream * 64 + rnd, A * width).view(R, A, width)
+
+    # Start centroid and heading, redrawn until the goal centroid is inside the start box too.
+    centroid = torch.zeros(R, 2, dtype=f64, device=dev)
+    heading = torch.zeros(R, dtype=f64, device=dev)
+    todo = torch.ones(R, dtype=torch.bool, device=dev)
+    for rnd in range(cfg.spawn_rounds):
+        u = draws(0, 3, rnd)
+        s = (u[..., :2] * 2 - 1) * cfg.start_box
+        th = u[..., 2] * 2 * math.pi
+        g = s + cfg.goal_distance * torch.stack([th.cos(), th.sin()], -1)
+        idx, ok = _first_valid((g.abs() <= cfg.start_box).all(-1))
+        take = todo & ok
+        centroid[take] = _pick(s, idx)[take]
+        heading[take] = th.gather(1, idx[:, None]).squeeze(1)[take]
+        todo &= ~take
+        if not todo.any():
+            break
+    if todo.any():
+        raise SpawnError(f"could not place a goal {cfg.goal_distance} m away inside the start box "
+                         f"+-{cfg.start_box} (episode {int(episode[todo][0])})")
+
+    u_dir = torch.stack([heading.cos(), heading.sin()], -1)  # [R, 2]
+    n_dir = torch.stack([-u_dir[:, 1], u_dir[:, 0]], -1)
+    canon = cfg.offsets_tensor().to(dev)  # agent 0 on +x
+    c, s_ = heading.cos()[:, None], heading.sin()[:, None]
+    offsets = torch.stack([c * canon[:, 0] - s_ * canon[:, 1], s_ * canon[:, 0] + c * canon[:, 1]], -1)
+    goal_centroid = centroid + cfg.goal_distance * u_dir
+    start_pos = centroid[:, None] + offsets
+    goal_pos = goal_centroid[:, None] + offsets
+    slots_start, slots_goal = start_pos, goal_pos
+
+    M = cfg.max_obstacles
+    obs_pos = torch.full((R, M, 2), FAR, dtype=f64, device=dev)
+    obs_vel = torch.zeros(R, M, 2, dtype=f64, device=dev)
+    active = torch.zeros(R, M, dtype=torch.bool, device=dev)
+    L = cfg.goal_distance
+
+    # Static obstacles first (slots max_dynamic..M-1), then dynamic ones must clear them.
+    lo, hi = cfg.static_progress_range
+    for j in range(cfg.max_static):
+        slot = cfg.max_dynamic + j
+        want = j < num_static
+        todo = want.clone()
+        for rnd in range(cfg.spawn_rounds):
+            if not todo.any():
+                break
+            u = draws(1 + slot, 2, rnd)
+            prog = lo + (hi - lo) * u[..., 0]
+            lat = (u[..., 1] * 2 - 1) * cfg.static_lateral
+            p = centroid[:, None] + (prog * L)[..., None] * u_dir[:, None] + lat[..., None] * n_dir[:, None]
+            slots = torch.cat([slots_start, slots_goal], 1)
+            ok = (_min_dist(p, slots) >= cfg.static_clear_slot) & (
+                _min_dist(p, obs_pos, active) >= cfg.static_clear_static)
+            idx, any_ok = _first_valid(ok)
+            take = todo & any_ok
+            obs_pos[take, slot] = _pick(p, idx)[take]
+            active[take, slot] = True
+            todo &= ~take
+        if todo.any():
+            raise SpawnError(f"cannot place static obstacle {j + 1} of {int(num_static[todo][0])} without overlap "
+                             f"(episode {int(episode[todo][0])}): too many obstacles for the clearance rules")
+
+    lo, hi = cfg.dyn_progress_range
+    for j in range(cfg.max_dynamic):
+        want = j < num_dynamic
+        todo = want.clone()
+        for rnd in range(cfg.spawn_rounds):
+            if not todo.any():
+                break
+            u = draws(1 + j, 5, rnd)
+            prog = lo + (hi - lo) * u[..., 0]
+            lat = (u[..., 1] * 2 - 1) * cfg.dyn_lateral
+            t_cross = prog * L / cfg.max_speed + (u[..., 2] * 2 - 1) * cfg.dyn_time_jitter
+            speed = cfg.obstacle_speed_min + (cfg.obstacle_speed_max - cfg.obstacle_speed_min) * u[..., 3]
+            ang = u[..., 4] * 2 * math.pi
+            vel = speed[..., None] * torch.stack([ang.cos(), ang.sin()], -1)
+            cross = centroid[:, None] + (prog * L)[..., None] * u_dir[:, None] + lat[..., None] * n_dir[:, None]
+            # Run the straight line backwards from the crossing point, folding in the wall reflections, so
+            # the obstacle really is at `cross` at `t_cross`.
+            p, sign = fold(cross - vel * t_cross[..., None], cfg.bound)
+            v = vel * sign
+            ok = (_min_dist(p, slots_start) >= cfg.dyn_clear_start) & (
+                _min_dist(p, slots_goal) >= cfg.dyn_clear_goal) & (
+                _min_dist(p, obs_pos, active) >= cfg.dyn_clear_obstacle)
+            idx, any_ok = _first_valid(ok)
+            take = todo & any_ok
+            obs_pos[take, j] = _pick(p, idx)[take]
+            obs_vel[take, j] = _pick(v, idx)[take]
+            active[take, j] = True
+            todo &= ~take
+        if todo.any():
+            raise SpawnError(f"cannot place dynamic obstacle {j + 1} of {int(num_dynamic[todo][0])} without overlap "
+                             f"(episode {int(episode[todo][0])}): too many obstacles for the clearance rules")
+
+    return Episode(centroid, heading, offsets, start_pos, goal_pos, obs_pos, obs_vel, active)
