@@ -239,6 +239,8 @@ class FormationEnv(VectorEnv):
                 "min_separation_m": self._min_sep.clone(),
             }
             info["final_obs"] = {k: v[idx] for k, v in obs.items()}
+            info["final_state"] = {"index": idx, "agent_pos": self.agent_pos[idx], "agent_vel": self.agent_vel[idx],
+                                   "obs_pos": self.obs_pos[idx], "obs_vel": self.obs_vel[idx]}
             n = idx.numel()
             ids = torch.arange(self._next_episode, self._next_episode + n, device=self.device)
             self._next_episode += n

@@ -1,0 +1,22 @@
+# Formation: `python run.py method=<ours|mappo|orca_f|apf_f|straight> scenario=<empty|sparse|medium|dense|extreme>`
+defaults:
+  - env: default
+  - scenario: dense
+  - reward: paper
+  - network: fast
+  - method: straight
+  - train: default
+  - eval: default
+  - _self_
+
+mode: eval          # eval | train | export | robustness
+seed: 0             # training seed (evaluation uses eval.seed)
+device: cpu
+threads: 1          # torch threads; 2 only on an otherwise idle machine (PERF-NOTES)
+
+hydra:
+  run:
+    dir: outputs/${mode}/${method.name}_${scenario.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${method.name}_${scenario.name}

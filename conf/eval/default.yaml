@@ -1,0 +1,8 @@
+# Evaluation protocol (SPEC 10): every method faces episodes 0..episodes-1 of `seed`.
+episodes: 100
+seed: 0              # evaluation seed; baselines are tuned on other seeds (>= 1000)
+num_envs: 100        # worlds run in parallel (does not change any episode)
+record: 5            # episodes 0..record-1 are saved as .npz recordings for the viewer
+figure: true         # trajectory PNG of the first recorded episode
+greedy: true         # learned policies act by argmax
+checkpoint: null     # a learned method's checkpoint; null = the shipped policy

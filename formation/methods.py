@@ -1,0 +1,31 @@
+"""One factory for every method, so evaluation, recording and the viewer never ask which one they run."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from formation.env import ConfigError, EnvConfig
+from formation.policies.base import Policy
+
+LEARNED = ("ours", "mappo")
+
+
+def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:
+    """The Policy named by cfg.method.name, built from its config (learned ones load a checkpoint)."""
+    name = cfg.method.name
+    params: dict[str, Any] = OmegaConf.to_container(cfg.method, resolve=True)  # type: ignore[assignment]
+    if name == "straight":
+        from formation.baselines.straight import StraightPolicy
+
+        return StraightPolicy(env_cfg.max_speed, params["goal_gain"], params["formation_gain"])
+    if name in LEARNED:
+        from formation.policies.learned import load_learned_policy
+
+        return load_learned_policy(cfg, env_cfg)
+    if params.get("kind") == "baseline":
+        from formation.baselines import make_baseline
+
+        return make_baseline(name, params, env_cfg)
+    raise ConfigError(f"unknown method {name!r}")

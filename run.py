@@ -1,0 +1,67 @@
+"""Formation's command line: `python run.py method=ours scenario=dense [mode=eval|train|export|robustness]`.
+
+Hydra composes conf/ (see conf/config.yaml); outputs go to the Hydra run folder under outputs/.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from formation.env import ConfigError, build_env_config
+
+
+def _run(cfg: DictConfig) -> None:
+    torch.set_num_threads(int(cfg.threads))
+    out_dir = Path(HydraConfig.get().runtime.output_dir)
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward)
+    if cfg.mode == "eval":
+        from formation.evaluate import evaluate, write_results
+        from formation.methods import make_method
+
+        policy = make_method(cfg, env_cfg)
+        result = evaluate(policy, env_cfg, episodes=int(cfg.eval.episodes), seed=int(cfg.eval.seed),
+                          num_envs=int(cfg.eval.num_envs), record=int(cfg.eval.record), device=cfg.device)
+        s = write_results(result, out_dir, cfg.method.name, cfg.scenario.name, int(cfg.eval.seed), env_cfg,
+                          figure=bool(cfg.eval.figure))
+        lo, hi = s["success_ci95"]
+        t = "-" if s["mean_time_s"] is None else f"{s['mean_time_s']:.1f} s"
+        print(f"{s['method']} on {s['scenario']} ({s['episodes']} episodes, seed {s['seed']}): "
+              f"success {100 * s['success_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}], time {t}, "
+              f"formation error {s['formation_error']:.4f}, collisions {100 * s['collision_rate']:.1f} %, "
+              f"timeouts {100 * s['timeout_rate']:.1f} %, out of bounds {100 * s['out_of_bounds_rate']:.1f} %")
+        print("failures: " + ", ".join(f"{k} {v}" for k, v in s["failure_causes"].items()))
+        print(f"wrote {out_dir / 'results.json'} ({s['wall_time_s']:.1f} s)")
+    elif cfg.mode == "train":
+        from formation.train import train
+
+        train(cfg)
+    elif cfg.mode == "export":
+        from formation.export import export
+
+        export(cfg, env_cfg, out_dir)
+    elif cfg.mode == "robustness":
+        from formation.robustness import robustness
+
+        robustness(cfg, out_dir)
+    else:
+        raise ConfigError(f"mode={cfg.mode!r}: expected eval, train, export or robustness")
+
+
+@hydra.main(config_path="conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    try:
+        _run(cfg)
+    except (ConfigError, FileNotFoundError, ValueError) as err:
+        # Bad input is the user's to fix: one line, no traceback (Hydra would print one).
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()
