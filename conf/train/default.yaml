@@ -1,0 +1,39 @@
+# MAPPO training (SPEC 8). `python run.py mode=train method=ours` (method=mappo for the ablation).
+# The cost recipe (worlds, rollout length, epochs, minibatches) lives in the network group, because it
+# was chosen together with the network size by measurement (docs/training.md); values set there win.
+iterations: 3000          # total PPO iterations; a resumed run continues up to this count
+max_minutes: 0            # wall-clock budget in minutes (0 = none): stops with a checkpoint
+num_envs: 300             # worlds (x num_agents rows in rsl-rl's batch); paper: 300
+num_steps: 64             # rollout steps per world per iteration
+seed: null                # null = the top-level seed
+threads: null             # null = the top-level threads (2 only on an otherwise idle machine)
+device: null              # null = the top-level device
+reward_scale: 0.01        # rewards are divided by 100 before PPO (SPEC 12: avoidance dominates)
+save_interval: 5          # iterations between atomic writes of last.pt
+resume: null              # path of a checkpoint (last.pt) to continue a killed run in its folder
+out_dir: null             # null = the Hydra run folder
+progress: true            # tqdm bar (false: one summary line every log_every iterations)
+log_every: 10
+ppo:                      # rsl-rl PPO arguments (SPEC 8: paper values)
+  learning_rate: 5.0e-4
+  schedule: fixed         # rsl-rl's default is adaptive; the paper's is a fixed 5e-4
+  num_learning_epochs: 15
+  num_mini_batches: 4
+  clip_param: 0.2
+  gamma: 0.99
+  lam: 0.95
+  entropy_coef: 0.01
+  value_loss_coef: 1.0
+  use_clipped_value_loss: false   # clipping in raw units would fight the value normalisation
+  max_grad_norm: 1.0
+  value_norm: true        # PopArt value normalisation in the critic (FormationPPO)
+curriculum:
+  enabled: true
+  threshold: 0.8          # move on when the stage's training success rate reaches this
+  min_episodes: 300       # episodes played at the current stage before it may be judged
+  window: 400             # success rate over the last this many episodes of the stage
+  replay: 0.2             # fraction of worlds drawing an earlier stage (against forgetting)
+  # (dynamic, static) per stage, in small steps up to the scenario's counts (dense 15 + 4);
+  # stages above the training scenario are dropped and the scenario itself is the last stage.
+  stages: [[0, 0], [1, 0], [1, 1], [2, 1], [3, 1], [4, 1], [4, 2], [5, 2], [6, 2], [7, 2], [8, 3],
+           [9, 3], [10, 3], [11, 3], [12, 4], [13, 4], [14, 4], [15, 4]]

@@ -1,0 +1,51 @@
+"""Checkpoints: atomic writes, ``weights_only`` loads, and a clear network-size check."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+FORMAT = "formation-mappo-v1"
+SIZE_KEYS = ("encoder", "encoder_hidden", "hidden_dims", "critic_hidden_dims", "num_agents", "max_entities")
+
+
+class CheckpointMismatchError(ValueError):
+    """A checkpoint's network sizes differ from the configured ones."""
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
+    """Write ``payload`` to ``path`` atomically (temporary file in the same folder, then ``os.replace``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save({"format": FORMAT, **payload}, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str = "cpu") -> dict[str, Any]:
+    """Load a checkpoint with ``weights_only=True`` (tensors and plain containers only)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a formation training checkpoint (format {FORMAT})")
+    return ckpt
+
+
+def check_network(
+    ckpt: dict[str, Any], spec: dict[str, Any], path: str | Path = "checkpoint", keys=SIZE_KEYS
+) -> None:
+    """Raise :class:`CheckpointMismatchError` with one line naming every differing size."""
+    saved = ckpt.get("network", {})
+    diff = [f"{k}={saved.get(k)!r} (config {spec.get(k)!r})" for k in keys if saved.get(k) != spec.get(k)]
+    if diff:
+        raise CheckpointMismatchError(
+            f"checkpoint {path} has a different network: "
+            + ", ".join(diff)
+            + "; use the matching network= config"
+        )

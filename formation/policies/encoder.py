@@ -1,0 +1,108 @@
+"""Obstacle encoders: variable-length entity lists to a fixed-size latent.
+
+Entities arrive right-padded and sorted FAR TO NEAR (docs/CONTRACTS.md): row ``m`` has
+``count[m]`` valid entries at indices ``0..count-1``, the nearest at ``count-1``, zeros after.
+
+* :class:`LSTMEncoder` (method=ours): one ``nn.LSTM`` pass over the padded sequence, output
+  gathered at each row's last valid index. The LSTM is causal, so padding after that index cannot
+  change it (padding-invariant by construction); rows with no entity give zeros. This is 1.5-2.5x
+  faster than ``pack_padded_sequence`` on this CPU (PERF-NOTES.md). Columns beyond the batch's
+  largest count are dropped before the LSTM (exact, and cheap in sparse stages).
+* :class:`NearestEncoder` (method=mappo ablation): the nearest entity's 4 features, zeros if none.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+
+class _EntityFeatures(nn.Module):
+    """Fixed scaling (and optional relative velocity) of raw entity features ``[M, K, 4]``."""
+
+    def __init__(self, position_scale: float, velocity_scale: float, relative_velocity: bool) -> None:
+        super().__init__()
+        self.relative_velocity = relative_velocity
+        scale = torch.tensor([1.0 / position_scale] * 2 + [1.0 / velocity_scale] * 2)
+        self.register_buffer("scale", scale)
+
+    def forward(self, entities: torch.Tensor, own_velocity: torch.Tensor | None) -> torch.Tensor:
+        x = entities
+        if self.relative_velocity and own_velocity is not None:
+            # entity velocity minus own velocity (padding rows become non-zero, which is harmless:
+            # nothing after a row's last valid entry reaches the output)
+            rel = x[..., 2:4] - own_velocity.unsqueeze(1)
+            x = torch.cat([x[..., :2], rel], dim=-1)
+        return x * self.scale
+
+
+class LSTMEncoder(nn.Module):
+    """LSTM over the far-to-near entity sequence; returns the state after the nearest entity."""
+
+    def __init__(
+        self,
+        hidden_size: int = 128,
+        position_scale: float = 6.0,
+        velocity_scale: float = 1.0,
+        relative_velocity: bool = False,
+        bf16: bool = False,
+        trim_padding: bool = True,
+    ) -> None:
+        super().__init__()
+        self.out_dim = hidden_size
+        self.features = _EntityFeatures(position_scale, velocity_scale, relative_velocity)
+        self.lstm = nn.LSTM(4, hidden_size, batch_first=True)
+        self.bf16 = bf16
+        self.trim_padding = trim_padding
+
+    def forward(
+        self, entities: torch.Tensor, count: torch.Tensor, own_velocity: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        count = count.reshape(-1).long()
+        m = entities.shape[0]
+        if self.trim_padding and not torch.jit.is_tracing():
+            kmax = int(count.max()) if m > 0 else 0
+            if kmax == 0:
+                return entities.new_zeros(m, self.out_dim)
+            entities = entities[:, :kmax]
+        x = self.features(entities, own_velocity)
+        with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            out, _ = self.lstm(x)
+        out = out.float()
+        idx = (count - 1).clamp(min=0, max=out.shape[1] - 1)
+        last = out.gather(1, idx.view(m, 1, 1).expand(m, 1, self.out_dim)).squeeze(1)
+        return last * (count > 0).unsqueeze(-1).to(last.dtype)
+
+
+class NearestEncoder(nn.Module):
+    """The single nearest entity's (scaled) 4 features; zeros when nothing is sensed."""
+
+    def __init__(
+        self,
+        position_scale: float = 6.0,
+        velocity_scale: float = 1.0,
+        relative_velocity: bool = False,
+        **_: object,
+    ) -> None:
+        super().__init__()
+        self.out_dim = 4
+        self.features = _EntityFeatures(position_scale, velocity_scale, relative_velocity)
+
+    def forward(
+        self, entities: torch.Tensor, count: torch.Tensor, own_velocity: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        count = count.reshape(-1).long()
+        m = entities.shape[0]
+        idx = (count - 1).clamp(min=0, max=entities.shape[1] - 1)
+        nearest = entities.gather(1, idx.view(m, 1, 1).expand(m, 1, entities.shape[-1]))  # [M, 1, 4]
+        x = self.features(nearest, own_velocity).squeeze(1)
+        return x * (count > 0).unsqueeze(-1).to(x.dtype)
+
+
+def make_encoder(kind: str, **kwargs: object) -> LSTMEncoder | NearestEncoder:
+    """Build an encoder by name: ``lstm`` (ours) or ``nearest`` (mappo ablation)."""
+    if kind == "lstm":
+        return LSTMEncoder(**kwargs)  # type: ignore[arg-type]
+    if kind == "nearest":
+        return NearestEncoder(**kwargs)  # type: ignore[arg-type]
+    raise ValueError(f"unknown encoder '{kind}' (expected 'lstm' or 'nearest')")

@@ -1,0 +1,111 @@
+"""Evaluation-time wrapper of a trained actor (a :class:`formation.policies.Policy`)."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from formation.policies.base import Policy
+from formation.policies.checkpoint import check_network, load_checkpoint
+from formation.policies.models import EntityActor, ExportedActor, build_actor
+
+
+class LearnedPolicy(Policy):
+    """Decentralised learned policy: every agent runs the shared actor on its own observation.
+
+    ``act`` returns a LongTensor ``[B, N]`` of action indices: the argmax of the logits by default
+    (``greedy=True``), or a sample from the categorical distribution.
+    """
+
+    def __init__(
+        self,
+        actor: EntityActor,
+        greedy: bool = True,
+        name: str = "learned",
+        generator: torch.Generator | None = None,
+    ) -> None:
+        self.actor = actor.eval()
+        self.greedy = greedy
+        self.name = name
+        self.generator = generator
+
+    @torch.inference_mode()
+    def act(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        own, ent, count = obs["own"], obs["entities"], obs["entity_count"]
+        b, n = own.shape[:2]
+        logits = self.actor.logits(
+            own.reshape(b * n, -1).float(), ent.reshape(b * n, ent.shape[-2], 4).float(), count.reshape(b * n)
+        )
+        if self.greedy:
+            a = logits.argmax(dim=-1)
+        else:
+            a = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.generator).squeeze(-1)
+        return a.view(b, n)
+
+    def reset(self, done_mask: torch.Tensor | None = None) -> None:
+        """The actor is memoryless across steps: nothing to reset."""
+
+    def export(self, path: str | Path) -> Path:
+        """TorchScript file of the full greedy actor (encoder included): ``(own, entities, count) -> [M]``."""
+        k = 4
+        example = (torch.zeros(2, 6), torch.zeros(2, k, 4), torch.tensor([0, 2]))
+        with warnings.catch_warnings():  # nn.LSTM's shape checks warn under tracing; shapes stay dynamic
+            warnings.simplefilter("ignore")
+            module = torch.jit.trace(ExportedActor(self.actor).eval(), example)
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        module.save(str(path))
+        return path
+
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def load_learned_policy(
+    source: str | Path | DictConfig,
+    env_cfg: Any = None,
+    greedy: bool | None = None,
+    device: str = "cpu",
+) -> LearnedPolicy:
+    """Load a trained actor from a checkpoint path, or from the Hydra config of a learned method.
+
+    With a config: ``eval.checkpoint`` if set, else the method's shipped ``method.checkpoint``
+    (relative paths are taken from the repository root); ``eval.greedy`` picks argmax or sampling;
+    the checkpoint's encoder must match ``method.encoder``.
+    """
+    expect: dict[str, Any] = {}
+    name = None
+    if isinstance(source, DictConfig):
+        cfg = source
+        path = OmegaConf.select(cfg, "eval.checkpoint") or OmegaConf.select(cfg, "method.checkpoint")
+        if not path:
+            raise FileNotFoundError(
+                f"method {cfg.method.name} has no checkpoint: train one (python run.py mode=train "
+                f"method={cfg.method.name}) or pass eval.checkpoint=<path>"
+            )
+        path = Path(str(path))
+        if not path.is_absolute() and not path.exists():
+            path = REPO_ROOT / path
+        if greedy is None:
+            greedy = bool(OmegaConf.select(cfg, "eval.greedy", default=True))
+        enc = OmegaConf.select(cfg, "method.encoder")
+        if enc is not None:
+            expect["encoder"] = str(enc)
+        name = str(cfg.method.name)
+    else:
+        path = Path(source)
+    ckpt = load_checkpoint(path, map_location=device)
+    spec = dict(ckpt["network"])
+    if expect:
+        check_network(ckpt, {**spec, **expect}, path, keys=tuple(expect))
+    actor = build_actor(spec)
+    actor.load_state_dict(ckpt["actor_state_dict"])
+    actor.to(device)
+    return LearnedPolicy(
+        actor, greedy=True if greedy is None else greedy, name=name or str(ckpt.get("method"))
+    )

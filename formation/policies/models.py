@@ -1,0 +1,376 @@
+"""rsl-rl model classes: categorical distribution, entity-encoder actor, centralised critic.
+
+Multi-agent layout (see ``rsl_env.py``): worlds x agents are flattened into rsl-rl's batch, so one
+actor is shared by all agents (parameter sharing) and every row is one agent.
+
+Action width: rollout storage keeps actions as ``[T, B, env.num_actions]``. The adapter reports
+``num_actions = 1`` and the distribution samples one float-coded index per row (``[B, 1]``), so
+the stored action is exactly the sampled one (a ``[B, 1]`` index copied into a 40-wide buffer
+would broadcast silently). The 40 logits come from ``num_categories``, not from ``output_dim``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+from rsl_rl.models import MLPModel
+from rsl_rl.modules import HiddenState
+from rsl_rl.modules.distribution import Distribution
+from tensordict import TensorDict
+
+from formation.policies.encoder import make_encoder
+
+NUM_ACTIONS = 40
+
+
+class _ArgmaxOutput(nn.Module):
+    def forward(self, logits: torch.Tensor) -> torch.Tensor:
+        return logits.argmax(dim=-1, keepdim=True).to(logits.dtype)
+
+
+class CategoricalDistribution(Distribution):
+    """Categorical distribution over ``num_categories`` discrete actions, one per row.
+
+    Samples, means and deterministic outputs are ``[B, 1]`` float tensors holding the action index
+    (exact in float32); ``log_prob`` accepts ``[B, 1]`` or ``[B]`` and returns ``[B]``; ``entropy``
+    is ``[B]``. Computations are in fp32 even when the model runs under bf16 autocast.
+    """
+
+    def __init__(self, output_dim: int, num_categories: int = NUM_ACTIONS, init_gain: float = 0.01) -> None:
+        super().__init__(output_dim)
+        if output_dim != 1:
+            raise ValueError(
+                f"CategoricalDistribution stores one index per row: the env must report num_actions=1, "
+                f"got {output_dim}"
+            )
+        self.num_categories = num_categories
+        self.init_gain = init_gain
+        self._log_p: torch.Tensor | None = None
+
+    def update(self, mlp_output: torch.Tensor) -> None:
+        self._log_p = torch.log_softmax(mlp_output.float(), dim=-1)
+
+    def sample(self) -> torch.Tensor:
+        assert self._log_p is not None
+        # Gumbel-max: argmax(log p + Gumbel noise) ~ Categorical(p)
+        u = torch.rand_like(self._log_p).clamp_(1e-12, 1.0 - 1e-7)
+        return (self._log_p - torch.log(-torch.log(u))).argmax(dim=-1, keepdim=True).float()
+
+    def deterministic_output(self, mlp_output: torch.Tensor) -> torch.Tensor:
+        return mlp_output.argmax(dim=-1, keepdim=True).float()
+
+    def as_deterministic_output_module(self) -> nn.Module:
+        return _ArgmaxOutput()
+
+    @property
+    def input_dim(self) -> int:
+        return self.num_categories
+
+    @property
+    def mean(self) -> torch.Tensor:
+        """The most likely action (a categorical has no meaningful mean)."""
+        assert self._log_p is not None
+        return self._log_p.argmax(dim=-1, keepdim=True).float()
+
+    @property
+    def std(self) -> torch.Tensor:
+        """Stands in for rsl-rl's 'action std' log line: the entropy, ``[B, 1]``."""
+        return self.entropy.unsqueeze(-1)
+
+    @property
+    def probs(self) -> torch.Tensor:
+        assert self._log_p is not None
+        return self._log_p.exp()
+
+    @property
+    def entropy(self) -> torch.Tensor:
+        assert self._log_p is not None
+        return -(self._log_p.exp() * self._log_p).sum(dim=-1)
+
+    @property
+    def params(self) -> tuple[torch.Tensor, ...]:
+        assert self._log_p is not None
+        return (self._log_p,)
+
+    def log_prob(self, outputs: torch.Tensor) -> torch.Tensor:
+        assert self._log_p is not None
+        idx = outputs.long()
+        if idx.dim() == self._log_p.dim() - 1:
+            idx = idx.unsqueeze(-1)
+        return self._log_p.gather(-1, idx[..., :1]).squeeze(-1)
+
+    def kl_divergence(
+        self, old_params: tuple[torch.Tensor, ...], new_params: tuple[torch.Tensor, ...]
+    ) -> torch.Tensor:
+        old, new = old_params[0], new_params[0]
+        return (old.exp() * (old - new)).sum(dim=-1)
+
+    def init_mlp_weights(self, mlp: nn.Module) -> None:
+        # small last layer: near-uniform initial policy (standard for PPO policy heads)
+        last = [m for m in mlp.modules() if isinstance(m, nn.Linear)][-1]
+        nn.init.orthogonal_(last.weight, gain=self.init_gain)
+        nn.init.zeros_(last.bias)
+
+
+def own_features(own: torch.Tensor) -> torch.Tensor:
+    """``[g_x, g_y, speed, heading, v_fx, v_fy]`` -> ``[g_x, g_y, v_x, v_y, v_fx, v_fy]``.
+
+    Speed and heading become the velocity vector, which has no wrap-around at +-pi (SPEC 3 allows
+    an encoding that avoids it) and is exactly zero when the agent stands still.
+    """
+    speed, heading = own[..., 2:3], own[..., 3:4]
+    return torch.cat(
+        [own[..., :2], speed * torch.cos(heading), speed * torch.sin(heading), own[..., 4:]], dim=-1
+    )
+
+
+class EntityActor(MLPModel):
+    """Decentralised actor: own features + obstacle-encoder latent -> MLP -> 40 logits.
+
+    Observation set (``obs_groups[obs_set]``) must be ``[own, entities, entity_count]`` with shapes
+    ``[B, 6]``, ``[B, K, 4]`` and ``[B]`` (or ``[B, 1]``). The MLP is rsl-rl's (FC ``hidden_dims[0]``
+    then the other hidden layers, then the logits). Non-recurrent over time: the LSTM runs over the
+    entity list of one step only.
+    """
+
+    is_recurrent: bool = False
+
+    def __init__(
+        self,
+        obs: TensorDict,
+        obs_groups: dict[str, list[str]],
+        obs_set: str,
+        output_dim: int,
+        hidden_dims: tuple[int, ...] | list[int] = (128, 128, 128),
+        activation: str = "relu",
+        obs_normalization: bool = True,
+        distribution_cfg: dict | None = None,
+        encoder: str = "lstm",
+        encoder_hidden: int = 128,
+        position_scale: float = 6.0,
+        velocity_scale: float = 1.0,
+        relative_velocity: bool = False,
+        bf16: bool = False,
+    ) -> None:
+        # plain attributes may be set before nn.Module.__init__; the encoder's width is needed
+        # by MLPModel.__init__ (through _get_latent_dim) before the encoder module exists
+        self._encoder_dim = encoder_hidden if encoder == "lstm" else 4
+        super().__init__(
+            obs, obs_groups, obs_set, output_dim, hidden_dims, activation, obs_normalization, distribution_cfg
+        )
+        self.encoder_kind = encoder
+        self.encoder = make_encoder(
+            encoder,
+            hidden_size=encoder_hidden,
+            position_scale=position_scale,
+            velocity_scale=velocity_scale,
+            relative_velocity=relative_velocity,
+            bf16=bf16,
+        )
+        self.bf16 = bf16
+
+    # -- observation handling ---------------------------------------------------------------
+    def _get_obs_dim(
+        self, obs: TensorDict, obs_groups: dict[str, list[str]], obs_set: str
+    ) -> tuple[list[str], int]:
+        groups = list(obs_groups[obs_set])
+        if len(groups) != 3:
+            raise ValueError(f"EntityActor needs obs groups [own, entities, entity_count], got {groups}")
+        own, ent = obs[groups[0]], obs[groups[1]]
+        if own.dim() != 2 or ent.dim() != 3 or ent.shape[-1] != 4:
+            raise ValueError(
+                f"EntityActor: expected own [B, 6] and entities [B, K, 4], got {own.shape}, {ent.shape}"
+            )
+        return groups, own.shape[-1]
+
+    def _get_latent_dim(self) -> int:
+        return self.obs_dim + self._encoder_dim
+
+    def latent_from_tensors(
+        self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor
+    ) -> torch.Tensor:
+        feats = own_features(own)
+        own_vel = feats[..., 2:4]
+        enc = self.encoder(entities, count, own_vel)
+        return torch.cat([self.obs_normalizer(feats), enc], dim=-1)
+
+    def get_latent(
+        self, obs: TensorDict, masks: torch.Tensor | None = None, hidden_state: HiddenState = None
+    ) -> torch.Tensor:
+        g = self.obs_groups
+        return self.latent_from_tensors(obs[g[0]], obs[g[1]], obs[g[2]])
+
+    def logits(self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+        """Raw 40 logits for rows of (own ``[M, 6]``, entities ``[M, K, 4]``, count ``[M]``)."""
+        return self.mlp(self.latent_from_tensors(own, entities, count)).float()
+
+    def update_normalization(self, obs: TensorDict) -> None:
+        if self.obs_normalization:
+            self.obs_normalizer.update(own_features(obs[self.obs_groups[0]]))  # type: ignore[operator]
+
+    def as_jit(self) -> nn.Module:
+        return ExportedActor(self)
+
+    def as_onnx(self) -> nn.Module:
+        return ExportedActor(self)
+
+
+class ExportedActor(nn.Module):
+    """Self-contained greedy actor ``(own [M,6], entities [M,K,4], count [M]) -> action [M]``.
+
+    Unlike rsl-rl's built-in export (which copies only the MLP), this carries the encoder too.
+    Padding is not trimmed (static shapes), which gives identical outputs by construction.
+    """
+
+    def __init__(self, actor: EntityActor) -> None:
+        super().__init__()
+        import copy
+
+        self.obs_normalizer = copy.deepcopy(actor.obs_normalizer)
+        self.encoder = copy.deepcopy(actor.encoder)
+        if hasattr(self.encoder, "trim_padding"):
+            self.encoder.trim_padding = False
+        if hasattr(self.encoder, "bf16"):
+            self.encoder.bf16 = False
+        self.mlp = copy.deepcopy(actor.mlp)
+
+    def forward(self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+        feats = own_features(own)
+        enc = self.encoder(entities, count, feats[..., 2:4])
+        logits = self.mlp(torch.cat([self.obs_normalizer(feats), enc], dim=-1))
+        return logits.argmax(dim=-1)
+
+
+class CentralCritic(MLPModel):
+    """Centralised critic over ``[state, agent one-hot]``, optionally with PopArt value normalisation.
+
+    With ``value_norm`` the MLP predicts a normalised value and ``forward`` returns
+    ``mlp * std + mean``. :meth:`update_value_stats` moves the running statistics of the returns and
+    rescales the last layer so that the returned values are unchanged (PopArt, van Hasselt et al.
+    2016); :class:`formation.policies.ppo.FormationPPO` scales the value loss by ``1/std^2`` so it is
+    the loss of the normalised head.
+    """
+
+    def __init__(
+        self,
+        obs: TensorDict,
+        obs_groups: dict[str, list[str]],
+        obs_set: str,
+        output_dim: int,
+        hidden_dims: tuple[int, ...] | list[int] = (128, 128),
+        activation: str = "relu",
+        obs_normalization: bool = True,
+        distribution_cfg: dict | None = None,
+        value_norm: bool = False,
+        value_norm_beta: float = 0.995,
+    ) -> None:
+        super().__init__(
+            obs, obs_groups, obs_set, output_dim, hidden_dims, activation, obs_normalization, distribution_cfg
+        )
+        self.value_norm = value_norm
+        self.value_norm_beta = value_norm_beta
+        self.register_buffer("v_mean", torch.zeros(1))
+        self.register_buffer("v_sq", torch.ones(1))
+        self.register_buffer("v_count", torch.zeros(1))
+
+    @property
+    def v_std(self) -> torch.Tensor:
+        return (self.v_sq - self.v_mean.square()).clamp(min=1e-4).sqrt()
+
+    def forward(
+        self,
+        obs: TensorDict,
+        masks: torch.Tensor | None = None,
+        hidden_state: HiddenState = None,
+        stochastic_output: bool = False,
+    ) -> torch.Tensor:
+        out = super().forward(obs, masks, hidden_state, stochastic_output).float()
+        if self.value_norm:
+            out = out * self.v_std + self.v_mean
+        return out
+
+    @torch.no_grad()
+    def update_value_stats(self, returns: torch.Tensor) -> None:
+        """Move the return statistics (debiased EMA) and rescale the head to preserve outputs."""
+        if not self.value_norm:
+            return
+        old_mean, old_std = self.v_mean.clone(), self.v_std.clone()
+        r = returns.float().reshape(-1)
+        b = self.value_norm_beta
+        self.v_count.mul_(b).add_(1.0 - b)
+        w = (1.0 - b) / self.v_count  # debiased weight: the first update takes the batch statistics
+        self.v_mean.mul_(1 - w).add_(w * r.mean())
+        self.v_sq.mul_(1 - w).add_(w * r.square().mean())
+        new_mean, new_std = self.v_mean, self.v_std
+        last = [m for m in self.mlp.modules() if isinstance(m, nn.Linear)][-1]
+        last.weight.mul_(old_std / new_std)
+        last.bias.mul_(old_std).add_(old_mean - new_mean).div_(new_std)
+
+
+def network_spec(network: dict, num_agents: int, max_entities: int) -> dict:
+    """The sizes that make a checkpoint loadable (stored in it and compared on load)."""
+    return {
+        "encoder": str(network["encoder"]),
+        "encoder_hidden": int(network["encoder_hidden"]),
+        "hidden_dims": [int(h) for h in network["hidden_dims"]],
+        "critic_hidden_dims": [int(h) for h in network["critic_hidden_dims"]],
+        "activation": str(network.get("activation", "relu")),
+        "relative_velocity": bool(network.get("relative_velocity", False)),
+        "num_agents": int(num_agents),
+        "max_entities": int(max_entities),
+    }
+
+
+def dummy_obs(num_agents: int, max_entities: int, rows: int = 2) -> TensorDict:
+    """A TensorDict with the adapter's groups and shapes (to build models without an env)."""
+    state_dim = num_agents * (6 + 4 * max_entities)
+    return TensorDict(
+        {
+            "own": torch.zeros(rows, 6),
+            "entities": torch.zeros(rows, max_entities, 4),
+            "entity_count": torch.zeros(rows, dtype=torch.long),
+            "state": torch.zeros(rows, state_dim),
+            "agent_id": torch.zeros(rows, num_agents),
+        },
+        batch_size=[rows],
+    )
+
+
+ACTOR_GROUPS = ["own", "entities", "entity_count"]
+CRITIC_GROUPS = ["state", "agent_id"]
+
+
+def actor_cfg(network: dict, bf16: bool | None = None) -> dict:
+    """rsl-rl ``actor`` config dict for a network spec."""
+    return {
+        "class_name": "formation.policies.models:EntityActor",
+        "hidden_dims": list(network["hidden_dims"]),
+        "activation": network.get("activation", "relu"),
+        "obs_normalization": True,
+        "encoder": network["encoder"],
+        "encoder_hidden": int(network["encoder_hidden"]),
+        "relative_velocity": bool(network.get("relative_velocity", False)),
+        "bf16": bool(network.get("bf16", False)) if bf16 is None else bf16,
+        "distribution_cfg": {
+            "class_name": "formation.policies.models:CategoricalDistribution",
+            "num_categories": NUM_ACTIONS,
+        },
+    }
+
+
+def critic_cfg(network: dict, value_norm: bool) -> dict:
+    return {
+        "class_name": "formation.policies.models:CentralCritic",
+        "hidden_dims": list(network["critic_hidden_dims"]),
+        "activation": network.get("activation", "relu"),
+        "obs_normalization": True,
+        "value_norm": bool(value_norm),
+    }
+
+
+def build_actor(spec: dict, bf16: bool = False) -> EntityActor:
+    """Construct an actor from a stored :func:`network_spec` (no environment needed)."""
+    obs = dummy_obs(spec["num_agents"], spec["max_entities"])
+    cfg = actor_cfg(spec, bf16=bf16)
+    cfg.pop("class_name")
+    return EntityActor(obs, {"actor": ACTOR_GROUPS}, "actor", 1, **cfg)

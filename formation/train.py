@@ -1,0 +1,430 @@
+"""MAPPO training of the learned policies (method=ours: LSTM encoder; method=mappo: nearest entity).
+
+``python run.py mode=train method=ours`` calls :func:`train`. rsl-rl-lib 5.5.2's OnPolicyRunner and
+PPO do the learning (rollout storage, GAE, clipped surrogate); this module adds what the project
+needs around them: the multi-agent adapter, a density curriculum, TensorBoard logs of the
+project's metrics, a progress bar, atomic resumable checkpoints and a wall-clock budget.
+See docs/training.md for the choices and their measurements.
+
+Run training processes with the allocator setting of PERF-NOTES.md (it must be in the process's
+environment at start, which run.py cannot do for itself):
+``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=100000000000 MALLOC_TOP_PAD_=1073741824``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from rsl_rl.runners import OnPolicyRunner
+from tqdm import tqdm
+
+from formation.env import FormationEnv, build_env_config
+from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
+from formation.policies.curriculum import DensityCurriculum
+from formation.policies.models import ACTOR_GROUPS, CRITIC_GROUPS, actor_cfg, critic_cfg, network_spec
+from formation.policies.rsl_env import RslFormationEnv
+
+ALLOCATOR_ENV = {
+    "MALLOC_MMAP_MAX_": "0",
+    "MALLOC_TRIM_THRESHOLD_": "100000000000",
+    "MALLOC_TOP_PAD_": "1073741824",
+}
+
+
+def _plain(node: Any) -> Any:
+    if isinstance(node, DictConfig):
+        return OmegaConf.to_container(node, resolve=True)
+    return copy.deepcopy(node)
+
+
+def _get(d: dict, key: str, default: Any = None) -> Any:
+    v = d.get(key, default)
+    return default if v is None else v
+
+
+def resolve_settings(cfg: DictConfig) -> dict[str, Any]:
+    """One plain dict of everything training uses (network recipe values win over train ones)."""
+    tc = _plain(cfg.train)
+    net = _plain(cfg.network)
+    method = _plain(cfg.method)
+    net["encoder"] = _get(method, "encoder", _get(net, "encoder", "lstm"))
+    recipe = {k: net.get(k) for k in ("num_envs", "num_steps", "num_learning_epochs", "num_mini_batches")}
+    for k, v in recipe.items():
+        if v is not None:
+            tc[k] = v
+    ppo = dict(tc.get("ppo", {}))
+    if net.get("num_learning_epochs") is not None:
+        ppo["num_learning_epochs"] = net["num_learning_epochs"]
+    if net.get("num_mini_batches") is not None:
+        ppo["num_mini_batches"] = net["num_mini_batches"]
+    tc["ppo"] = ppo
+    tc["threads"] = int(_get(tc, "threads", cfg.get("threads", 1)))
+    tc["seed"] = int(_get(tc, "seed", cfg.get("seed", 0)))
+    tc["device"] = str(_get(tc, "device", cfg.get("device", "cpu")))
+    return {"train": tc, "network": net, "method": method}
+
+
+def _stages(tc: dict, scenario: Any) -> list[tuple[int, int]]:
+    final = (int(scenario.num_dynamic), int(scenario.num_static))
+    cur = tc.get("curriculum", {}) or {}
+    if not cur.get("enabled", False):
+        return [final]
+    stages = [(int(a), int(b)) for a, b in cur["stages"] if a <= final[0] and b <= final[1]]
+    if not stages or stages[-1] != final:
+        stages.append(final)
+    return stages
+
+
+def _out_dir(cfg: DictConfig, tc: dict, resume: str | None) -> Path:
+    if resume:
+        return Path(resume).resolve().parent
+    if tc.get("out_dir"):
+        return Path(tc["out_dir"])
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except Exception:  # not under Hydra (tests, notebooks)
+        return Path("outputs/train") / f"{cfg.method.name}_{time.strftime('%Y-%m-%d_%H-%M-%S')}"
+
+
+class _EpisodeStats:
+    """Per-iteration aggregates of finished episodes and per-step reward terms (unscaled)."""
+
+    KEYS = ("success", "collision", "timeout", "out_of_bounds")
+
+    def __init__(self, num_worlds: int) -> None:
+        self.ret = torch.zeros(num_worlds)
+        self.clear()
+
+    def clear(self) -> None:
+        self.episodes = 0
+        self.counts = dict.fromkeys(self.KEYS, 0.0)
+        self.time_sum = 0.0
+        self.success_time_sum = 0.0
+        self.return_sum = 0.0
+        self.terms: dict[str, float] = {}
+        self.steps = 0
+        self.reward_sum = 0.0
+
+    def add(self, reward: torch.Tensor, info: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        b = reward.shape[0]
+        self.steps += b
+        self.reward_sum += float(reward.sum())
+        for k, v in info.get("reward_terms", {}).items():
+            self.terms[k] = self.terms.get(k, 0.0) + float(v.sum())
+        self.ret += reward.float()
+        done = info.get("done")
+        if done is None or not bool(done.any()):
+            return torch.zeros(b, dtype=torch.bool), torch.zeros(b, dtype=torch.bool)
+        ep = info["episode"]
+        self.episodes += int(done.sum())
+        for k in self.KEYS:
+            self.counts[k] += float(ep[k][done].float().sum())
+        self.time_sum += float(ep["time_s"][done].sum())
+        self.success_time_sum += float(ep["time_s"][done & ep["success"]].sum())
+        self.return_sum += float(self.ret[done].sum())
+        self.ret[done] = 0.0
+        return done, ep["success"] & done
+
+    def summary(self) -> dict[str, float]:
+        n = max(self.episodes, 1)
+        out = {f"Episode/{k}_rate": self.counts[k] / n if self.episodes else math.nan for k in self.KEYS}
+        out["Episode/count"] = float(self.episodes)
+        out["Episode/mean_time_s"] = self.time_sum / n if self.episodes else math.nan
+        succ = self.counts["success"]
+        out["Episode/mean_success_time_s"] = self.success_time_sum / succ if succ else math.nan
+        out["Train/mean_episode_reward"] = self.return_sum / n if self.episodes else math.nan
+        steps = max(self.steps, 1)
+        out["Train/mean_step_reward"] = self.reward_sum / steps
+        for k, v in self.terms.items():
+            out[f"Reward/{k}"] = v / steps
+        return out
+
+
+class FormationRunner(OnPolicyRunner):
+    """rsl-rl's OnPolicyRunner with the project's loop around the same act/step/update calls."""
+
+    env: RslFormationEnv
+
+    def train_loop(
+        self,
+        total_iterations: int,
+        curriculum: DensityCurriculum,
+        save: Callable[[int, str], Path],
+        writer: Any,
+        metrics_path: Path,
+        max_seconds: float = 0.0,
+        save_interval: int = 10,
+        progress: bool = True,
+        log_every: int = 10,
+        desc: str = "train",
+        stop_flag: list[bool] | None = None,
+        elapsed_before: float = 0.0,
+    ) -> int:
+        """Run iterations ``current_learning_iteration .. total_iterations - 1``; returns the count done."""
+        env, alg = self.env, self.alg
+        stats = _EpisodeStats(env.num_worlds)
+        obs = env.get_observations().to(self.device)
+        alg.train_mode()
+        start_it = self.current_learning_iteration
+        t_start = time.time()
+        bar = tqdm(
+            total=total_iterations,
+            initial=start_it,
+            desc=desc,
+            disable=not progress,
+            dynamic_ncols=True,
+            file=sys.stderr,
+            mininterval=1.0,
+        )
+        it = start_it
+        try:
+            for it in range(start_it, total_iterations):
+                t0 = time.time()
+                with torch.inference_mode():
+                    for _ in range(self.cfg["num_steps_per_env"]):
+                        actions = alg.act(obs)
+                        obs, rewards, dones, extras = env.step(actions)
+                        alg.process_env_step(obs, rewards, dones, extras)
+                        done, success = stats.add(env.last_reward, env.last_info)
+                        curriculum.record(done, success)
+                    t1 = time.time()
+                    alg.compute_returns(obs)
+                losses = alg.update()  # raises NonFiniteLossError on NaN/inf
+                t2 = time.time()
+                self.current_learning_iteration = it + 1
+                advanced = curriculum.maybe_advance(env.env)
+
+                # ---- logging
+                world_steps = env.num_worlds * self.cfg["num_steps_per_env"]
+                row: dict[str, float] = stats.summary()
+                row.update({f"Loss/{k}": v for k, v in losses.items()})
+                row["Loss/learning_rate"] = alg.learning_rate
+                row["Curriculum/stage"] = curriculum.stage
+                row["Curriculum/num_dynamic"], row["Curriculum/num_static"] = curriculum.counts()
+                row["Curriculum/stage_success_rate"] = curriculum.success_rate
+                row["Perf/collect_s"] = t1 - t0
+                row["Perf/update_s"] = t2 - t1
+                row["Perf/iteration_s"] = t2 - t0
+                row["Perf/world_steps_per_s"] = world_steps / (t2 - t0)
+                row["Perf/agent_steps_per_s"] = world_steps * env.num_agents / (t2 - t0)
+                if hasattr(alg._raw_critic, "v_std"):
+                    row["Value/return_mean"] = float(alg._raw_critic.v_mean)  # type: ignore[attr-defined]
+                    row["Value/return_std"] = float(alg._raw_critic.v_std)  # type: ignore[attr-defined]
+                wall = elapsed_before + time.time() - t_start
+                row["Perf/wall_s"] = wall
+                for k, v in row.items():
+                    if not (isinstance(v, float) and math.isnan(v)):
+                        writer.add_scalar(k, v, it + 1)
+                with open(metrics_path, "a") as f:
+                    f.write(
+                        json.dumps(
+                            {
+                                "iteration": it + 1,
+                                **{
+                                    k: (None if isinstance(v, float) and math.isnan(v) else v)
+                                    for k, v in row.items()
+                                },
+                            }
+                        )
+                        + "\n"
+                    )
+                stats.clear()
+                sr = row["Episode/success_rate"]
+                bar.set_postfix_str(
+                    f"stage {curriculum.stage}/{len(curriculum.stages) - 1} {curriculum.counts()} "
+                    f"succ {sr:.2f} stage-succ {curriculum.success_rate:.2f} "
+                    f"{row['Perf/world_steps_per_s']:.0f} st/s"
+                )
+                bar.update(1)
+                if advanced:
+                    tqdm.write(f"[it {it + 1}] curriculum -> stage {curriculum.stage} {curriculum.counts()}")
+                    save(it + 1, f"stage_{curriculum.stage:02d}.pt")
+                if not progress and (it + 1) % log_every == 0:
+                    print(
+                        f"it {it + 1}/{total_iterations} stage {curriculum.stage} {curriculum.counts()} "
+                        f"success {sr:.3f} (stage {curriculum.success_rate:.3f}) "
+                        f"collision {row['Episode/collision_rate']:.3f} "
+                        f"timeout {row['Episode/timeout_rate']:.3f} "
+                        f"reward {row['Train/mean_episode_reward']:.1f} {row['Perf/iteration_s']:.2f} s/it "
+                        f"wall {wall / 60:.1f} min",
+                        flush=True,
+                    )
+                last = it + 1 == total_iterations
+                out_of_time = max_seconds > 0 and wall >= max_seconds
+                stopping = bool(stop_flag and stop_flag[0])
+                if (it + 1) % save_interval == 0 or last or out_of_time or stopping:
+                    save(it + 1, "last.pt")
+                if out_of_time or stopping:
+                    tqdm.write(
+                        f"stopping after iteration {it + 1}: "
+                        + ("time budget reached" if out_of_time else "signal received")
+                    )
+                    break
+        finally:
+            bar.close()
+            writer.flush()
+        return self.current_learning_iteration - start_it
+
+
+def train(cfg: DictConfig) -> Path:
+    """Train the method's policy; returns the path of the last checkpoint (``<run dir>/last.pt``)."""
+    s = resolve_settings(cfg)
+    tc, net, method = s["train"], s["network"], s["method"]
+    torch.set_num_threads(tc["threads"])
+    torch.manual_seed(tc["seed"])
+    if any(os.environ.get(k) != v for k, v in ALLOCATOR_ENV.items()):
+        print(
+            "note: the glibc allocator setting of docs/training.md is not set; updates run 1.2-1.9x slower",
+            file=sys.stderr,
+        )
+    resume = tc.get("resume")
+    ckpt = load_checkpoint(resume) if resume else None
+
+    stages = _stages(tc, cfg.scenario)
+    overrides: dict[str, Any] = {
+        "num_dynamic": stages[0][0],
+        "num_static": stages[0][1],
+        "max_dynamic": max(a for a, _ in stages),
+        "max_static": max(b for _, b in stages),
+    }
+    if net.get("max_entities"):
+        overrides["max_entities"] = int(net["max_entities"])
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, **overrides)
+    spec = network_spec(net, env_cfg.num_agents, env_cfg.max_entities)
+    if ckpt is not None:
+        check_network(ckpt, spec, resume)  # one-line error before any work
+
+    out_dir = _out_dir(cfg, tc, resume)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    env = FormationEnv(env_cfg, num_envs=int(tc["num_envs"]), seed=tc["seed"], device=tc["device"])
+    cur_cfg = tc.get("curriculum", {}) or {}
+    curriculum = DensityCurriculum(
+        stages,
+        env.num_envs,
+        threshold=float(_get(cur_cfg, "threshold", 0.8)),
+        min_episodes=int(_get(cur_cfg, "min_episodes", 200)),
+        window=int(_get(cur_cfg, "window", 400)),
+        replay=float(_get(cur_cfg, "replay", 0.2)),
+        seed=tc["seed"],
+    )
+    if ckpt is not None:
+        curriculum.load_state_dict(ckpt["curriculum"])
+    curriculum.start(env)
+    vec = RslFormationEnv(env, reward_scale=float(tc["reward_scale"]), seed=tc["seed"])
+
+    ppo = dict(tc["ppo"])
+    value_norm = bool(ppo.pop("value_norm", False))
+    runner_cfg = {
+        "num_steps_per_env": int(tc["num_steps"]),
+        "save_interval": int(tc["save_interval"]),
+        "obs_groups": {"actor": list(ACTOR_GROUPS), "critic": list(CRITIC_GROUPS)},
+        "algorithm": {"class_name": "formation.policies.ppo:FormationPPO", **ppo},
+        "actor": actor_cfg(net),
+        "critic": critic_cfg(net, value_norm),
+        "check_for_nan": True,
+        "logger": "tensorboard",
+    }
+    saved_cfg = copy.deepcopy(runner_cfg)  # rsl-rl mutates the dict it gets
+    runner = FormationRunner(vec, runner_cfg, log_dir=None, device=tc["device"])
+    alg = runner.alg
+    elapsed_before = 0.0
+    if ckpt is not None:
+        alg._raw_actor.load_state_dict(ckpt["actor_state_dict"])
+        alg._raw_critic.load_state_dict(ckpt["critic_state_dict"])
+        alg.optimizer.load_state_dict(ckpt["optimizer_state_dict"])
+        alg.learning_rate = alg.optimizer.param_groups[0]["lr"]
+        if "rng_state" in ckpt:
+            torch.set_rng_state(ckpt["rng_state"])
+        runner.current_learning_iteration = int(ckpt["iteration"])
+        elapsed_before = float(ckpt.get("wall_time_s", 0.0))
+        print(
+            f"resumed {resume} at iteration {runner.current_learning_iteration}, "
+            f"curriculum stage {curriculum.stage} {curriculum.counts()}"
+        )
+
+    meta = {
+        "method": str(method.get("name", "learned")),
+        "network": spec,
+        "rsl_rl_cfg": saved_cfg,
+        "train": {k: v for k, v in tc.items() if k != "resume"},
+        "stages": [list(x) for x in stages],
+        "scenario": str(cfg.scenario.name),
+    }
+    (out_dir / "train_config.json").write_text(json.dumps(meta, indent=2, default=str))
+    wall0 = time.time()
+
+    def save(iteration: int, name: str) -> Path:
+        return save_checkpoint(
+            out_dir / name,
+            {
+                "method": meta["method"],
+                "network": spec,
+                "iteration": iteration,
+                "actor_state_dict": alg._raw_actor.state_dict(),
+                "critic_state_dict": alg._raw_critic.state_dict(),
+                "optimizer_state_dict": alg.optimizer.state_dict(),
+                "curriculum": curriculum.state_dict(),
+                "rng_state": torch.get_rng_state(),
+                "wall_time_s": elapsed_before + time.time() - wall0,
+                "world_steps": iteration * vec.num_worlds * int(tc["num_steps"]),
+                "seed": tc["seed"],
+                "stages": [list(x) for x in stages],
+                "command": " ".join(sys.argv),
+            },
+        )
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(log_dir=str(out_dir), flush_secs=30)
+    stop_flag = [False]
+
+    def _on_signal(signum: int, frame: Any) -> None:
+        stop_flag[0] = True
+
+    old = signal.signal(signal.SIGTERM, _on_signal) if _main_thread() else None
+    total = int(tc["iterations"])
+    try:
+        if runner.current_learning_iteration >= total:
+            print(f"already at iteration {runner.current_learning_iteration} >= train.iterations={total}")
+        runner.train_loop(
+            total,
+            curriculum,
+            save,
+            writer,
+            out_dir / "metrics.jsonl",
+            max_seconds=float(_get(tc, "max_minutes", 0)) * 60.0,
+            save_interval=int(tc["save_interval"]),
+            progress=bool(_get(tc, "progress", True)),
+            log_every=int(_get(tc, "log_every", 10)),
+            desc=meta["method"],
+            stop_flag=stop_flag,
+            elapsed_before=elapsed_before,
+        )
+    finally:
+        writer.close()
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+    path = out_dir / "last.pt"
+    if not path.exists() or runner.current_learning_iteration == int(ckpt["iteration"] if ckpt else -1):
+        path = save(runner.current_learning_iteration, "last.pt")
+    print(f"checkpoint: {path} (iteration {runner.current_learning_iteration})")
+    return path
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()

@@ -1,0 +1,156 @@
+"""Learned-policy building blocks: categorical distribution, encoders, actor/critic, export."""
+
+from __future__ import annotations
+
+import torch
+from rsl_rl.storage import RolloutStorage
+from tensordict import TensorDict
+
+from formation.policies.encoder import LSTMEncoder, NearestEncoder
+from formation.policies.learned import LearnedPolicy
+from formation.policies.models import (
+    ACTOR_GROUPS,
+    CategoricalDistribution,
+    CentralCritic,
+    build_actor,
+    dummy_obs,
+    network_spec,
+)
+
+SPEC = network_spec(
+    {"encoder": "lstm", "encoder_hidden": 16, "hidden_dims": [32, 32, 32], "critic_hidden_dims": [32, 32]},
+    num_agents=3,
+    max_entities=6,
+)
+
+
+def _entities(m: int, k: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    count = torch.randint(0, k + 1, (m,), generator=gen)
+    count[0], count[1] = 0, k
+    ent = torch.randn(m, k, 4, generator=gen) * 3
+    ent = ent * (torch.arange(k).view(1, k, 1) < count.view(m, 1, 1))  # right padding with zeros
+    return ent, count
+
+
+def test_categorical_matches_torch() -> None:
+    gen = torch.Generator().manual_seed(0)
+    logits = torch.randn(64, 40, generator=gen) * 3
+    dist = CategoricalDistribution(1)
+    dist.update(logits)
+    ref = torch.distributions.Categorical(logits=logits)
+    actions = torch.randint(0, 40, (64,), generator=gen)
+    assert torch.allclose(dist.log_prob(actions.float().unsqueeze(-1)), ref.log_prob(actions), atol=1e-5)
+    assert torch.allclose(dist.log_prob(actions.float()), ref.log_prob(actions), atol=1e-5)
+    assert torch.allclose(dist.entropy, ref.entropy(), atol=1e-5)
+    other = torch.randn(64, 40, generator=gen)
+    d2 = CategoricalDistribution(1)
+    d2.update(other)
+    kl_ref = torch.distributions.kl_divergence(ref, torch.distributions.Categorical(logits=other))
+    assert torch.allclose(dist.kl_divergence(dist.params, d2.params), kl_ref, atol=1e-5)
+    # samples: one float-coded index per row, distributed like the probabilities
+    torch.manual_seed(0)
+    dist.update(logits[:1].expand(20000, 40))
+    s = dist.sample()
+    assert s.shape == (20000, 1) and s.dtype == torch.float32
+    freq = torch.bincount(s.long().squeeze(-1), minlength=40).float() / 20000
+    assert (freq - ref.probs[0]).abs().max() < 0.02
+    assert torch.equal(dist.deterministic_output(logits).squeeze(-1).long(), logits.argmax(-1))
+
+
+def test_storage_keeps_one_index_per_row() -> None:
+    """rsl-rl's storage has width env.num_actions = 1: stored actions equal the sampled ones."""
+    obs = dummy_obs(3, 6, rows=5)
+    actor = build_actor(SPEC)
+    storage = RolloutStorage("rl", 5, 2, obs, [1])
+    for _ in range(2):
+        t = RolloutStorage.Transition()
+        t.observations = obs
+        t.actions = actor(obs, stochastic_output=True)
+        t.values = torch.zeros(5, 1)
+        t.actions_log_prob = actor.get_output_log_prob(t.actions)
+        t.distribution_params = actor.output_distribution_params
+        t.rewards, t.dones = torch.zeros(5), torch.zeros(5)
+        storage.add_transition(t)
+        assert torch.equal(storage.actions[storage.step - 1], t.actions)
+    assert storage.actions.shape == (2, 5, 1)
+    assert t.actions_log_prob.shape == (5,)
+
+
+def test_lstm_encoder_padding_invariance() -> None:
+    gen = torch.Generator().manual_seed(1)
+    torch.manual_seed(1)
+    enc = LSTMEncoder(hidden_size=16)
+    ent, count = _entities(50, 6, gen)
+    base = enc(ent, count)
+    # more zero padding (another K) does not change anything
+    wider = torch.cat([ent, torch.zeros(50, 5, 4)], dim=1)
+    assert torch.allclose(enc(wider, count), base, atol=1e-6)
+    # nor does garbage after the last valid entry, nor disabling the trim
+    junk = ent + torch.randn(50, 6, 4, generator=gen) * (
+        torch.arange(6).view(1, 6, 1) >= count.view(50, 1, 1)
+    )
+    assert torch.allclose(enc(junk, count), base, atol=1e-6)
+    enc.trim_padding = False
+    assert torch.allclose(enc(ent, count), base, atol=1e-6)
+    # equals running the LSTM on each row's exact sequence; count 0 gives zeros
+    for m in range(10):
+        c = int(count[m])
+        if c == 0:
+            assert torch.equal(base[m], torch.zeros(16))
+        else:
+            _, (h, _) = enc.lstm(enc.features(ent[m : m + 1, :c], None))
+            assert torch.allclose(base[m], h[0, 0], atol=1e-5)
+    # bf16 autocast stays close to fp32
+    enc.bf16 = True
+    assert (enc(ent, count) - base).abs().max() < 0.05
+
+
+def test_nearest_encoder() -> None:
+    gen = torch.Generator().manual_seed(2)
+    ent, count = _entities(20, 5, gen)
+    enc = NearestEncoder(position_scale=1.0, velocity_scale=1.0)
+    out = enc(ent, count)
+    for m in range(20):
+        c = int(count[m])
+        want = torch.zeros(4) if c == 0 else ent[m, c - 1]
+        assert torch.allclose(out[m], want)
+    assert torch.allclose(enc(torch.cat([ent, torch.zeros(20, 3, 4)], 1), count), out)
+
+
+def test_actor_shapes_and_export(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    gen = torch.Generator().manual_seed(3)
+    torch.manual_seed(3)
+    actor = build_actor(SPEC)
+    b, n, k = 7, 3, 6
+    ent, count = _entities(b * n, k, gen)
+    obs = {
+        "own": torch.randn(b, n, 6, generator=gen),
+        "entities": ent.view(b, n, k, 4),
+        "entity_count": count.view(b, n),
+    }
+    policy = LearnedPolicy(actor)
+    a = policy.act(obs)
+    assert a.shape == (b, n) and a.dtype == torch.long and int(a.min()) >= 0 and int(a.max()) < 40
+    td = TensorDict(
+        {"own": obs["own"].view(-1, 6), "entities": ent, "entity_count": count}, batch_size=[b * n]
+    )
+    assert torch.equal(actor(td).view(b, n).long(), a)  # rsl-rl deterministic output = greedy policy
+    path = policy.export(tmp_path / "actor.pt")
+    scripted = torch.jit.load(str(path))
+    assert torch.equal(scripted(obs["own"].view(-1, 6), ent, count).view(b, n), a)
+    # sampled mode gives valid indices too
+    sampled = LearnedPolicy(actor, greedy=False).act(obs)
+    assert sampled.shape == (b, n)
+    assert set(ACTOR_GROUPS) <= set(td.keys())
+
+
+def test_popart_preserves_values() -> None:
+    obs = dummy_obs(3, 6, rows=32)
+    obs["state"] = torch.randn(32, obs["state"].shape[-1])
+    critic = CentralCritic(
+        obs, {"critic": ["state", "agent_id"]}, "critic", 1, hidden_dims=[16], value_norm=True
+    )
+    before = critic(obs)
+    critic.update_value_stats(torch.randn(1000) * 30 + 100)
+    assert abs(float(critic.v_mean) - 100) < 5 and abs(float(critic.v_std) - 30) < 5
+    assert torch.allclose(critic(obs), before, atol=1e-4)

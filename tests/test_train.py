@@ -1,0 +1,121 @@
+"""Training: a short run learns the empty scenario; resume, mismatch and NaN handling."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+from formation.policies.checkpoint import CheckpointMismatchError, load_checkpoint
+from formation.policies.learned import load_learned_policy
+from formation.policies.ppo import NonFiniteLossError
+from formation.train import train
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+# A small, quick world: goals 3 m away, 8 s episodes, a small network and batch.
+SMALL = [
+    "mode=train",
+    "scenario=empty",
+    "threads=1",
+    "env.goal_distance=3.0",
+    "env.max_steps=80",
+    "network.num_envs=64",
+    "network.num_steps=32",
+    "network.num_learning_epochs=4",
+    "network.num_mini_batches=2",
+    "network.encoder_hidden=32",
+    "train.progress=false",
+    "train.save_interval=1",
+]
+
+
+def _cfg(out: Path, *extra: str, method: str = "ours") -> DictConfig:
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose("config", overrides=[f"method={method}", *SMALL, f"train.out_dir={out}", *extra])
+
+
+def _metrics(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_short_training_learns_empty_scenario(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    path = train(_cfg(tmp_path, "train.iterations=36", "train.save_interval=100"))
+    rows = _metrics(tmp_path)
+    assert [r["iteration"] for r in rows] == list(range(1, 37))
+    first = [r for r in rows[:8] if r["Episode/success_rate"] is not None]
+    last = rows[-4:]
+    first_succ = sum(r["Episode/success_rate"] for r in first) / max(len(first), 1)
+    last_succ = sum(r["Episode/success_rate"] or 0.0 for r in last) / len(last)
+    assert last_succ > max(0.3, first_succ + 0.25), (first_succ, last_succ)
+    assert rows[-1]["Train/mean_step_reward"] > rows[0]["Train/mean_step_reward"]
+    # the policy loss term is bounded and the value loss fell from its start
+    assert sum(r["Loss/value"] for r in rows[-4:]) < sum(r["Loss/value"] for r in rows[:4])
+    for key in ("Reward/avoid", "Reward/nav", "Reward/goal", "Reward/formation", "Perf/world_steps_per_s"):
+        assert key in rows[-1]
+    assert (tmp_path / "train_config.json").is_file()
+    assert any(p.name.startswith("events.out.tfevents") for p in tmp_path.iterdir())
+    ckpt = load_checkpoint(path)
+    assert ckpt["iteration"] == 36 and ckpt["network"]["encoder_hidden"] == 32
+    policy = load_learned_policy(path)
+    assert policy.act(
+        {
+            "own": torch.zeros(2, 3, 6),
+            "entities": torch.zeros(2, 3, 16, 4),
+            "entity_count": torch.zeros(2, 3).long(),
+        }
+    ).shape == (2, 3)
+
+
+def test_resume_continues_iteration_and_state(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    first = train(_cfg(run, "train.iterations=2"))
+    snapshot = tmp_path / "killed.pt"
+    shutil.copy(first, snapshot)
+    before = load_checkpoint(snapshot)
+    # resuming to the same count trains nothing: weights, optimiser and iteration are restored as saved
+    again = load_checkpoint(train(_cfg(run, "train.iterations=2", f"train.resume={first}")))
+    assert again["iteration"] == 2
+    for key in ("actor_state_dict", "critic_state_dict"):
+        for name, t in before[key].items():
+            assert torch.equal(t, again[key][name]), name
+    assert (
+        again["optimizer_state_dict"]["state"][0]["step"]
+        == before["optimizer_state_dict"]["state"][0]["step"]
+    )
+    assert again["curriculum"] == before["curriculum"]
+    # and resuming further continues the count in the same folder
+    third = load_checkpoint(train(_cfg(run, "train.iterations=3", f"train.resume={run / 'last.pt'}")))
+    assert third["iteration"] == 3
+    assert [r["iteration"] for r in _metrics(run)] == [1, 2, 3]
+    steps = third["optimizer_state_dict"]["state"][0]["step"]
+    assert steps == before["optimizer_state_dict"]["state"][0]["step"] * 3 / 2
+
+
+def test_network_mismatch_is_one_clear_line(tmp_path: Path) -> None:
+    path = train(_cfg(tmp_path, "train.iterations=1"))
+    with pytest.raises(CheckpointMismatchError) as err:
+        train(_cfg(tmp_path, "train.iterations=2", "network.encoder_hidden=64", f"train.resume={path}"))
+    msg = str(err.value)
+    assert "\n" not in msg and "encoder_hidden=32" in msg and "64" in msg
+    with pytest.raises(CheckpointMismatchError):  # an ours checkpoint is not a mappo policy
+        with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+            cfg = compose("config", overrides=["method=mappo", f"eval.checkpoint={path}"])
+        load_learned_policy(cfg)
+
+
+def test_nan_loss_stops_training(tmp_path: Path) -> None:
+    with pytest.raises(NonFiniteLossError, match="non-finite"):
+        train(_cfg(tmp_path, "train.iterations=3", "train.reward_scale=nan"))
+    assert not (tmp_path / "last.pt").exists()  # no garbage checkpoint
+
+
+def test_mappo_ablation_trains(tmp_path: Path) -> None:
+    path = train(_cfg(tmp_path, "train.iterations=1", method="mappo"))
+    ckpt = load_checkpoint(path)
+    assert ckpt["network"]["encoder"] == "nearest" and ckpt["method"] == "mappo"
