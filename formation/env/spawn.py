@@ -72,8 +72,20 @@ def spawn(cfg: EnvConfig, seed: int, episode: torch.Tensor, num_dynamic: torch.T
     A = cfg.spawn_attempts
     f64 = torch.float64
 
-    def draws(stream: int, width: int, rnd: int) -> torch.Tensor:
-        return uniform(seed, episode, stream * 64 + rnd, A * width).view(R, A, width)
+    # Round 0 (which nearly always succeeds) takes all its draws in one hashed block; retry rounds hash
+    # their own streams. Stream 0: start (3 per attempt); 1+j: dynamic slot j (5); 1+max_dynamic+j: static (2).
+    widths = [3] + [5] * cfg.max_dynamic + [2] * cfg.max_static
+    starts = [0]
+    for w in widths:
+        starts.append(starts[-1] + A * w)
+    block = uniform(seed, episode, 1 << 20, starts[-1])
+
+    def draws(stream: int, width: int, rnd: int, rows: torch.Tensor | None = None) -> torch.Tensor:
+        ep = episode if rows is None else episode[rows]
+        if rnd == 0:
+            b = block if rows is None else block[rows]
+            return b[:, starts[stream]:starts[stream + 1]].view(-1, A, width)
+        return uniform(seed, ep, stream * 1024 + rnd, A * width).view(-1, A, width)
 
     # Start centroid and heading, redrawn until the goal centroid is inside the start box too.
     centroid = torch.zeros(R, 2, dtype=f64, device=dev)
@@ -111,30 +123,40 @@ def spawn(cfg: EnvConfig, seed: int, episode: torch.Tensor, num_dynamic: torch.T
     active = torch.zeros(R, M, dtype=torch.bool, device=dev)
     L = cfg.goal_distance
 
-    # Static obstacles first (slots max_dynamic..M-1), then dynamic ones must clear them.
+    # Static obstacles first (slots max_dynamic..M-1), then dynamic ones must clear them. Sequential
+    # placement can jam (6 statics with 2.5 m spacing in the corridor fail about half the time), so a world
+    # whose layout jams redraws its whole static layout in the next round.
     lo, hi = cfg.static_progress_range
-    for j in range(cfg.max_static):
-        slot = cfg.max_dynamic + j
-        want = j < num_static
-        todo = want.clone()
-        for rnd in range(cfg.spawn_rounds):
-            if not todo.any():
-                break
-            u = draws(1 + slot, 2, rnd)
+    slots = torch.cat([slots_start, slots_goal], 1)
+    todo = num_static > 0
+    for rnd in range(cfg.spawn_rounds):
+        rows = todo.nonzero().squeeze(-1)
+        if rows.numel() == 0:
+            break
+        r = rows.numel()
+        pos = torch.full((r, cfg.max_static, 2), FAR, dtype=f64, device=dev)
+        placed = torch.zeros(r, cfg.max_static, dtype=torch.bool, device=dev)
+        jammed = torch.zeros(r, dtype=torch.bool, device=dev)
+        for j in range(cfg.max_static):
+            want = j < num_static[rows]
+            u = draws(1 + cfg.max_dynamic + j, 2, rnd, rows)
             prog = lo + (hi - lo) * u[..., 0]
             lat = (u[..., 1] * 2 - 1) * cfg.static_lateral
-            p = centroid[:, None] + (prog * L)[..., None] * u_dir[:, None] + lat[..., None] * n_dir[:, None]
-            slots = torch.cat([slots_start, slots_goal], 1)
-            ok = (_min_dist(p, slots) >= cfg.static_clear_slot) & (
-                _min_dist(p, obs_pos, active) >= cfg.static_clear_static)
+            p = centroid[rows, None] + (prog * L)[..., None] * u_dir[rows, None] + lat[..., None] * n_dir[rows, None]
+            ok = (_min_dist(p, slots[rows]) >= cfg.static_clear_slot) & (
+                _min_dist(p, pos, placed) >= cfg.static_clear_static)
             idx, any_ok = _first_valid(ok)
-            take = todo & any_ok
-            obs_pos[take, slot] = _pick(p, idx)[take]
-            active[take, slot] = True
-            todo &= ~take
-        if todo.any():
-            raise SpawnError(f"cannot place static obstacle {j + 1} of {int(num_static[todo][0])} without overlap "
-                             f"(episode {int(episode[todo][0])}): too many obstacles for the clearance rules")
+            take = want & any_ok
+            pos[take, j] = _pick(p, idx)[take]
+            placed[take, j] = True
+            jammed |= want & ~any_ok
+        good = rows[~jammed]
+        obs_pos[good, cfg.max_dynamic:] = pos[~jammed]
+        active[good, cfg.max_dynamic:] = placed[~jammed]
+        todo[good] = False
+    if todo.any():
+        raise SpawnError(f"cannot place {int(num_static[todo][0])} static obstacles without overlap (episode "
+                         f"{int(episode[todo][0])}): too many obstacles for the clearance rules")
 
     lo, hi = cfg.dyn_progress_range
     for j in range(cfg.max_dynamic):

@@ -1,0 +1,71 @@
+"""PettingZoo ParallelEnv view of one world, so the environment can be taken to other MARL libraries.
+
+Each agent observes a flat float32 vector [own (6), entities (4K, far to near, zero padded), count (1)] and
+acts with Discrete(40). The batched torch env underneath runs a single world without auto-reset.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from pettingzoo import ParallelEnv
+
+from formation.env.config import EnvConfig
+from formation.env.world import CAUSES, ENTITY_DIM, OWN_DIM, FormationEnv
+
+
+class FormationParallelEnv(ParallelEnv):
+    metadata = {"name": "formation_v0", "render_modes": []}
+
+    def __init__(self, cfg: EnvConfig, seed: int = 0):
+        self._env = FormationEnv(cfg, num_envs=1, seed=seed)
+        self.possible_agents = [f"agent_{i}" for i in range(cfg.num_agents)]
+        self.agents: list[str] = []
+        dim = OWN_DIM + ENTITY_DIM * cfg.max_entities + 1
+        self._obs_space = gym.spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
+        self._act_space = gym.spaces.Discrete(cfg.num_actions)
+        self._episode = 0
+        self._last: dict[str, np.ndarray] = {}
+
+    def observation_space(self, agent: str) -> gym.Space:
+        return self._obs_space
+
+    def action_space(self, agent: str) -> gym.Space:
+        return self._act_space
+
+    def _flat(self, obs: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        own, ent, cnt = obs["own"][0], obs["entities"][0], obs["entity_count"][0]
+        flat = torch.cat([own, ent.flatten(1), cnt.unsqueeze(-1).float()], -1).numpy().astype(np.float32)
+        return {a: flat[i] for i, a in enumerate(self.possible_agents)}
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        if seed is not None:
+            self._env.seed = int(seed)
+            self._episode = 0
+        obs, _ = self._env.reset(options={"episode_ids": torch.tensor([self._episode])})
+        self._episode += 1
+        self.agents = list(self.possible_agents)
+        self._last = self._flat(obs)
+        return dict(self._last), {a: {} for a in self.agents}
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        act = torch.tensor([[int(actions.get(a, 0)) for a in self.possible_agents]], dtype=torch.int64)
+        obs, reward, term, trunc, info = self._env.step(act)
+        done = bool(info["done"][0])
+        flat = self._flat(info["final_obs"]) if done else self._flat(obs)
+        r = float(reward[0])
+        infos: dict[str, dict] = {a: {} for a in self.agents}
+        if done:
+            cause = CAUSES[int(info["episode"]["cause"][0])]
+            infos = {a: {"cause": cause} for a in self.agents}
+        out = ({a: flat[a] for a in self.agents}, {a: r for a in self.agents},
+               {a: bool(term[0]) for a in self.agents}, {a: bool(trunc[0]) for a in self.agents}, infos)
+        if done:
+            self.agents = []
+        return out
+
+    def close(self) -> None:
+        pass

@@ -1,0 +1,391 @@
+"""The batched environment on constructed cases: motion, events, reward, observation, spawning, determinism."""
+
+import math
+
+import gymnasium as gym
+import pytest
+import torch
+
+from formation import ConfigError, load_env_config, make_env
+from formation.env import CAUSES, ENTITY_AGENT, ENTITY_DYNAMIC, ENTITY_STATIC, ENTITY_WALL, FormationEnv
+from formation.env.spawn import FAR, fold
+
+
+def blank(num_envs=1, **kw) -> FormationEnv:
+    env = make_env("empty", num_envs=num_envs, seed=0, **kw)
+    env.reset()
+    return env
+
+
+def place(env, agents, goals=None, obstacles=(), static=()):
+    """Put agents/obstacles at given places in world 0 (all others parked)."""
+    env.agent_pos[0] = torch.tensor(agents, dtype=torch.float32)
+    env.agent_vel[0] = 0
+    if goals is not None:
+        env.goal_pos[0] = torch.tensor(goals, dtype=torch.float32)
+    env._prev_goal_dist = (env.goal_pos - env.agent_pos).norm(dim=-1)
+    env.obs_pos[0] = FAR
+    env.obs_vel[0] = 0
+    env.obs_active[0] = False
+    for j, (p, v) in enumerate(obstacles):
+        env.obs_pos[0, j] = torch.tensor(p)
+        env.obs_vel[0, j] = torch.tensor(v)
+        env.obs_active[0, j] = True
+    for j, p in enumerate(static):
+        s = env.cfg.max_dynamic + j
+        env.obs_pos[0, s] = torch.tensor(p)
+        env.obs_active[0, s] = True
+
+
+def still(env):
+    return torch.zeros(env.num_envs, env.num_agents, 2)
+
+
+TRI = [[-5.0, 0.0], [-6.0, 1.0], [-6.0, -1.0]]
+
+
+def test_kinematic_integration_and_speed_clip():
+    env = blank()
+    place(env, TRI)
+    cmd = torch.tensor([[[0.6, 0.8], [3.0, 4.0], [0.0, 0.0]]])
+    env.step(cmd)
+    assert torch.allclose(env.agent_pos[0, 0], torch.tensor([-5.0 + 0.06, 0.08]), atol=1e-6)
+    assert torch.allclose(env.agent_pos[0, 1], torch.tensor([-6.0 + 0.06, 1.08]), atol=1e-6)  # clipped to 1 m/s
+    assert torch.allclose(env.agent_vel[0, 1], torch.tensor([0.6, 0.8]), atol=1e-6)
+
+
+def test_discrete_action_table():
+    env = blank()
+    t = env.action_table
+    assert t.shape == (40, 2)
+    assert torch.allclose(t[0:8], torch.zeros(8, 2))  # speed level 0
+    assert torch.allclose(t[4 * 8 + 0], torch.tensor([1.0, 0.0]))  # 1 m/s at 0 deg
+    assert torch.allclose(t[2 * 8 + 2], torch.tensor([0.0, 0.5]), atol=1e-6)  # 0.5 m/s at 90 deg
+    assert torch.allclose(t[3 * 8 + 5], 0.75 * torch.tensor([-math.sqrt(0.5), -math.sqrt(0.5)]), atol=1e-6)
+    place(env, TRI)
+    env.step(torch.tensor([[32, 0, 0]]))
+    assert torch.allclose(env.agent_pos[0, 0], torch.tensor([-4.9, 0.0]), atol=1e-6)
+    with pytest.raises(ValueError, match="0..39"):
+        env.step(torch.tensor([[40, 0, 0]]))
+
+
+def test_obstacle_reflection_at_bound():
+    env = make_env("sparse", num_envs=1, seed=0)
+    env.reset()
+    place(env, TRI, obstacles=[((9.45, 0.0), (1.0, 0.0))])
+    env.step(still(env))
+    assert env.obs_pos[0, 0, 0].item() == pytest.approx(9.45)  # 9.55 folded back to 9.45
+    assert env.obs_vel[0, 0, 0].item() == pytest.approx(-1.0)
+    env.step(still(env))
+    assert env.obs_pos[0, 0, 0].item() == pytest.approx(9.35)
+
+
+def test_fold_matches_stepwise_reflection():
+    x0 = torch.tensor([0.0, 5.0, -9.0], dtype=torch.float64)
+    v = torch.tensor([1.0, -0.7, 0.9], dtype=torch.float64)
+    p, vv = x0.clone(), v.clone()
+    for _ in range(500):
+        p = p + vv * 0.1
+        over, under = p > 9.5, p < -9.5
+        p = torch.where(over, 19 - p, torch.where(under, -19 - p, p))
+        vv = torch.where(over | under, -vv, vv)
+    folded, sign = fold(x0 + v * 50.0, 9.5)
+    assert torch.allclose(folded, p, atol=1e-9) and torch.equal(sign * v, vv)
+
+
+def test_collision_with_agent_obstacle_and_static_cause():
+    for obstacles, static, cause in [
+        ([], [], "collision_agent"),
+        ([((-3.95, 0.0), (0.0, 0.0))], [], "collision_dynamic"),
+        ([], [(-3.95, 0.0)], "collision_static"),
+    ]:
+        env = make_env("dense", num_envs=1, seed=0)
+        env.reset()
+        agents = [[-5.0, 0.0], [-6.0, 1.0], [-6.0, -1.0]] if cause != "collision_agent" else \
+            [[-5.0, 0.0], [-5.0, 1.02], [-6.0, -1.0]]
+        place(env, agents, obstacles=obstacles, static=static)
+        cmd = still(env)
+        if cause == "collision_agent":
+            cmd[0, 1] = torch.tensor([0.0, -1.0])  # gap 0.02 closes by 0.1
+        else:
+            cmd[0, 0] = torch.tensor([1.0, 0.0])  # gap 0.05 closes by 0.1
+        _, reward, term, trunc, info = env.step(cmd)
+        assert bool(term[0]) and not bool(trunc[0])
+        assert CAUSES[int(info["episode"]["cause"][0])] == cause
+        assert not bool(info["episode"]["success"][0])
+        penalty = 50.0 * 5.0 * (2 if cause == "collision_agent" else 1)
+        assert info["reward_terms"]["avoid"][0].item() <= -penalty + 1e-3
+
+
+def test_no_collision_at_exact_contact_distance_plus_epsilon():
+    env = blank()
+    place(env, [[-5.0, 0.0], [-5.0, 1.001], [-6.5, -1.0]])
+    _, _, term, _, info = env.step(still(env))
+    assert not bool(term[0])
+    # Both ordered pairs (0,1) and (1,0) sit inside the danger zone near contact: capped at 2.5 each.
+    assert info["reward_terms"]["avoid"][0].item() == pytest.approx(-50 * 2 * 2.5, rel=1e-3)
+
+
+def test_out_of_bounds():
+    env = blank()
+    place(env, [[9.45, 0.0], [8.0, 1.0], [8.0, -1.0]])
+    cmd = still(env)
+    cmd[0, 0] = torch.tensor([1.0, 0.0])
+    _, _, term, _, info = env.step(cmd)
+    assert bool(term[0]) and CAUSES[int(info["episode"]["cause"][0])] == "out_of_bounds"
+
+
+def test_goal_reaching_success_time_and_bonus_once():
+    env = blank()
+    goals = [[-4.5, 0.0], [-5.5, 1.0], [-5.5, -1.0]]
+    place(env, TRI, goals=goals)
+    cmd = still(env)
+    cmd[0, :] = torch.tensor([1.0, 0.0])
+    rewards, bonus = [], []
+    for _ in range(3):
+        _, r, term, _, info = env.step(cmd)
+        rewards.append(r[0].item())
+        bonus.append(info["reward_terms"]["goal"][0].item())
+        if term[0]:
+            break
+    # 0.5 m at 1 m/s: within 0.25 m after 3 steps (0.2 m left).
+    assert len(rewards) == 3 and bool(info["episode"]["success"][0])
+    assert info["episode"]["time_s"][0].item() == pytest.approx(0.3)
+    assert bonus == [0.0, 0.0, 80.0 * 5.0]
+    # Progress reward: three agents each 0.1 m closer per step, weight 80.
+    assert info["reward_terms"]["nav"][0].item() == pytest.approx(80 * 0.3, rel=1e-4)
+
+
+def test_progress_reward_sign():
+    env = blank()
+    place(env, TRI, goals=[[0.0, 0.0], [-1.0, 1.0], [-1.0, -1.0]])
+    away = still(env)
+    away[0, :] = torch.tensor([-1.0, 0.0])
+    _, _, _, _, info = env.step(away)
+    assert info["reward_terms"]["nav"][0].item() == pytest.approx(-80 * 0.3, rel=1e-4)
+
+
+def test_timeout_truncates():
+    env = make_env("empty", num_envs=2, seed=0, max_steps=5)
+    env.reset()
+    for t in range(5):
+        _, _, term, trunc, info = env.step(torch.zeros(2, 3, 2))
+    assert trunc.all() and not term.any()
+    assert [CAUSES[int(c)] for c in info["episode"]["cause"]] == ["timeout", "timeout"]
+    assert env.step_count.tolist() == [0, 0]  # auto-reset in the same step
+
+
+def test_continue_after_collision_mode():
+    env = make_env("empty", num_envs=1, seed=0, terminate_on_collision=False)
+    env.reset()
+    place(env, [[-5.0, 0.0], [-5.0, 0.9], [-6.5, -1.0]])  # overlapping from the start
+    _, _, term, _, info = env.step(still(env))
+    assert not bool(term[0]) and "episode" not in info
+
+
+def test_observation_frame_order_padding_and_kinds():
+    env = make_env("sparse", num_envs=1, seed=0)
+    env.reset()
+    place(env, [[0.0, 0.0], [-1.0, 1.0], [-1.0, -1.0]],
+          obstacles=[((3.0, 0.0), (0.5, -0.5)), ((0.0, 2.5), (0.0, 0.0)), ((5.9, 0.0), (0.0, 0.0)),
+                     ((7.0, 0.0), (0.0, 0.0))],
+          static=[(0.0, -4.0)])
+    env.agent_vel[0, 0] = torch.tensor([0.0, 1.0])
+    obs = env._observe()
+    ent, cnt, kind = obs["entities"][0, 0], obs["entity_count"][0, 0].item(), obs["entity_kind"][0, 0]
+    # Agent 0 at the origin senses: 2 agents (1.41 m), obstacles at 3.0, 2.5, 5.9 (7.0 is beyond 6 m),
+    # the static one at 4.0; walls are 9.5 m away (out of range).
+    assert cnt == 6
+    d = ent[:cnt, :2].norm(dim=-1)
+    assert (d[1:] <= d[:-1] + 1e-6).all()  # far to near
+    assert torch.allclose(ent[0, :2], torch.tensor([5.9, 0.0]))  # farthest first
+    assert torch.allclose(ent[cnt:], torch.zeros(16 - cnt, 4))  # right-padded with zeros
+    assert (kind[cnt:] == 0).all()
+    i_obs = ((ent[:cnt, :2] - torch.tensor([3.0, 0.0])).norm(dim=-1) < 1e-6).nonzero().item()
+    assert torch.allclose(ent[i_obs, 2:], torch.tensor([0.5, -0.5]))  # obstacle velocity in world frame
+    assert kind[i_obs] == ENTITY_DYNAMIC
+    assert sorted(kind[:cnt].tolist()) == sorted([ENTITY_AGENT] * 2 + [ENTITY_DYNAMIC] * 3 + [ENTITY_STATIC])
+    # Own part: goal relative, speed, heading of the velocity, consensus velocity.
+    own = obs["own"][0, 0]
+    assert torch.allclose(own[:2], env.goal_pos[0, 0] - env.agent_pos[0, 0])
+    assert own[2].item() == pytest.approx(1.0) and own[3].item() == pytest.approx(math.pi / 2)
+
+
+def test_wall_points_and_entity_cap():
+    env = make_env("extreme", num_envs=1, seed=0)
+    env.reset()
+    place(env, [[8.0, 8.5], [6.0, 8.5], [7.0, 7.0]])
+    obs = env._observe()
+    kinds, ent, cnt = obs["entity_kind"][0, 0], obs["entities"][0, 0], obs["entity_count"][0, 0].item()
+    walls = ent[:cnt][kinds[:cnt] == ENTITY_WALL]
+    assert {tuple(w[:2].tolist()) for w in walls} == {(1.5, 0.0), (0.0, 1.0)}  # right wall and top wall
+    env.obs_active[0] = True
+    env.obs_pos[0] = torch.tensor([8.0, 8.5]) + torch.randn(env.cfg.max_obstacles, 2) * 1.5
+    obs = env._observe()
+    assert obs["entity_count"].max().item() <= 16
+
+
+def test_spawn_rules_hold():
+    cfg = load_env_config("dense")
+    env = FormationEnv(cfg, num_envs=200, seed=3)
+    env.reset()
+    slots_s = env.agent_pos
+    goals = env.goal_pos
+    cen_s, cen_g = slots_s.mean(1), goals.mean(1)
+    assert torch.allclose((cen_g - cen_s).norm(dim=-1), torch.full((200,), 12.0), atol=1e-4)
+    assert (cen_s.abs() <= 7.5 + 1e-5).all() and (cen_g.abs() <= 7.5 + 1e-5).all()
+    # Agent 0's vertex points at the goal.
+    u = (cen_g - cen_s) / 12
+    d0 = slots_s[:, 0] - cen_s
+    assert torch.allclose((d0 * u).sum(-1), d0.norm(dim=-1), atol=1e-4)
+    dyn = slice(0, cfg.max_dynamic)
+    sta = slice(cfg.max_dynamic, cfg.max_obstacles)
+    assert env.obs_active[:, dyn].sum(1).eq(15).all() and env.obs_active[:, sta].sum(1).eq(4).all()
+    op = env.obs_pos
+    d_start = (op[:, :, None] - slots_s[:, None]).norm(dim=-1).min(-1).values
+    d_goal = (op[:, :, None] - goals[:, None]).norm(dim=-1).min(-1).values
+    assert (d_start[:, dyn] >= 2.0 - 1e-4).all() and (d_goal[:, dyn] >= 1.5 - 1e-4).all()
+    assert (d_start[:, sta] >= 2.0 - 1e-4).all() and (d_goal[:, sta] >= 2.0 - 1e-4).all()
+    dd = (op[:, :, None] - op[:, None]).norm(dim=-1) + torch.eye(19) * 100
+    assert dd.min() >= 1.0 - 1e-4
+    assert dd[:, sta, sta].min() >= 2.5 - 1e-4
+    speed = env.obs_vel[:, dyn].norm(dim=-1)
+    assert speed.max() <= 1.0 + 1e-5 and (env.obs_vel[:, sta] == 0).all()
+    assert (op[:, dyn].abs() <= 9.5 + 1e-5).all()
+
+
+def test_dynamic_obstacles_cross_the_corridor():
+    """Run the obstacles forward: each passes within lateral 1 m of the nominal path near its crossing time."""
+    env = make_env("sparse", num_envs=64, seed=5)
+    env.reset()
+    cen_s = env.agent_pos.mean(1)
+    u = (env.goal_pos.mean(1) - cen_s) / 12
+    n = torch.stack([-u[:, 1], u[:, 0]], -1)
+    best = torch.full((64, env.cfg.max_dynamic), math.inf)
+    p, v = env.obs_pos[:, :5].clone(), env.obs_vel[:, :5].clone()
+    for t in range(1, 141):  # up to 14 s: crossing times lie in 12*[0.1, 0.9] +- 2 s
+        p = p + v * 0.1
+        over, under = p > 9.5, p < -9.5
+        p = torch.where(over, 19 - p, torch.where(under, -19 - p, p))
+        v = torch.where(over | under, -v, v)
+        rel = p - cen_s[:, None]
+        along, lat = (rel * u[:, None]).sum(-1), (rel * n[:, None]).sum(-1)
+        nominal = min(t * 0.1, 12.0)
+        close = (lat.abs() <= 1.0 + 1e-3) & ((along - nominal).abs() <= 2.0 + 0.05 * 12)
+        best = torch.where(close, torch.zeros_like(best[:, :5]), best[:, :5]) if best.shape[1] == 5 else best
+        best = best[:, :5]
+    assert (best == 0).float().mean() > 0.95
+
+
+def test_same_seed_same_episodes_on_any_batch_size():
+    a = make_env("dense", num_envs=4, seed=11)
+    b = make_env("dense", num_envs=16, seed=11)
+    a.reset()
+    b.reset()
+    for name in ("agent_pos", "goal_pos", "obs_pos", "obs_vel", "obs_active"):
+        assert torch.equal(getattr(a, name), getattr(b, name)[:4]), name
+    c = make_env("dense", num_envs=4, seed=12)
+    c.reset()
+    assert not torch.equal(a.agent_pos, c.agent_pos)
+    # Episode ids given explicitly reproduce the same worlds.
+    a.reset(options={"episode_ids": torch.tensor([9, 10, 11, 12])})
+    assert torch.equal(a.agent_pos, b.agent_pos[9:13])
+    # Rollouts are deterministic too.
+    torch.manual_seed(0)
+    acts = torch.randint(0, 40, (50, 16, 3))
+    outs = []
+    for _ in range(2):
+        b.reset(seed=11)
+        rs = torch.stack([b.step(acts[t])[1] for t in range(50)])
+        outs.append(rs)
+    assert torch.equal(outs[0], outs[1])
+
+
+def test_auto_reset_assigns_fresh_episode_ids_and_final_obs():
+    env = make_env("dense", num_envs=8, seed=0)
+    env.reset()
+    seen = set(range(8))
+    for _ in range(100):
+        _, _, _, _, info = env.step(torch.randint(0, 40, (8, 3)))
+        if info["done"].any():
+            new = env.episode_id[info["done"]].tolist()
+            assert not (set(new) & seen)
+            seen |= set(new)
+            assert info["final_obs"]["own"].shape[0] == int(info["done"].sum())
+    assert len(seen) > 8
+
+
+def test_reward_terms_sum_to_reward():
+    env = make_env("dense", num_envs=32, seed=0)
+    env.reset()
+    for _ in range(20):
+        _, r, _, _, info = env.step(torch.randint(0, 40, (32, 3)))
+        total = sum(info["reward_terms"].values())
+        assert torch.allclose(total, r, atol=1e-3)
+
+
+def test_per_world_obstacle_counts_curriculum():
+    env = make_env("dense", num_envs=4, seed=0)
+    env.set_obstacle_counts(torch.tensor([0, 2, 7, 15]), torch.tensor([0, 1, 2, 4]))
+    env.reset()
+    assert env.obs_active[:, :15].sum(1).tolist() == [0, 2, 7, 15]
+    assert env.obs_active[:, 15:].sum(1).tolist() == [0, 1, 2, 4]
+    with pytest.raises(ConfigError, match="obstacle counts"):
+        env.set_obstacle_counts(16, 0)
+
+
+def test_pentagon_five_agents():
+    env = make_env("sparse", num_envs=3, seed=0, num_agents=5)
+    obs, _ = env.reset()
+    assert obs["own"].shape == (3, 5, 6) and obs["state"].shape == (3, 5 * (6 + 64))
+    side = (env.offsets[:, 0] - env.offsets[:, 1]).norm(dim=-1)
+    assert torch.allclose(side, torch.full((3,), 2.0), atol=1e-5)
+    for _ in range(10):
+        env.step(torch.randint(0, 40, (3, 5)))
+
+
+def test_custom_offsets_must_match_agents():
+    with pytest.raises(ConfigError, match="offsets has 2 entries but env.num_agents=3"):
+        make_env("sparse", num_envs=1, formation={"shape": "offsets", "offsets": [[0, 0], [2, 0]]})
+
+
+@pytest.mark.parametrize("kw, msg", [
+    ({"num_dynamic": -1}, "num_dynamic=-1"),
+    ({"num_agents": 1}, "num_agents=1"),
+    ({"sensing_radius": 0.0}, "sensing_radius"),
+    ({"nonsense": 3}, "unknown override 'nonsense'"),
+    ({"num_dynamic": 20, "max_dynamic": 15}, "exceed capacity"),
+])
+def test_bad_config_fails_with_one_line(kw, msg):
+    with pytest.raises(ConfigError, match=msg) as err:
+        make_env("dense", num_envs=1, **kw)
+    assert "\n" not in str(err.value)
+
+
+def test_crowded_scenario_cannot_be_placed():
+    with pytest.raises(ConfigError, match="cannot place 40 static obstacles"):
+        make_env("dense", num_envs=4, num_static=40, max_static=40).reset()
+
+
+def test_unknown_scenario():
+    with pytest.raises(ConfigError, match="unknown scenario 'nope'"):
+        make_env("nope")
+
+
+def test_gymnasium_vector_conventions():
+    env = make_env("sparse", num_envs=3, seed=0)
+    assert isinstance(env, gym.vector.VectorEnv)
+    obs, info = env.reset(seed=1)
+    assert isinstance(info, dict) and set(obs) == set(env.single_observation_space.spaces)
+    for key, space in env.observation_space.spaces.items():
+        assert tuple(obs[key].shape) == space.shape, key
+    out = env.step(torch.as_tensor(env.action_space.sample()))
+    assert len(out) == 5 and out[1].shape == (3,)
+
+
+def test_pettingzoo_parallel_api():
+    from pettingzoo.test import parallel_api_test
+
+    from formation.env.pettingzoo_env import FormationParallelEnv
+
+    parallel_api_test(FormationParallelEnv(load_env_config("sparse")), num_cycles=200)
