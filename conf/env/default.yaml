@@ -35,6 +35,6 @@ static_progress_range: [0.15, 0.85]
 static_lateral: 2.0
 static_clear_slot: 2.0
 static_clear_static: 2.5
-spawn_attempts: 64           # rejection sampling: candidates per round ...
-spawn_rounds: 128            # ... and rounds (a jammed static layout is redrawn whole) before giving up
+spawn_attempts: 24           # rejection sampling: candidates per round ...
+spawn_rounds: 512            # ... and rounds (a jammed static layout is redrawn whole) before giving up
 terminate_on_collision: true # training may set false to continue after a collision

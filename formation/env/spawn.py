@@ -159,33 +159,59 @@ def spawn(cfg: EnvConfig, seed: int, episode: torch.Tensor, num_dynamic: torch.T
                          f"{int(episode[todo][0])}): too many obstacles for the clearance rules")
 
     lo, hi = cfg.dyn_progress_range
-    for j in range(cfg.max_dynamic):
+    D = cfg.max_dynamic
+
+    def dyn_candidates(u: torch.Tensor, rows: torch.Tensor | slice) -> tuple[torch.Tensor, torch.Tensor]:
+        """Aimed obstacle candidates from draws u [..., A, 5] of worlds `rows` (leading dims broadcast)."""
+        prog = lo + (hi - lo) * u[..., 0]
+        lat = (u[..., 1] * 2 - 1) * cfg.dyn_lateral
+        t_cross = prog * L / cfg.max_speed + (u[..., 2] * 2 - 1) * cfg.dyn_time_jitter
+        speed = cfg.obstacle_speed_min + (cfg.obstacle_speed_max - cfg.obstacle_speed_min) * u[..., 3]
+        ang = u[..., 4] * 2 * math.pi
+        vel = speed[..., None] * torch.stack([ang.cos(), ang.sin()], -1)
+        shape = (-1,) + (1,) * (u.dim() - 2) + (2,)
+        cross = (centroid[rows].view(shape) + (prog * L)[..., None] * u_dir[rows].view(shape)
+                 + lat[..., None] * n_dir[rows].view(shape))
+        # Run the straight line backwards from the crossing point, folding in the wall reflections, so the
+        # obstacle really is at `cross` at `t_cross`.
+        p, sign = fold(cross - vel * t_cross[..., None], cfg.bound)
+        return p, vel * sign
+
+    def clear_of_fixed(p: torch.Tensor, rows: torch.Tensor | slice) -> torch.Tensor:
+        """Clearance from the start and goal slots and the static obstacles; p [r, A, 2] -> [r, A]."""
+        return (_min_dist(p, slots_start[rows]) >= cfg.dyn_clear_start) & (
+            _min_dist(p, slots_goal[rows]) >= cfg.dyn_clear_goal) & (
+            _min_dist(p, obs_pos[rows, D:], active[rows, D:]) >= cfg.dyn_clear_obstacle)
+
+    if D:
+        # Round 0 for every slot at once: validity against the fixed things does not depend on the order.
+        u_all = torch.stack([draws(1 + j, 5, 0) for j in range(D)], 1)  # [R, D, A, 5]
+        cand_p, cand_v = dyn_candidates(u_all, slice(None))
+        fixed_ok = clear_of_fixed(cand_p.flatten(1, 2), slice(None)).view(R, D, A)
+    for j in range(D):
+        # Sequential part: clearance from the dynamic obstacles placed before this one.
         want = j < num_dynamic
-        todo = want.clone()
-        for rnd in range(cfg.spawn_rounds):
+        p, v = cand_p[:, j], cand_v[:, j]
+        ok = fixed_ok[:, j] & (_min_dist(p, obs_pos[:, :j], active[:, :j]) >= cfg.dyn_clear_obstacle)
+        idx, any_ok = _first_valid(ok)
+        take = (want & any_ok)[:, None]
+        obs_pos[:, j] = torch.where(take, _pick(p, idx), obs_pos[:, j])
+        obs_vel[:, j] = torch.where(take, _pick(v, idx), obs_vel[:, j])
+        active[:, j] = take[:, 0]
+        todo = want & ~any_ok
+        for rnd in range(1, cfg.spawn_rounds):  # rare: redraw this slot for the worlds where it failed
             if not todo.any():
                 break
-            u = draws(1 + j, 5, rnd)
-            prog = lo + (hi - lo) * u[..., 0]
-            lat = (u[..., 1] * 2 - 1) * cfg.dyn_lateral
-            t_cross = prog * L / cfg.max_speed + (u[..., 2] * 2 - 1) * cfg.dyn_time_jitter
-            speed = cfg.obstacle_speed_min + (cfg.obstacle_speed_max - cfg.obstacle_speed_min) * u[..., 3]
-            ang = u[..., 4] * 2 * math.pi
-            vel = speed[..., None] * torch.stack([ang.cos(), ang.sin()], -1)
-            cross = centroid[:, None] + (prog * L)[..., None] * u_dir[:, None] + lat[..., None] * n_dir[:, None]
-            # Run the straight line backwards from the crossing point, folding in the wall reflections, so
-            # the obstacle really is at `cross` at `t_cross`.
-            p, sign = fold(cross - vel * t_cross[..., None], cfg.bound)
-            v = vel * sign
-            ok = (_min_dist(p, slots_start) >= cfg.dyn_clear_start) & (
-                _min_dist(p, slots_goal) >= cfg.dyn_clear_goal) & (
-                _min_dist(p, obs_pos, active) >= cfg.dyn_clear_obstacle)
+            rows = todo.nonzero().squeeze(-1)
+            p, v = dyn_candidates(draws(1 + j, 5, rnd, rows), rows)
+            ok = clear_of_fixed(p, rows) & (
+                _min_dist(p, obs_pos[rows, :j], active[rows, :j]) >= cfg.dyn_clear_obstacle)
             idx, any_ok = _first_valid(ok)
-            take = todo & any_ok
-            obs_pos[take, j] = _pick(p, idx)[take]
-            obs_vel[take, j] = _pick(v, idx)[take]
-            active[take, j] = True
-            todo &= ~take
+            got = rows[any_ok]
+            obs_pos[got, j] = _pick(p, idx)[any_ok]
+            obs_vel[got, j] = _pick(v, idx)[any_ok]
+            active[got, j] = True
+            todo[got] = False
         if todo.any():
             raise SpawnError(f"cannot place dynamic obstacle {j + 1} of {int(num_dynamic[todo][0])} without overlap "
                              f"(episode {int(episode[todo][0])}): too many obstacles for the clearance rules")

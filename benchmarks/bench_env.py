@@ -1,0 +1,72 @@
+"""Environment throughput: steps per second for B in {1, 32, 300, 1024} with random discrete actions in the
+dense scenario, and VMAS's navigation scenario (3 agents) side by side when vmas is installed.
+
+    python benchmarks/bench_env.py [--threads 1] [--steps 200] [--scenario dense]
+
+One environment step = every agent of every world acts once; agent-steps = steps x 3. Auto-resets (and their
+spawning) are included, as in training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from formation import make_env
+
+
+def bench_formation(scenario: str, B: int, steps: int) -> float:
+    env = make_env(scenario, num_envs=B, seed=0)
+    env.reset()
+    acts = torch.randint(0, 40, (steps + 10, B, env.num_agents))
+    for t in range(10):
+        env.step(acts[t])
+    t0 = time.perf_counter()
+    for t in range(steps):
+        env.step(acts[10 + t])
+    return steps * B / (time.perf_counter() - t0)
+
+
+def bench_vmas(B: int, steps: int) -> float | None:
+    try:
+        import vmas
+    except ImportError:
+        return None
+    env = vmas.make_env("navigation", num_envs=B, device="cpu", continuous_actions=True, n_agents=3, seed=0)
+    env.reset()
+    acts = [[torch.rand(B, 2) * 2 - 1 for _ in range(3)] for _ in range(steps + 10)]
+    for t in range(10):
+        env.step(acts[t])
+    t0 = time.perf_counter()
+    for t in range(steps):
+        _, _, dones, _ = env.step(acts[10 + t])
+        if dones.any():
+            for i in dones.nonzero().flatten().tolist():
+                env.reset_at(i)
+    return steps * B / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--scenario", default="dense")
+    ap.add_argument("--sizes", default="1,32,300,1024")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {args.threads} thread(s), scenario {args.scenario}, {args.steps} steps")
+    print(f"| B | formation steps/s | formation agent-steps/s | VMAS navigation steps/s | ratio |")
+    print("| --- | --- | --- | --- | --- |")
+    for B in (int(x) for x in args.sizes.split(",")):
+        steps = max(20, args.steps if B > 1 else args.steps * 5)
+        ours = bench_formation(args.scenario, B, steps)
+        vm = bench_vmas(B, steps)
+        vm_s = "-" if vm is None else f"{vm:,.0f}"
+        ratio = "-" if vm is None else f"{ours / vm:.2f}x"
+        print(f"| {B} | {ours:,.0f} | {3 * ours:,.0f} | {vm_s} | {ratio} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
