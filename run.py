@@ -19,7 +19,7 @@ from formation.env import ConfigError, build_env_config
 def _run(cfg: DictConfig) -> None:
     torch.set_num_threads(int(cfg.threads))
     out_dir = Path(HydraConfig.get().runtime.output_dir)
-    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward)
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
     if cfg.mode == "eval":
         from formation.evaluate import evaluate, write_results
         from formation.methods import make_method

@@ -7,6 +7,7 @@ defaults:
   - method: straight
   - train: default
   - eval: default
+  - robot: mecanum
   - _self_
 
 mode: eval          # eval | train | export | robustness

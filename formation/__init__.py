@@ -25,10 +25,12 @@ def _group_file(group: str, name: str) -> Path:
     return path
 
 
-def load_env_config(scenario: str = "dense", reward: str = "paper", env: str = "default", **overrides: Any) -> EnvConfig:
+def load_env_config(scenario: str = "dense", reward: str = "paper", env: str = "default", robot: str = "mecanum",
+                    **overrides: Any) -> EnvConfig:
     """EnvConfig from conf/ by group option names, with keyword overrides of env/scenario/reward keys."""
     return build_env_config(OmegaConf.load(_group_file("env", env)), OmegaConf.load(_group_file("scenario", scenario)),
-                            OmegaConf.load(_group_file("reward", reward)), **overrides)
+                            OmegaConf.load(_group_file("reward", reward)), OmegaConf.load(_group_file("robot", robot)),
+                            **overrides)
 
 
 def make_env(scenario: str = "dense", num_envs: int = 300, seed: int = 0, device: str | torch.device = "cpu",

@@ -389,3 +389,36 @@ def test_pettingzoo_parallel_api():
     from formation.env.pettingzoo_env import FormationParallelEnv
 
     parallel_api_test(FormationParallelEnv(load_env_config("sparse")), num_cycles=200)
+
+
+def test_action_delay_executes_commands_k_steps_late():
+    env = make_env("empty", num_envs=1, seed=0, action_delay=2)
+    env.reset()
+    p0 = env.agent_pos.clone()
+    moved = []
+    for _ in range(3):
+        env.step(torch.full((1, 3), 32))  # 1 m/s along +x
+        moved.append(round((env.agent_pos - p0)[0, 0, 0].item(), 4))
+    assert moved == [0.0, 0.0, 0.1]
+
+
+def test_observation_noise_is_seeded_per_episode_and_off_by_default():
+    a = make_env("dense", num_envs=4, seed=0, obs_noise_pos=0.1, obs_noise_vel=0.1)
+    b = make_env("dense", num_envs=8, seed=0, obs_noise_pos=0.1, obs_noise_vel=0.1)
+    clean = make_env("dense", num_envs=4, seed=0)
+    oa, ob, oc = a.reset()[0], b.reset()[0], clean.reset()[0]
+    assert torch.equal(oa["entities"], ob["entities"][:4])  # noise does not depend on the batch size
+    diff = (oa["entities"] - oc["entities"])[..., :2]
+    valid = torch.arange(16) < oc["entity_count"].unsqueeze(-1)
+    assert 0.05 < diff[valid].std().item() < 0.15 and diff[~valid].abs().max() == 0  # padding stays zero
+    assert torch.equal(oc["own"], make_env("dense", num_envs=4, seed=0).reset()[0]["own"])
+
+
+def test_mecanum_dynamics_tracks_commands():
+    env = make_env("empty", num_envs=2, seed=0, dynamics="mecanum")
+    env.reset()
+    cmd = torch.zeros(2, 3, 2)
+    cmd[..., 0] = 0.5
+    for _ in range(10):
+        env.step(cmd)
+    assert torch.allclose(env.agent_vel[..., 0], torch.full((2, 3), 0.5), atol=0.02)

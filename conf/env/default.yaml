@@ -38,3 +38,8 @@ static_clear_static: 2.5
 spawn_attempts: 24           # rejection sampling: candidates per round ...
 spawn_rounds: 512            # ... and rounds (a jammed static layout is redrawn whole) before giving up
 terminate_on_collision: true # training may set false to continue after a collision
+# Sim-to-real options (issue 7), all off by default: the robustness suite turns them on.
+dynamics: ideal              # ideal | mecanum (wheel PID chain of conf/robot/mecanum.yaml)
+obs_noise_pos: 0.0           # m, std of Gaussian noise on observed positions
+obs_noise_vel: 0.0           # m/s, std of Gaussian noise on observed velocities
+action_delay: 0              # decisions between choosing a command and executing it

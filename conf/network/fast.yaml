@@ -1,15 +1,15 @@
-# The paper's sizes (SPEC 7/8): LSTM 128 over 16 entity slots, FC 128 + 2 x 128, critic 128-128;
-# 300 worlds x 64 steps, 15 epochs x 4 minibatches, fp32. About 200-240 s per iteration on the
-# 2-core CPU (PERF-NOTES): meant for a GPU.
-name: paper
-encoder_hidden: 128       # LSTM hidden size (method=mappo has no LSTM: nearest entity's 4 features)
+# Default for this 2-core CPU, chosen by measurement (docs/training.md, benchmarks/bench_train.py):
+# LSTM 64 over the 8 nearest entities with bf16 autocast, 300 worlds x 32 steps, 5 epochs x 4
+# minibatches of 7,200 rows. Same layer structure as the paper's (FC 128 + 2 x 128, critic 128-128).
+name: fast
+encoder_hidden: 64        # LSTM hidden size (GA3C-CADRL: 64; paper: 128)
 hidden_dims: [128, 128, 128]
 critic_hidden_dims: [128, 128]
 activation: relu
 relative_velocity: false  # entity velocity as observed (absolute); true: minus own velocity
-max_entities: null        # K; null = env.max_entities (16)
-bf16: false
-num_envs: 300
-num_steps: 64
-num_learning_epochs: 15
-num_mini_batches: 4
+max_entities: 8           # K nearest sensed entities (env default 16; dense worlds average ~10 in range)
+bf16: true                # bf16 autocast for the LSTM only; logits, log-probs, ratios, losses stay fp32
+num_envs: 300             # paper: 300 worlds
+num_steps: 32             # rollout length per iteration
+num_learning_epochs: 5    # paper: 15 (update time is linear in epochs x minibatches)
+num_mini_batches: 4       # 28,800 agent rows per iteration -> 7,200 rows per minibatch

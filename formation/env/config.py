@@ -76,7 +76,12 @@ class EnvConfig:
     spawn_attempts: int
     spawn_rounds: int
     terminate_on_collision: bool
+    dynamics: str  # "ideal" (p += v dt) or "mecanum" (wheel PID chain of formation.robot)
+    obs_noise_pos: float  # std of Gaussian noise on observed positions, m
+    obs_noise_vel: float  # std of Gaussian noise on observed velocities, m/s
+    action_delay: int  # decisions between choosing a command and the robot executing it
     reward: RewardConfig
+    robot: dict | None = None  # conf/robot/<name>.yaml when dynamics is "mecanum"
 
     @property
     def num_actions(self) -> int:
@@ -127,8 +132,8 @@ def _offsets_from(formation: Mapping, num_agents: int) -> tuple[tuple[float, flo
     return tuple((float(x), float(y)) for x, y in off.tolist())
 
 
-def build_env_config(env: Any, scenario: Any, reward: Any, **overrides: Any) -> EnvConfig:
-    """Merge the three config groups (scenario may override env keys under `env:`) and validate."""
+def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, **overrides: Any) -> EnvConfig:
+    """Merge the config groups (scenario may override env keys under `env:`) and validate."""
     env_d = _as_dict(env)
     scen_d = _as_dict(scenario)
     env_d.update(_as_dict(scen_d.get("env")))
@@ -154,7 +159,8 @@ def build_env_config(env: Any, scenario: Any, reward: Any, **overrides: Any) -> 
         raise ConfigError(f"env.num_agents={n!r}: must be an integer >= 2")
     formation = env_d.pop("formation")
     fields = {f.name for f in dataclasses.fields(EnvConfig)}
-    known = fields - {"scenario", "offsets", "num_dynamic", "num_static", "reward", "max_dynamic", "max_static"}
+    known = fields - {"scenario", "offsets", "num_dynamic", "num_static", "reward", "max_dynamic", "max_static",
+                      "robot"}
     unknown = set(env_d) - known - {"max_dynamic", "max_static"}
     if unknown:
         raise ConfigError(f"env: unknown key(s) {sorted(unknown)}")
@@ -175,6 +181,7 @@ def build_env_config(env: Any, scenario: Any, reward: Any, **overrides: Any) -> 
         raise ConfigError(f"reward: missing key(s) {sorted(rew_fields - set(rew_d))}")
 
     cfg = EnvConfig(
+        robot=_as_dict(robot) or None,
         scenario=str(scen_d.get("name", "custom")),
         offsets=_offsets_from(formation, n),
         max_dynamic=max_dyn,
@@ -222,5 +229,11 @@ def validate(cfg: EnvConfig) -> None:
         if d.min() < 2 * cfg.agent_radius:
             raise ConfigError(f"env.formation: agents' desired slots overlap (closest pair {d.min():.3f} m apart "
                               f"< 2 * agent_radius = {2 * cfg.agent_radius})")
+    if cfg.dynamics not in ("ideal", "mecanum"):
+        raise ConfigError(f"env.dynamics={cfg.dynamics!r}: expected 'ideal' or 'mecanum'")
+    if cfg.obs_noise_pos < 0 or cfg.obs_noise_vel < 0:
+        raise ConfigError(f"env.obs_noise_pos={cfg.obs_noise_pos}, obs_noise_vel={cfg.obs_noise_vel}: must be >= 0")
+    if not isinstance(cfg.action_delay, int) or cfg.action_delay < 0:
+        raise ConfigError(f"env.action_delay={cfg.action_delay!r}: must be an integer >= 0")
     if cfg.reward.danger_distance <= 0 or cfg.reward.danger_c <= 0:
         raise ConfigError("reward.danger_distance and reward.danger_c must be > 0")

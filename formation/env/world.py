@@ -78,7 +78,14 @@ class FormationEnv(VectorEnv):
         # Per-world obstacle counts used at each world's next reset (a curriculum changes them).
         self.num_dynamic = torch.full((B,), cfg.num_dynamic, dtype=torch.int64, device=dev)
         self.num_static = torch.full((B,), cfg.num_static, dtype=torch.int64, device=dev)
-        self.dynamics = None  # optional robot model: .reset(mask) and .step(cmd_vel, dt) -> actual velocity
+        # Optional robot model between command and motion: .reset(mask), .step(cmd_vel, dt) -> velocity.
+        self.dynamics = None
+        if cfg.dynamics == "mecanum":
+            from formation.robot import MecanumDynamics
+
+            self.dynamics = MecanumDynamics(cfg.robot, num_envs=B, num_agents=N, device=dev)
+        # Decision delay: commands wait in a queue of length action_delay (zeros at episode start).
+        self._cmd_queue = torch.zeros(cfg.action_delay, B, N, 2, dtype=f32, device=dev)
 
         K = cfg.max_entities
         box = lambda *shape: gym.spaces.Box(-np.inf, np.inf, shape=shape, dtype=np.float32)  # noqa: E731
@@ -133,6 +140,7 @@ class FormationEnv(VectorEnv):
         self._acc_derr[idx] = 0.0
         self._acc_path[idx] = 0.0
         self._min_sep[idx] = math.inf
+        self._cmd_queue[:, idx] = 0.0
         if self.dynamics is not None:
             mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
             mask[idx] = True
@@ -156,6 +164,9 @@ class FormationEnv(VectorEnv):
     def step(self, actions: torch.Tensor) -> tuple[dict, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         cfg, rw = self.cfg, self.cfg.reward
         cmd = self.velocity_command(actions)
+        if cfg.action_delay:
+            self._cmd_queue = torch.cat([self._cmd_queue, cmd.unsqueeze(0)])
+            cmd, self._cmd_queue = self._cmd_queue[0], self._cmd_queue[1:]
         vel = cmd if self.dynamics is None else self.dynamics.step(cmd, cfg.dt)
 
         # Motion: agents integrate kinematically; obstacles move straight and reflect at +-bound.
@@ -269,6 +280,11 @@ class FormationEnv(VectorEnv):
         b, N = ap.shape[:2]
         K = cfg.max_entities
 
+        noisy = cfg.obs_noise_pos > 0 or cfg.obs_noise_vel > 0
+        if noisy:
+            noise = self._noise(b, N, idx)
+            av = av + noise[..., 2:4] * cfg.obs_noise_vel
+            gp = gp + noise[..., 0:2] * cfg.obs_noise_pos
         speed = av.norm(dim=-1)
         heading = torch.atan2(av[..., 1], av[..., 0])
         vf = consensus_velocity(ap, sel(self.offsets), cfg.consensus_gain, cfg.max_speed)
@@ -302,11 +318,26 @@ class FormationEnv(VectorEnv):
         valid = j < count.unsqueeze(-1)
         ent = feat.gather(2, order.unsqueeze(-1).expand(b, N, k, 4)) * valid.unsqueeze(-1)
         kind = self._kinds[order] * valid
+        if noisy:
+            ent_noise = self._noise(b, N * k, idx, stream=2).view(b, N, k, 4)
+            scale = torch.tensor([cfg.obs_noise_pos] * 2 + [cfg.obs_noise_vel] * 2, device=self.device)
+            ent = ent + ent_noise * scale * valid.unsqueeze(-1)
         if k < K:
             ent = torch.cat([ent, ent.new_zeros(b, N, K - k, 4)], 2)
             kind = torch.cat([kind, kind.new_zeros(b, N, K - k)], 2)
         state = torch.cat([own, ent.flatten(2)], -1).flatten(1)
         return {"own": own, "entities": ent, "entity_count": count, "entity_kind": kind, "state": state}
+
+    def _noise(self, b: int, rows: int, idx: torch.Tensor | None, stream: int = 1) -> torch.Tensor:
+        """Standard normal noise [b, rows, 4], a pure function of (seed, episode, step), like the episodes."""
+        from formation.env.rng import uniform
+
+        ep = self.episode_id if idx is None else self.episode_id[idx]
+        st = self.step_count if idx is None else self.step_count[idx]
+        u = uniform(self.seed + 7919 * stream, ep * 4096 + st, 1 << 21, rows * 4).view(b, rows, 2, 2)
+        z = (-2 * u[..., 0].log()).sqrt().unsqueeze(-1) * torch.stack([torch.cos(2 * math.pi * u[..., 1]),
+                                                          torch.sin(2 * math.pi * u[..., 1])], -1)  # Box-Muller
+        return z.reshape(b, rows, 4).to(torch.float32)
 
     @property
     def observation(self) -> dict[str, torch.Tensor]:
