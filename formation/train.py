@@ -279,8 +279,8 @@ class FormationRunner(OnPolicyRunner):
         return self.current_learning_iteration - start_it
 
 
-def train(cfg: DictConfig) -> Path:
-    """Train the method's policy; returns the path of the last checkpoint (``<run dir>/last.pt``)."""
+def setup(cfg: DictConfig) -> dict[str, Any]:
+    """Build env, curriculum, adapter and runner from the config (shared by train and the benchmark)."""
     s = resolve_settings(cfg)
     tc, net, method = s["train"], s["network"], s["method"]
     torch.set_num_threads(tc["threads"])
@@ -323,7 +323,9 @@ def train(cfg: DictConfig) -> Path:
     if ckpt is not None:
         curriculum.load_state_dict(ckpt["curriculum"])
     curriculum.start(env)
-    vec = RslFormationEnv(env, reward_scale=float(tc["reward_scale"]), seed=tc["seed"])
+    vec = RslFormationEnv(
+        env, reward_scale=float(tc["reward_scale"]), seed=tc["seed"], frame=str(net.get("frame", "world"))
+    )
 
     ppo = dict(tc["ppo"])
     value_norm = bool(ppo.pop("value_norm", False))
@@ -339,6 +341,37 @@ def train(cfg: DictConfig) -> Path:
     }
     saved_cfg = copy.deepcopy(runner_cfg)  # rsl-rl mutates the dict it gets
     runner = FormationRunner(vec, runner_cfg, log_dir=None, device=tc["device"])
+    return {
+        "settings": s,
+        "tc": tc,
+        "net": net,
+        "method": method,
+        "ckpt": ckpt,
+        "resume": resume,
+        "stages": stages,
+        "env_cfg": env_cfg,
+        "spec": spec,
+        "out_dir": out_dir,
+        "env": env,
+        "curriculum": curriculum,
+        "vec": vec,
+        "runner": runner,
+        "saved_cfg": saved_cfg,
+    }
+
+
+def train(cfg: DictConfig) -> Path:
+    """Train the method's policy; returns the path of the last checkpoint (``<run dir>/last.pt``)."""
+    st = setup(cfg)
+    tc, method, ckpt, resume, stages = st["tc"], st["method"], st["ckpt"], st["resume"], st["stages"]
+    spec, out_dir, curriculum, vec, runner, saved_cfg = (
+        st["spec"],
+        st["out_dir"],
+        st["curriculum"],
+        st["vec"],
+        st["runner"],
+        st["saved_cfg"],
+    )
     alg = runner.alg
     elapsed_before = 0.0
     if ckpt is not None:

@@ -154,3 +154,35 @@ def test_popart_preserves_values() -> None:
     critic.update_value_stats(torch.randn(1000) * 30 + 100)
     assert abs(float(critic.v_mean) - 100) < 5 and abs(float(critic.v_std) - 30) < 5
     assert torch.allclose(critic(obs), before, atol=1e-4)
+
+
+def test_goal_frame_is_equivariant_to_45_degree_rotations(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """frame=goal: rotating the whole world by k * 45 degrees rotates every chosen direction by k."""
+    import math
+
+    gen = torch.Generator().manual_seed(4)
+    torch.manual_seed(4)
+    actor = build_actor({**SPEC, "frame": "goal", "relative_velocity": True})
+    policy = LearnedPolicy(actor)
+    b, n, k = 6, 3, 6
+    ent, count = _entities(b * n, k, gen)
+    own = torch.randn(b, n, 6, generator=gen) * 3
+    own[..., 2] = own[..., 2].abs()
+    obs = {"own": own, "entities": ent.view(b, n, k, 4), "entity_count": count.view(b, n)}
+    base = policy.act(obs)
+    for r in (1, 3, 6):
+        ang = r * math.pi / 4
+        c, s = math.cos(ang), math.sin(ang)
+
+        def rot(xy: torch.Tensor, c: float = c, s: float = s) -> torch.Tensor:
+            return torch.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1)
+
+        o2 = own.clone()
+        o2[..., 0:2], o2[..., 4:6] = rot(own[..., 0:2]), rot(own[..., 4:6])
+        o2[..., 3] = own[..., 3] + ang
+        e2 = torch.cat([rot(obs["entities"][..., :2]), rot(obs["entities"][..., 2:])], -1)
+        got = policy.act({"own": o2, "entities": e2, "entity_count": obs["entity_count"]})
+        want = (base // 8) * 8 + (base % 8 + r) % 8
+        assert torch.equal(got, want)
+    scripted = torch.jit.load(str(policy.export(tmp_path / "goal.pt")))
+    assert torch.equal(scripted(own.view(-1, 6), ent, count).view(b, n), base)

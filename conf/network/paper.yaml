@@ -7,6 +7,7 @@ hidden_dims: [128, 128, 128]
 critic_hidden_dims: [128, 128]
 activation: relu
 relative_velocity: false  # entity velocity as observed (absolute); true: minus own velocity
+frame: world              # world axes as observed; goal: goal-aligned 45-degree frame
 max_entities: null        # K; null = env.max_entities (16)
 bf16: false
 num_envs: 300

@@ -9,7 +9,16 @@ from typing import Any
 import torch
 
 FORMAT = "formation-mappo-v1"
-SIZE_KEYS = ("encoder", "encoder_hidden", "hidden_dims", "critic_hidden_dims", "num_agents", "max_entities")
+SIZE_KEYS = (
+    "encoder",
+    "encoder_hidden",
+    "hidden_dims",
+    "critic_hidden_dims",
+    "num_agents",
+    "max_entities",
+    "frame",
+    "relative_velocity",
+)
 
 
 class CheckpointMismatchError(ValueError):

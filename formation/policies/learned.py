@@ -12,7 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from formation.policies.base import Policy
 from formation.policies.checkpoint import check_network, load_checkpoint
-from formation.policies.models import EntityActor, ExportedActor, build_actor
+from formation.policies.models import EntityActor, ExportedActor, build_actor, canonical_own, to_world_actions
 
 
 class LearnedPolicy(Policy):
@@ -45,7 +45,8 @@ class LearnedPolicy(Policy):
             a = logits.argmax(dim=-1)
         else:
             a = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.generator).squeeze(-1)
-        return a.view(b, n)
+        _, q = canonical_own(own.reshape(b * n, -1).float(), self.actor.frame)
+        return to_world_actions(a, q).view(b, n)
 
     def reset(self, done_mask: torch.Tensor | None = None) -> None:
         """The actor is memoryless across steps: nothing to reset."""

@@ -11,6 +11,8 @@ would broadcast silently). The 40 logits come from ``num_categories``, not from 
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn as nn
 from rsl_rl.models import MLPModel
@@ -124,6 +126,53 @@ def own_features(own: torch.Tensor) -> torch.Tensor:
     )
 
 
+def goal_octant(own: torch.Tensor) -> torch.Tensor:
+    """Index 0..7 of the 45-degree direction nearest to the agent's goal vector (``own[..., :2]``)."""
+    ang = torch.atan2(own[..., 1], own[..., 0])
+    return torch.round(ang / (math.pi / 4)).long() % 8
+
+
+def _rotate(xy: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    x, y = xy[..., 0], xy[..., 1]
+    return torch.stack([c * x - s * y, s * x + c * y], dim=-1)
+
+
+def canonical_own(own: torch.Tensor, frame: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Own features in the policy's frame, and the octant ``q`` of that frame (None: world frame).
+
+    ``frame="goal"``: every vector is rotated by ``-q * 45`` degrees, ``q`` the octant of the goal
+    direction, so the goal points roughly along +x. Because the 8 action directions are also 45
+    degrees apart, the policy's local direction ``d`` is the world direction ``(d + q) % 8``
+    exactly (:func:`to_world_actions`): an equivariant re-parametrisation, not an approximation.
+    """
+    feats = own_features(own)
+    if frame != "goal":
+        return feats, None
+    q = goal_octant(own)
+    ang = -q.to(feats.dtype) * (math.pi / 4)
+    c, s = torch.cos(ang), torch.sin(ang)
+    feats = torch.cat([_rotate(feats[..., 2 * i : 2 * i + 2], c, s) for i in range(3)], dim=-1)
+    return feats, q
+
+
+def canonical_entities(entities: torch.Tensor, q: torch.Tensor | None) -> torch.Tensor:
+    """Entity positions and velocities ``[M, K, 4]`` rotated into the frame of octant ``q``."""
+    if q is None:
+        return entities
+    ang = (-q.to(entities.dtype) * (math.pi / 4)).unsqueeze(-1)
+    c, s = torch.cos(ang), torch.sin(ang)
+    return torch.cat([_rotate(entities[..., :2], c, s), _rotate(entities[..., 2:4], c, s)], dim=-1)
+
+
+def to_world_actions(local: torch.Tensor, q: torch.Tensor | None, num_directions: int = 8) -> torch.Tensor:
+    """Map the policy's action indices (``speed * 8 + local direction``) to the env's world indices."""
+    if q is None:
+        return local
+    local = local.long()
+    q = q.reshape(local.shape)
+    return (local // num_directions) * num_directions + (local % num_directions + q) % num_directions
+
+
 class EntityActor(MLPModel):
     """Decentralised actor: own features + obstacle-encoder latent -> MLP -> 40 logits.
 
@@ -151,7 +200,11 @@ class EntityActor(MLPModel):
         velocity_scale: float = 1.0,
         relative_velocity: bool = False,
         bf16: bool = False,
+        frame: str = "world",
     ) -> None:
+        if frame not in ("world", "goal"):
+            raise ValueError(f"network.frame={frame!r}: expected 'world' or 'goal'")
+        self.frame = frame
         # plain attributes may be set before nn.Module.__init__; the encoder's width is needed
         # by MLPModel.__init__ (through _get_latent_dim) before the encoder module exists
         self._encoder_dim = encoder_hidden if encoder == "lstm" else 4
@@ -189,9 +242,8 @@ class EntityActor(MLPModel):
     def latent_from_tensors(
         self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor
     ) -> torch.Tensor:
-        feats = own_features(own)
-        own_vel = feats[..., 2:4]
-        enc = self.encoder(entities, count, own_vel)
+        feats, q = canonical_own(own, self.frame)
+        enc = self.encoder(canonical_entities(entities, q), count, feats[..., 2:4])
         return torch.cat([self.obs_normalizer(feats), enc], dim=-1)
 
     def get_latent(
@@ -206,7 +258,7 @@ class EntityActor(MLPModel):
 
     def update_normalization(self, obs: TensorDict) -> None:
         if self.obs_normalization:
-            self.obs_normalizer.update(own_features(obs[self.obs_groups[0]]))  # type: ignore[operator]
+            self.obs_normalizer.update(canonical_own(obs[self.obs_groups[0]], self.frame)[0])  # type: ignore[operator]
 
     def as_jit(self) -> nn.Module:
         return ExportedActor(self)
@@ -216,7 +268,7 @@ class EntityActor(MLPModel):
 
 
 class ExportedActor(nn.Module):
-    """Self-contained greedy actor ``(own [M,6], entities [M,K,4], count [M]) -> action [M]``.
+    """Self-contained greedy actor ``(own [M,6], entities [M,K,4], count [M]) -> world action [M]``.
 
     Unlike rsl-rl's built-in export (which copies only the MLP), this carries the encoder too.
     Padding is not trimmed (static shapes), which gives identical outputs by construction.
@@ -233,12 +285,13 @@ class ExportedActor(nn.Module):
         if hasattr(self.encoder, "bf16"):
             self.encoder.bf16 = False
         self.mlp = copy.deepcopy(actor.mlp)
+        self.frame = actor.frame
 
     def forward(self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
-        feats = own_features(own)
-        enc = self.encoder(entities, count, feats[..., 2:4])
+        feats, q = canonical_own(own, self.frame)
+        enc = self.encoder(canonical_entities(entities, q), count, feats[..., 2:4])
         logits = self.mlp(torch.cat([self.obs_normalizer(feats), enc], dim=-1))
-        return logits.argmax(dim=-1)
+        return to_world_actions(logits.argmax(dim=-1), q)
 
 
 class CentralCritic(MLPModel):
@@ -316,6 +369,7 @@ def network_spec(network: dict, num_agents: int, max_entities: int) -> dict:
         "critic_hidden_dims": [int(h) for h in network["critic_hidden_dims"]],
         "activation": str(network.get("activation", "relu")),
         "relative_velocity": bool(network.get("relative_velocity", False)),
+        "frame": str(network.get("frame", "world")),
         "num_agents": int(num_agents),
         "max_entities": int(max_entities),
     }
@@ -350,6 +404,7 @@ def actor_cfg(network: dict, bf16: bool | None = None) -> dict:
         "encoder": network["encoder"],
         "encoder_hidden": int(network["encoder_hidden"]),
         "relative_velocity": bool(network.get("relative_velocity", False)),
+        "frame": str(network.get("frame", "world")),
         "bf16": bool(network.get("bf16", False)) if bf16 is None else bf16,
         "distribution_cfg": {
             "class_name": "formation.policies.models:CategoricalDistribution",

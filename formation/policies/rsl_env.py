@@ -3,7 +3,8 @@
 Row ``b * N + i`` is agent ``i`` of world ``b``. Each row gets the team reward and its world's
 done flag; the centralised critic sees the world's global ``state`` plus a one-hot agent identity
 (rows of one world share a state but are different agents). ``num_actions`` is 1: one stored
-index per row (see models.py on the action width).
+index per row (see models.py on the action width). With ``frame="goal"`` the stored index is the
+policy's local one and is mapped to the world index here.
 """
 
 from __future__ import annotations
@@ -14,11 +15,15 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
+from formation.policies.models import goal_octant, to_world_actions
+
 
 class RslFormationEnv(VecEnv):
     """Wrap a ``FormationEnv`` (docs/CONTRACTS.md) for rsl-rl's OnPolicyRunner."""
 
-    def __init__(self, env: Any, reward_scale: float = 1.0, seed: int | None = None) -> None:
+    def __init__(
+        self, env: Any, reward_scale: float = 1.0, seed: int | None = None, frame: str = "world"
+    ) -> None:
         self.env = env
         self.num_worlds = int(env.num_envs)
         self.num_agents = int(env.num_agents)
@@ -29,6 +34,7 @@ class RslFormationEnv(VecEnv):
         self.device = getattr(env, "device", "cpu")
         self.cfg = env.cfg
         self.reward_scale = float(reward_scale)
+        self.frame = frame
         self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
         self._agent_id = torch.eye(self.num_agents, device=self.device).repeat(self.num_worlds, 1)
         obs, _ = env.reset(seed=seed)
@@ -53,7 +59,10 @@ class RslFormationEnv(VecEnv):
         return self._obs
 
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
-        a = actions.reshape(self.num_worlds, self.num_agents).round().long()
+        a = actions.reshape(-1).round().long()
+        if self.frame == "goal":  # the policy acts in its goal-aligned frame (models.canonical_own)
+            a = to_world_actions(a, goal_octant(self._obs["own"]))
+        a = a.view(self.num_worlds, self.num_agents)
         obs, reward, terminated, truncated, info = self.env.step(a)
         done = info.get("done", terminated | truncated).bool()
         n = self.num_agents
