@@ -64,7 +64,8 @@ def evaluate(policy: Policy, env_cfg: EnvConfig, episodes: int = 100, seed: int 
     all_rows = torch.arange(B)
     snap(env.episode_id, all_rows, env.agent_pos, env.agent_vel, env.obs_pos, env.obs_vel)
     static = env.obs_static[0].numpy().copy()
-    meta_start = {int(k): (env.goal_pos[r].numpy().copy(), env.offsets[r].numpy().copy(), env.obs_active[r].numpy().copy())
+    meta_start = {int(k): (env.goal_pos[r].numpy().copy(), env.offsets[r].numpy().copy(),
+                           env.obs_active[r].numpy().copy())
                   for r, k in enumerate(env.episode_id.tolist()) if k < record}
     t0 = time.perf_counter()
     bar = tqdm(total=episodes, desc=f"eval {policy.name} {env_cfg.scenario}", disable=not progress, leave=False)

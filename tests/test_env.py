@@ -168,7 +168,7 @@ def test_progress_reward_sign():
 def test_timeout_truncates():
     env = make_env("empty", num_envs=2, seed=0, max_steps=5)
     env.reset()
-    for t in range(5):
+    for _ in range(5):
         _, _, term, trunc, info = env.step(torch.zeros(2, 3, 2))
     assert trunc.all() and not term.any()
     assert [CAUSES[int(c)] for c in info["episode"]["cause"]] == ["timeout", "timeout"]

@@ -5,8 +5,15 @@ import math
 import pytest
 import torch
 
-from formation.env.geometry import consensus_velocity, danger_penalty, distance_error, formation_error, \
-    normalized_laplacian, pair_penalty, regular_polygon_offsets
+from formation.env.geometry import (
+    consensus_velocity,
+    danger_penalty,
+    distance_error,
+    formation_error,
+    normalized_laplacian,
+    pair_penalty,
+    regular_polygon_offsets,
+)
 
 TRI = regular_polygon_offsets(3, 2.0)
 L_DES = normalized_laplacian(TRI)

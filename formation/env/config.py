@@ -210,7 +210,8 @@ def validate(cfg: EnvConfig) -> None:
     if cfg.start_box >= cfg.bound:
         raise ConfigError(f"env.start_box={cfg.start_box} must be inside env.bound={cfg.bound}")
     if cfg.goal_distance > 2 * math.sqrt(2) * cfg.start_box:
-        raise ConfigError(f"env.goal_distance={cfg.goal_distance} cannot fit in a start box of half-size {cfg.start_box}")
+        raise ConfigError(f"env.goal_distance={cfg.goal_distance} cannot fit in a start box of half-size "
+                          f"{cfg.start_box}")
     if cfg.num_dynamic > cfg.max_dynamic or cfg.num_static > cfg.max_static:
         raise ConfigError(
             f"obstacle counts {cfg.num_dynamic}+{cfg.num_static} exceed capacity max_dynamic={cfg.max_dynamic}, "

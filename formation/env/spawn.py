@@ -54,14 +54,19 @@ def _pick(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return values.gather(1, index.view(-1, 1, 1).expand(-1, 1, values.shape[-1])).squeeze(1)
 
 
-def _min_dist(points: torch.Tensor, others: torch.Tensor, others_ok: torch.Tensor | None = None) -> torch.Tensor:
-    """points [R, A, 2], others [R, P, 2] -> distance to the nearest other, [R, A] (inf if none)."""
+def _clear(points: torch.Tensor, others: torch.Tensor, clearance: float | torch.Tensor,
+           others_ok: torch.Tensor | None = None) -> torch.Tensor:
+    """points [R, A, 2] at least `clearance` (scalar or per-other [P]) from every valid other [R, P, 2] -> [R, A].
+
+    Squared distances per coordinate: no square root and no norm reduction on this hot path."""
     if others.shape[1] == 0:
-        return torch.full(points.shape[:2], math.inf, dtype=points.dtype, device=points.device)
-    d = (points.unsqueeze(2) - others.unsqueeze(1)).norm(dim=-1)
+        return torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
+    dx = points[..., 0].unsqueeze(2) - others[..., 0].unsqueeze(1)
+    dy = points[..., 1].unsqueeze(2) - others[..., 1].unsqueeze(1)
+    ok = dx * dx + dy * dy >= torch.as_tensor(clearance, dtype=points.dtype, device=points.device) ** 2
     if others_ok is not None:
-        d = d.masked_fill(~others_ok.unsqueeze(1), math.inf)
-    return d.min(-1).values
+        ok |= ~others_ok.unsqueeze(1)
+    return ok.all(-1)
 
 
 def spawn(cfg: EnvConfig, seed: int, episode: torch.Tensor, num_dynamic: torch.Tensor,
@@ -143,8 +148,7 @@ def spawn(cfg: EnvConfig, seed: int, episode: torch.Tensor, num_dynamic: torch.T
             prog = lo + (hi - lo) * u[..., 0]
             lat = (u[..., 1] * 2 - 1) * cfg.static_lateral
             p = centroid[rows, None] + (prog * L)[..., None] * u_dir[rows, None] + lat[..., None] * n_dir[rows, None]
-            ok = (_min_dist(p, slots[rows]) >= cfg.static_clear_slot) & (
-                _min_dist(p, pos, placed) >= cfg.static_clear_static)
+            ok = _clear(p, slots[rows], cfg.static_clear_slot) & _clear(p, pos, cfg.static_clear_static, placed)
             idx, any_ok = _first_valid(ok)
             take = want & any_ok
             pos[take, j] = _pick(p, idx)[take]
@@ -177,11 +181,16 @@ def spawn(cfg: EnvConfig, seed: int, episode: torch.Tensor, num_dynamic: torch.T
         p, sign = fold(cross - vel * t_cross[..., None], cfg.bound)
         return p, vel * sign
 
+    n_agents = slots_start.shape[1]
+    fixed_clearance = torch.tensor([cfg.dyn_clear_start] * n_agents + [cfg.dyn_clear_goal] * n_agents
+                                   + [cfg.dyn_clear_obstacle] * cfg.max_static, dtype=f64, device=dev)
+
     def clear_of_fixed(p: torch.Tensor, rows: torch.Tensor | slice) -> torch.Tensor:
         """Clearance from the start and goal slots and the static obstacles; p [r, A, 2] -> [r, A]."""
-        return (_min_dist(p, slots_start[rows]) >= cfg.dyn_clear_start) & (
-            _min_dist(p, slots_goal[rows]) >= cfg.dyn_clear_goal) & (
-            _min_dist(p, obs_pos[rows, D:], active[rows, D:]) >= cfg.dyn_clear_obstacle)
+        fixed = torch.cat([slots_start[rows], slots_goal[rows], obs_pos[rows, D:]], 1)
+        fixed_ok = torch.cat([torch.ones_like(slots_start[rows, :, 0], dtype=torch.bool).repeat(1, 2),
+                              active[rows, D:]], 1)
+        return _clear(p, fixed, fixed_clearance, fixed_ok)
 
     if D:
         # Round 0 for every slot at once: validity against the fixed things does not depend on the order.
@@ -192,7 +201,7 @@ def spawn(cfg: EnvConfig, seed: int, episode: torch.Tensor, num_dynamic: torch.T
         # Sequential part: clearance from the dynamic obstacles placed before this one.
         want = j < num_dynamic
         p, v = cand_p[:, j], cand_v[:, j]
-        ok = fixed_ok[:, j] & (_min_dist(p, obs_pos[:, :j], active[:, :j]) >= cfg.dyn_clear_obstacle)
+        ok = fixed_ok[:, j] & _clear(p, obs_pos[:, :j], cfg.dyn_clear_obstacle, active[:, :j])
         idx, any_ok = _first_valid(ok)
         take = (want & any_ok)[:, None]
         obs_pos[:, j] = torch.where(take, _pick(p, idx), obs_pos[:, j])
@@ -204,8 +213,7 @@ def spawn(cfg: EnvConfig, seed: int, episode: torch.Tensor, num_dynamic: torch.T
                 break
             rows = todo.nonzero().squeeze(-1)
             p, v = dyn_candidates(draws(1 + j, 5, rnd, rows), rows)
-            ok = clear_of_fixed(p, rows) & (
-                _min_dist(p, obs_pos[rows, :j], active[rows, :j]) >= cfg.dyn_clear_obstacle)
+            ok = clear_of_fixed(p, rows) & _clear(p, obs_pos[rows, :j], cfg.dyn_clear_obstacle, active[rows, :j])
             idx, any_ok = _first_valid(ok)
             got = rows[any_ok]
             obs_pos[got, j] = _pick(p, idx)[any_ok]

@@ -16,8 +16,14 @@ import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from formation.env.config import ConfigError, EnvConfig
-from formation.env.geometry import clip_norm, consensus_velocity, distance_error, formation_error, \
-    normalized_laplacian, pair_penalty
+from formation.env.geometry import (
+    clip_norm,
+    consensus_velocity,
+    distance_error,
+    formation_error,
+    normalized_laplacian,
+    pair_penalty,
+)
 from formation.env.spawn import FAR, spawn
 
 # Episode outcome codes, in the order used by info["episode"]["cause"].
@@ -57,6 +63,11 @@ class FormationEnv(VectorEnv):
             torch.full((cfg.max_static,), ENTITY_STATIC), torch.full((4 if cfg.sense_walls else 0,), ENTITY_WALL),
         ]).to(dev)
         self._not_self = ~torch.eye(N, dtype=torch.bool, device=dev)
+        # Column masks of the [B, N, N + M] gap tensor: self, dynamic-obstacle and static-obstacle columns.
+        self._self_col = torch.cat([~self._not_self, torch.zeros(N, M, dtype=torch.bool, device=dev)], -1)
+        kinds = torch.cat([torch.zeros(N, dtype=torch.long), torch.ones(cfg.max_dynamic, dtype=torch.long),
+                           torch.full((cfg.max_static,), 2, dtype=torch.long)]).to(dev)
+        self._dyn_col, self._sta_col = kinds == 1, kinds == 2
 
         # World state.
         self.agent_pos = torch.zeros(B, N, 2, dtype=f32, device=dev)
@@ -163,6 +174,7 @@ class FormationEnv(VectorEnv):
 
     def step(self, actions: torch.Tensor) -> tuple[dict, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         cfg, rw = self.cfg, self.cfg.reward
+        N = self.num_agents
         cmd = self.velocity_command(actions)
         if cfg.action_delay:
             self._cmd_queue = torch.cat([self._cmd_queue, cmd.unsqueeze(0)])
@@ -180,17 +192,18 @@ class FormationEnv(VectorEnv):
         self.obs_pos = p
         self.step_count += 1
 
-        # Geometry shared by events, reward and observation.
+        # Geometry shared by events, reward and observation. One gap tensor [B, N, N + M] holds body gaps to
+        # the other agents and to every obstacle, so the penalty and the events are computed once.
         geo = self._geometry()
-        gap_aa = geo["dist_aa"] - 2 * cfg.agent_radius  # [B, N, N], diagonal meaningless
-        gap_ao = geo["dist_ao"] - (cfg.agent_radius + cfg.obstacle_radius)  # [B, N, M]
-        gap_aa = gap_aa.masked_fill(~self._not_self, math.inf)
+        gap = torch.cat([geo["dist_aa"] - 2 * cfg.agent_radius,
+                         geo["dist_ao"] - (cfg.agent_radius + cfg.obstacle_radius)], -1)
+        gap = gap.masked_fill(self._self_col, math.inf)
 
         # Events.
-        hit_agent = (gap_aa < 0).flatten(1).any(-1)
-        hit_obs = gap_ao < 0
-        hit_dyn = (hit_obs & ~self.obs_static[:, None]).flatten(1).any(-1)
-        hit_sta = (hit_obs & self.obs_static[:, None]).flatten(1).any(-1)
+        hit = (gap < 0).any(1)  # [B, N + M]: some agent overlaps this column's body
+        hit_agent = hit[:, :N].any(-1)
+        hit_dyn = (hit & self._dyn_col).any(-1)
+        hit_sta = (hit & self._sta_col).any(-1)
         oob = (self.agent_pos.abs() > cfg.bound).flatten(1).any(-1)
         goal_dist = (self.goal_pos - self.agent_pos).norm(dim=-1)
         all_at_goal = (goal_dist <= cfg.goal_tolerance).all(-1)
@@ -198,10 +211,8 @@ class FormationEnv(VectorEnv):
         success = all_at_goal & ~failed & ~self._collided
         self._collided |= failed
 
-        # Reward (SPEC 6): one shared team reward per step.
-        penalty = pair_penalty(gap_aa, rw.collision_penalty, rw.danger_distance, rw.danger_b, rw.danger_c)
-        penalty_o = pair_penalty(gap_ao, rw.collision_penalty, rw.danger_distance, rw.danger_b, rw.danger_c)
-        r_avoid = -(penalty.sum((1, 2)) + penalty_o.sum((1, 2)))
+        # Reward (SPEC 6): one shared team reward per step; agent pairs count once per ordered pair.
+        r_avoid = -pair_penalty(gap, rw.collision_penalty, rw.danger_distance, rw.danger_b, rw.danger_c).sum((1, 2))
         r_nav = (self._prev_goal_dist - goal_dist).sum(-1)
         r_goal = success.to(r_nav.dtype) * rw.goal_bonus
         f = formation_error(self.agent_pos, self.desired_laplacian)
@@ -214,8 +225,7 @@ class FormationEnv(VectorEnv):
         self._acc_f += f
         self._acc_derr += distance_error(self.agent_pos, self.offsets)
         self._acc_path += vel.norm(dim=-1).mean(-1) * cfg.dt
-        min_gap = torch.minimum(gap_aa.flatten(1).min(-1).values, gap_ao.flatten(1).min(-1).values
-                                if gap_ao.shape[-1] else torch.full_like(f, math.inf))
+        min_gap = gap.flatten(1).min(-1).values
         self._min_sep = torch.minimum(self._min_sep, min_gap)
 
         timeout = self.step_count >= cfg.max_steps
