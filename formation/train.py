@@ -172,6 +172,7 @@ class FormationRunner(OnPolicyRunner):
         desc: str = "train",
         stop_flag: list[bool] | None = None,
         elapsed_before: float = 0.0,
+        actor_frozen_until: int = 0,
     ) -> int:
         """Run iterations ``current_learning_iteration .. total_iterations - 1``; returns the count done."""
         env, alg = self.env, self.alg
@@ -202,7 +203,10 @@ class FormationRunner(OnPolicyRunner):
                         curriculum.record(done, success)
                     t1 = time.time()
                     alg.compute_returns(obs)
+                frozen = copy.deepcopy(alg._raw_actor.state_dict()) if it < actor_frozen_until else None
                 losses = alg.update()  # raises NonFiniteLossError on NaN/inf
+                if frozen is not None:  # critic warm-up after behaviour cloning: keep the cloned actor
+                    alg._raw_actor.load_state_dict(frozen)
                 t2 = time.time()
                 self.current_learning_iteration = it + 1
                 advanced = curriculum.maybe_advance(env.env)
@@ -233,10 +237,7 @@ class FormationRunner(OnPolicyRunner):
                         json.dumps(
                             {
                                 "iteration": it + 1,
-                                **{
-                                    k: (None if isinstance(v, float) and math.isnan(v) else v)
-                                    for k, v in row.items()
-                                },
+                                **{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()},
                             }
                         )
                         + "\n"
@@ -422,6 +423,10 @@ def train(cfg: DictConfig) -> Path:
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(log_dir=str(out_dir), flush_secs=30)
+    bc = tc.get("bc") or {}
+    frozen_until = 0
+    if bc.get("enabled") and ckpt is None:
+        frozen_until = _warm_start(st, bc, writer, save)
     stop_flag = [False]
 
     def _on_signal(signum: int, frame: Any) -> None:
@@ -445,6 +450,7 @@ def train(cfg: DictConfig) -> Path:
             desc=meta["method"],
             stop_flag=stop_flag,
             elapsed_before=elapsed_before,
+            actor_frozen_until=frozen_until,
         )
     finally:
         writer.close()
@@ -455,6 +461,44 @@ def train(cfg: DictConfig) -> Path:
         path = save(runner.current_learning_iteration, "last.pt")
     print(f"checkpoint: {path} (iteration {runner.current_learning_iteration})")
     return path
+
+
+def _warm_start(st: dict[str, Any], bc: dict[str, Any], writer: Any, save: Callable[[int, str], Path]) -> int:
+    """Behaviour-clone the actor on expert demonstrations (bc.py); returns the critic warm-up length."""
+    from formation.baselines import make_baseline
+    from formation.env.config import CONF_DIR
+    from formation.policies.bc import behaviour_clone, collect_demonstrations
+
+    tc, net, alg = st["tc"], st["net"], st["runner"].alg
+    name = str(_get(bc, "expert", "orca_f"))
+    expert = make_baseline(name, _plain(OmegaConf.load(CONF_DIR / "method" / f"{name}.yaml")), st["env_cfg"])
+    demo_env = FormationEnv(st["env_cfg"], num_envs=int(_get(bc, "num_envs", 300)), seed=tc["seed"] + 1)
+    t0 = time.time()
+    data = collect_demonstrations(
+        demo_env, expert, int(_get(bc, "steps", 200)), st["stages"], str(net.get("frame", "world")), tc["seed"]
+    )
+    t1 = time.time()
+    metrics = behaviour_clone(
+        alg._raw_actor,
+        data,
+        epochs=int(_get(bc, "epochs", 8)),
+        batch_size=int(_get(bc, "batch_size", 4096)),
+        lr=float(_get(bc, "lr", 1e-3)),
+        seed=tc["seed"],
+    )
+    metrics["bc_collect_seconds"] = t1 - t0
+    metrics["expert_success"] = float(data["expert_success"])
+    for k, v in metrics.items():
+        writer.add_scalar(f"BC/{k}", v, 0)
+    print(
+        f"warm start: {name} demonstrations, {int(metrics['bc_rows'])} rows in {t1 - t0:.0f} s "
+        f"(expert training-mix success {metrics['expert_success']:.2f}); behaviour cloning "
+        f"accuracy {metrics['bc_accuracy']:.3f}, loss {metrics['bc_loss']:.3f} in {metrics['bc_seconds']:.0f} s",
+        flush=True,
+    )
+    (st["out_dir"] / "bc_metrics.json").write_text(json.dumps(metrics, indent=2))
+    save(0, "bc.pt")
+    return int(_get(bc, "critic_warmup", 10))
 
 
 def _main_thread() -> bool:

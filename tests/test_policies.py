@@ -86,9 +86,7 @@ def test_lstm_encoder_padding_invariance() -> None:
     wider = torch.cat([ent, torch.zeros(50, 5, 4)], dim=1)
     assert torch.allclose(enc(wider, count), base, atol=1e-6)
     # nor does garbage after the last valid entry, nor disabling the trim
-    junk = ent + torch.randn(50, 6, 4, generator=gen) * (
-        torch.arange(6).view(1, 6, 1) >= count.view(50, 1, 1)
-    )
+    junk = ent + torch.randn(50, 6, 4, generator=gen) * (torch.arange(6).view(1, 6, 1) >= count.view(50, 1, 1))
     assert torch.allclose(enc(junk, count), base, atol=1e-6)
     enc.trim_padding = False
     assert torch.allclose(enc(ent, count), base, atol=1e-6)
@@ -131,9 +129,7 @@ def test_actor_shapes_and_export(tmp_path) -> None:  # type: ignore[no-untyped-d
     policy = LearnedPolicy(actor)
     a = policy.act(obs)
     assert a.shape == (b, n) and a.dtype == torch.long and int(a.min()) >= 0 and int(a.max()) < 40
-    td = TensorDict(
-        {"own": obs["own"].view(-1, 6), "entities": ent, "entity_count": count}, batch_size=[b * n]
-    )
+    td = TensorDict({"own": obs["own"].view(-1, 6), "entities": ent, "entity_count": count}, batch_size=[b * n])
     assert torch.equal(actor(td).view(b, n).long(), a)  # rsl-rl deterministic output = greedy policy
     path = policy.export(tmp_path / "actor.pt")
     scripted = torch.jit.load(str(path))
@@ -147,9 +143,7 @@ def test_actor_shapes_and_export(tmp_path) -> None:  # type: ignore[no-untyped-d
 def test_popart_preserves_values() -> None:
     obs = dummy_obs(3, 6, rows=32)
     obs["state"] = torch.randn(32, obs["state"].shape[-1])
-    critic = CentralCritic(
-        obs, {"critic": ["state", "agent_id"]}, "critic", 1, hidden_dims=[16], value_norm=True
-    )
+    critic = CentralCritic(obs, {"critic": ["state", "agent_id"]}, "critic", 1, hidden_dims=[16], value_norm=True)
     before = critic(obs)
     critic.update_value_stats(torch.randn(1000) * 30 + 100)
     assert abs(float(critic.v_mean) - 100) < 5 and abs(float(critic.v_std) - 30) < 5
@@ -186,3 +180,22 @@ def test_goal_frame_is_equivariant_to_45_degree_rotations(tmp_path) -> None:  # 
         assert torch.equal(got, want)
     scripted = torch.jit.load(str(policy.export(tmp_path / "goal.pt")))
     assert torch.equal(scripted(own.view(-1, 6), ent, count).view(b, n), base)
+
+
+def test_action_frames_round_trip() -> None:
+    from formation.policies.bc import nearest_action, to_local_actions
+    from formation.policies.models import to_world_actions
+
+    world = torch.arange(8, 40)  # non-zero speeds
+    for q in range(8):
+        qq = torch.full_like(world, q)
+        assert torch.equal(to_world_actions(to_local_actions(world, qq), qq), world)
+    table = torch.tensor(
+        [
+            [s * torch.cos(torch.tensor(d * 0.7853982)), s * torch.sin(torch.tensor(d * 0.7853982))]
+            for s in (0.0, 0.25, 0.5, 0.75, 1.0)
+            for d in range(8)
+        ]
+    )
+    assert torch.equal(nearest_action(table, table)[8:], torch.arange(8, 40))
+    assert int(to_local_actions(torch.tensor([3]), torch.tensor([5]))) == 0  # all zero-speed actions -> 0

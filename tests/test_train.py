@@ -31,6 +31,7 @@ SMALL = [
     "network.encoder_hidden=32",
     "train.progress=false",
     "train.save_interval=1",
+    "train.bc.enabled=false",
 ]
 
 
@@ -84,10 +85,7 @@ def test_resume_continues_iteration_and_state(tmp_path: Path) -> None:
     for key in ("actor_state_dict", "critic_state_dict"):
         for name, t in before[key].items():
             assert torch.equal(t, again[key][name]), name
-    assert (
-        again["optimizer_state_dict"]["state"][0]["step"]
-        == before["optimizer_state_dict"]["state"][0]["step"]
-    )
+    assert again["optimizer_state_dict"]["state"][0]["step"] == before["optimizer_state_dict"]["state"][0]["step"]
     assert again["curriculum"] == before["curriculum"]
     # and resuming further continues the count in the same folder
     third = load_checkpoint(train(_cfg(run, "train.iterations=3", f"train.resume={run / 'last.pt'}")))
@@ -119,3 +117,25 @@ def test_mappo_ablation_trains(tmp_path: Path) -> None:
     path = train(_cfg(tmp_path, "train.iterations=1", method="mappo"))
     ckpt = load_checkpoint(path)
     assert ckpt["network"]["encoder"] == "nearest" and ckpt["method"] == "mappo"
+
+
+def test_warm_start_from_orca_demonstrations(tmp_path: Path) -> None:
+    path = train(
+        _cfg(
+            tmp_path,
+            "train.iterations=2",
+            "train.bc.enabled=true",
+            "train.bc.num_envs=16",
+            "train.bc.steps=40",
+            "train.bc.epochs=3",
+            "train.bc.critic_warmup=1",
+        )
+    )
+    metrics = json.loads((tmp_path / "bc_metrics.json").read_text())
+    assert metrics["bc_accuracy"] > 0.15 and metrics["bc_rows"] == 16 * 40 * 3  # chance is 1/40
+    bc = load_checkpoint(tmp_path / "bc.pt")
+    last = load_checkpoint(path)
+    assert bc["iteration"] == 0 and last["iteration"] == 2
+    # iteration 1 was critic warm-up (actor kept), iteration 2 changed the actor
+    changed = any(not torch.equal(t, last["actor_state_dict"][k]) for k, t in bc["actor_state_dict"].items())
+    assert changed
