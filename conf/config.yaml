@@ -21,3 +21,7 @@ hydra:
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${method.name}_${scenario.name}
+  # sweeps/ (a package found through run.py's folder): `+sweep=table2|table3|reward_weights` and the
+  # launcher preset `hydra/launcher=parallel`; see docs/evaluation.md.
+  searchpath:
+    - pkg://sweeps

@@ -1,0 +1,329 @@
+"""Result tables (issue 5): every results.json below a folder, in the paper's layout.
+
+    python -m formation.report FOLDER [--compare-to-paper]
+
+FOLDER is usually a Hydra multirun folder (``multirun/<stamp>``, one ``<num>_<method>_<scenario>/``
+subfolder per run), but any folder works: results.json files are found recursively. Writes into FOLDER:
+
+- ``results.md``: rows scenario x method (paper order), success rate with its 95 % Wilson interval, mean
+  time of the successful episodes, formation error, collision / timeout / out-of-bounds rates;
+- ``results.csv``: the same numbers unformatted, plus where each row came from;
+- ``success_rates.png``: success rates with their intervals as error bars, grouped by scenario.
+
+``--compare-to-paper`` adds SPEC section 10's numbers beside ours (a Markdown section and CSV columns).
+Two results for the same (method, scenario) cell: the newest results.json (modification time) is kept and
+the others are named in a note. Bad input (no results.json, an unreadable or incomplete one) is one line
+on stderr naming the file, and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+SCENARIO_ORDER = ("empty", "sparse", "medium", "dense", "extreme", "arena")
+METHOD_ORDER = ("ours", "mappo", "orca_f", "apf_f", "straight")
+METHOD_LABELS = {"ours": "ours (LSTM)", "mappo": "MAPPO (no LSTM)", "orca_f": "ORCA-F", "apf_f": "APF-F",
+                 "straight": "straight"}
+
+# SPEC section 10 (the paper's Tables II and III, 100 episodes per cell): (scenario, method) ->
+# (success rate, mean time in s or None where the paper gives none).
+PAPER: dict[tuple[str, str], tuple[float, float | None]] = {
+    ("sparse", "orca_f"): (0.92, 18.4), ("sparse", "apf_f"): (0.77, 13.1), ("sparse", "ours"): (1.00, 12.1),
+    ("medium", "orca_f"): (0.84, 19.1), ("medium", "apf_f"): (0.61, 18.8), ("medium", "ours"): (0.98, 13.5),
+    ("dense", "orca_f"): (0.79, 19.2), ("dense", "apf_f"): (0.53, None), ("dense", "mappo"): (0.93, 14.5),
+    ("dense", "ours"): (0.97, 14.1),
+}
+
+RATE_KEYS = ("success_rate", "collision_rate", "timeout_rate")
+REQUIRED = ("method", "scenario", "episodes", "seed", *RATE_KEYS, "success_ci95", "mean_time_s",
+            "formation_error")
+OPTIONAL_NUMBERS = ("out_of_bounds_rate", "distance_error_m", "path_length_m", "min_separation_m",
+                    "wall_time_s")
+
+CSV_COLUMNS = ("scenario", "method", "episodes", "seed", "success_rate", "success_ci_low", "success_ci_high",
+               "mean_time_s", "formation_error", "collision_rate", "timeout_rate", "out_of_bounds_rate",
+               "distance_error_m", "path_length_m", "min_separation_m", "source")
+
+
+class ReportError(Exception):
+    """Bad input, reported as one line (the message names the file)."""
+
+
+@dataclass
+class Report:
+    table: pd.DataFrame  # one row per (scenario, method), in paper order; columns CSV_COLUMNS (+ paper_*)
+    notes: list[str] = field(default_factory=list)
+    paths: dict[str, Path] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------------------- reading
+def _number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def load_result(path: Path) -> dict[str, Any]:
+    """One results.json, checked: a JSON object with the keys and types that formation.evaluate writes."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise ReportError(f"{path}: cannot read ({err})") from None
+    try:
+        rec = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ReportError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(rec, dict):
+        raise ReportError(f"{path}: expected a JSON object, got {type(rec).__name__}")
+    missing = [k for k in REQUIRED if k not in rec]
+    if missing:
+        raise ReportError(f"{path}: incomplete, missing {', '.join(missing)}")
+
+    def bad(key: str, expected: str) -> ReportError:
+        return ReportError(f"{path}: {key}={rec[key]!r} is not {expected}")
+
+    for key in ("method", "scenario"):
+        if not isinstance(rec[key], str) or not rec[key]:
+            raise bad(key, "a non-empty string")
+    if not isinstance(rec["episodes"], int) or isinstance(rec["episodes"], bool) or rec["episodes"] < 1:
+        raise bad("episodes", "an integer >= 1")
+    if not isinstance(rec["seed"], int) or isinstance(rec["seed"], bool):
+        raise bad("seed", "an integer")
+    for key in RATE_KEYS + (("out_of_bounds_rate",) if "out_of_bounds_rate" in rec else ()):
+        if not _number(rec[key]) or not 0.0 <= rec[key] <= 1.0:
+            raise bad(key, "a rate in [0, 1]")
+    ci = rec["success_ci95"]
+    ok = isinstance(ci, list) and len(ci) == 2 and all(_number(c) for c in ci)
+    if not (ok and 0 <= ci[0] <= ci[1] <= 1):
+        raise bad("success_ci95", "[low, high] with 0 <= low <= high <= 1")
+    if rec["mean_time_s"] is not None and not _number(rec["mean_time_s"]):
+        raise bad("mean_time_s", "a number or null")
+    if not _number(rec["formation_error"]):
+        raise bad("formation_error", "a finite number")
+    for key in OPTIONAL_NUMBERS:
+        if key in rec and rec[key] is not None and not _number(rec[key]):
+            raise bad(key, "a finite number")
+    return rec
+
+
+def find_results(folder: Path) -> list[Path]:
+    """results.json files below folder (recursively), sorted by path."""
+    if not folder.exists():
+        raise ReportError(f"{folder}: no such folder")
+    if not folder.is_dir():
+        raise ReportError(f"{folder}: not a folder")
+    found = sorted(p for p in folder.rglob("results.json") if p.is_file())
+    if not found:
+        raise ReportError(f"{folder}: no results.json below this folder (run `python run.py -m ...` first)")
+    return found
+
+
+def _rank(name: str, order: Sequence[str]) -> tuple[int, str]:
+    return (order.index(name), "") if name in order else (len(order), name)
+
+
+def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
+    """All results below folder, one row per (scenario, method) cell in paper order, and notes."""
+    cells: dict[tuple[str, str], list[tuple[int, Path, dict[str, Any]]]] = {}
+    for path in find_results(folder):
+        rec = load_result(path)
+        cells.setdefault((rec["scenario"], rec["method"]), []).append((path.stat().st_mtime_ns, path, rec))
+    notes: list[str] = []
+    rows = []
+    for (scenario, method), found in cells.items():
+        found.sort(key=lambda t: (t[0], str(t[1])))
+        _, path, rec = found[-1]
+        if len(found) > 1:
+            older = ", ".join(str(p.relative_to(folder)) for _, p, _ in found[:-1])
+            notes.append(f"duplicate cell ({method}, {scenario}): kept the newest "
+                         f"{path.relative_to(folder)}, ignored {older}")
+        lo, hi = rec["success_ci95"]
+        rows.append({
+            "scenario": scenario, "method": method, "episodes": rec["episodes"], "seed": rec["seed"],
+            "success_rate": rec["success_rate"], "success_ci_low": lo, "success_ci_high": hi,
+            "mean_time_s": math.nan if rec["mean_time_s"] is None else rec["mean_time_s"],
+            "formation_error": rec["formation_error"], "collision_rate": rec["collision_rate"],
+            "timeout_rate": rec["timeout_rate"],
+            **{k: math.nan if rec.get(k) is None else rec[k] for k in
+               ("out_of_bounds_rate", "distance_error_m", "path_length_m", "min_separation_m")},
+            "source": str(path.relative_to(folder)),
+        })
+    rows.sort(key=lambda r: (_rank(r["scenario"], SCENARIO_ORDER), _rank(r["method"], METHOD_ORDER)))
+    table = pd.DataFrame(rows, columns=list(CSV_COLUMNS))
+    protocols = sorted({(int(r["episodes"]), int(r["seed"])) for r in rows})
+    if len(protocols) > 1:
+        notes.append("cells differ in protocol (episodes, seed): "
+                     + ", ".join(f"({e}, {s})" for e, s in protocols) + "; compare only like with like")
+    return table, notes
+
+
+def add_paper(table: pd.DataFrame) -> pd.DataFrame:
+    """SPEC 10 beside ours: columns paper_success_rate, paper_mean_time_s, paper_in_ci (NaN/None: absent)."""
+    out = table.copy()
+    paper = [PAPER.get((s, m)) for s, m in zip(out["scenario"], out["method"], strict=True)]
+    out["paper_success_rate"] = [math.nan if p is None else p[0] for p in paper]
+    out["paper_mean_time_s"] = [math.nan if p is None or p[1] is None else p[1] for p in paper]
+    out["paper_in_ci"] = [None if p is None else bool(lo - 1e-12 <= p[0] <= hi + 1e-12) for p, lo, hi in
+                          zip(paper, out["success_ci_low"], out["success_ci_high"], strict=True)]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- writing
+def _pct(x: float) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f} %"
+
+
+def _sec(x: float) -> str:
+    return "-" if x is None or math.isnan(x) else f"{x:.1f}"
+
+
+def _label(method: str) -> str:
+    return METHOD_LABELS.get(method, method)
+
+
+def _md(df: pd.DataFrame) -> str:
+    """Markdown via tabulate; cells are already formatted text (no re-parsing), names left, numbers right."""
+    align = ["left", "left"] + ["right"] * (df.shape[1] - 2)
+    return df.to_markdown(index=False, disable_numparse=True, colalign=align)
+
+
+def main_table(table: pd.DataFrame) -> str:
+    """The Markdown table of every cell: success [CI], mean time, formation error, failure rates."""
+    main = pd.DataFrame({
+        "scenario": table["scenario"],
+        "method": [_label(m) for m in table["method"]],
+        "episodes": table["episodes"],
+        "success [95 % CI]": [f"{_pct(p)} [{100 * lo:.1f}, {100 * hi:.1f}]" for p, lo, hi in
+                              zip(table["success_rate"], table["success_ci_low"], table["success_ci_high"],
+                                  strict=True)],
+        "mean time (s)": [_sec(t) for t in table["mean_time_s"]],
+        "formation error": [f"{f:.4f}" for f in table["formation_error"]],
+        "collision": [_pct(x) for x in table["collision_rate"]],
+        "timeout": [_pct(x) for x in table["timeout_rate"]],
+        "out of bounds": [_pct(x) for x in table["out_of_bounds_rate"]],
+    })
+    return _md(main)
+
+
+def markdown(table: pd.DataFrame, notes: Sequence[str] = (), compare_to_paper: bool = False) -> str:
+    """results.md: the main table, optionally the paper comparison, then the notes."""
+    seeds = sorted(set(int(s) for s in table["seed"]))
+    parts = ["# Results", "",
+             f"{len(table)} cells, evaluation seed{'s' if len(seeds) > 1 else ''} "
+             f"{', '.join(map(str, seeds))}. Success with its 95 % Wilson interval; mean time over the "
+             "successful episodes only (- when none succeeded); formation error is the mean per-step f of SPEC 2.", "",
+             main_table(table), ""]
+    if compare_to_paper:
+        t = add_paper(table)
+        t = t[t["paper_success_rate"].notna()]
+        parts += ["## Beside the paper (SPEC 10, Tables II and III)", ""]
+        if len(t):
+            cmp = pd.DataFrame({
+                "scenario": t["scenario"], "method": [_label(m) for m in t["method"]],
+                "success (ours) [95 % CI]": [f"{_pct(p)} [{100 * lo:.1f}, {100 * hi:.1f}]" for p, lo, hi in
+                                             zip(t["success_rate"], t["success_ci_low"], t["success_ci_high"],
+                                                 strict=True)],
+                "success (paper)": [_pct(p) for p in t["paper_success_rate"]],
+                "paper inside our CI": ["yes" if x else "no" for x in t["paper_in_ci"]],
+                "time s (ours)": [_sec(x) for x in t["mean_time_s"]],
+                "time s (paper)": [_sec(x) for x in t["paper_mean_time_s"]],
+            })
+            parts += [_md(cmp), "",
+                      "The paper gives no error bars, seeds or obstacle counts and used its own baseline "
+                      "implementations; ours are measured on our scenarios, so the numbers may differ.", ""]
+        else:
+            parts += ["None of these cells is in the paper's tables.", ""]
+    if notes:
+        parts += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
+    return "\n".join(parts)
+
+
+def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -> Path:
+    """Success rates (%) with Wilson 95 % error bars, one group of bars per scenario."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = list(dict.fromkeys(table["scenario"]))
+    methods = list(dict.fromkeys(table["method"]))
+    methods.sort(key=lambda m: _rank(m, METHOD_ORDER))
+    width = 0.8 / len(methods)
+    fig, ax = plt.subplots(figsize=(max(4.5, 1.1 * len(scenarios) * max(1, len(methods)) ** 0.5 + 2), 4),
+                           dpi=120)
+    cells = {(r.scenario, r.method): r for r in table.itertuples(index=False)}
+    paper_x: list[float] = []
+    paper_y: list[float] = []
+    for j, method in enumerate(methods):
+        xs, ys, lo, hi = [], [], [], []
+        for i, scenario in enumerate(scenarios):
+            r = cells.get((scenario, method))
+            if r is None:
+                continue
+            x = i - 0.4 + width * (j + 0.5)
+            xs.append(x)
+            ys.append(100 * r.success_rate)
+            lo.append(100 * (r.success_rate - r.success_ci_low))
+            hi.append(100 * (r.success_ci_high - r.success_rate))
+            if compare_to_paper and (scenario, method) in PAPER:
+                paper_x.append(x)
+                paper_y.append(100 * PAPER[(scenario, method)][0])
+        ax.bar(xs, ys, width * 0.92, yerr=[lo, hi], capsize=3, label=_label(method), color=f"C{j}",
+               error_kw={"lw": 1})
+    if paper_x:
+        ax.plot(paper_x, paper_y, ls="none", marker="_", ms=14, mew=2, color="k", label="paper (SPEC 10)")
+    ax.set_xticks(range(len(scenarios)), scenarios)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success rate (%)")
+    ax.set_title("Success rate with 95 % Wilson interval")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def report(folder: Path | str, compare_to_paper: bool = False) -> Report:
+    """Gather, then write results.md, results.csv and success_rates.png into folder."""
+    folder = Path(folder)
+    table, notes = collect(folder)
+    csv_table = add_paper(table) if compare_to_paper else table
+    paths = {"md": folder / "results.md", "csv": folder / "results.csv", "png": folder / "success_rates.png"}
+    try:
+        paths["md"].write_text(markdown(table, notes, compare_to_paper), encoding="utf-8")
+        csv_table.to_csv(paths["csv"], index=False)
+        bar_chart(table, paths["png"], compare_to_paper)
+    except OSError as err:
+        raise ReportError(f"{err.filename or folder}: cannot write ({err.strerror or err})") from None
+    return Report(csv_table, notes, paths)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m formation.report", description=__doc__.split("\n\n")[0])
+    parser.add_argument("folder", type=Path,
+                        help="a multirun folder, or any folder with results.json files below it")
+    parser.add_argument("--compare-to-paper", action="store_true",
+                        help="put SPEC section 10's numbers (the paper's Tables II and III) beside ours")
+    args = parser.parse_args(argv)
+    try:
+        rep = report(args.folder, compare_to_paper=args.compare_to_paper)
+    except ReportError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    for note in rep.notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(main_table(rep.table))
+    print("wrote " + ", ".join(str(p) for p in rep.paths.values()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

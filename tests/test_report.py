@@ -1,0 +1,221 @@
+"""formation.report: the paper's table layout, duplicates, the paper comparison, bad input, and real
+multiruns (submitit's local executor, the joblib preset with a sweep file) read back by the report."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import runpy
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from formation.evaluate import wilson_interval
+from formation.report import PAPER, main, report
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def put(folder: Path, method: str, scenario: str, k: int, n: int = 100, mean_time: float | None = 14.0,
+        **extra: object) -> Path:
+    """A results.json as formation.evaluate writes it, k successes of n."""
+    folder.mkdir(parents=True, exist_ok=True)
+    rec = {"method": method, "scenario": scenario, "episodes": n, "seed": 0, "success_rate": k / n,
+           "success_ci95": list(wilson_interval(k, n)), "collision_rate": (n - k) / n, "timeout_rate": 0.0,
+           "out_of_bounds_rate": 0.0, "mean_time_s": mean_time if k else None, "formation_error": 0.0123,
+           "distance_error_m": 0.05, "path_length_m": 12.5, "min_separation_m": 0.2,
+           "failure_causes": {}, "wall_time_s": 1.0} | extra
+    path = folder / "results.json"
+    path.write_text(json.dumps(rec, indent=2))
+    return path
+
+
+def test_layout_order_and_numbers(tmp_path: Path):
+    # Written in scrambled order and nesting; the table comes out in the paper's order, others last.
+    put(tmp_path / "x" / "3_apf_f_dense", "apf_f", "dense", 53)
+    put(tmp_path / "0_ours_sparse", "ours", "sparse", 100, mean_time=12.1)
+    put(tmp_path / "deep" / "er" / "zeta_dense", "zeta", "dense", 10)
+    put(tmp_path / "alpha_dense", "alpha", "dense", 20)
+    put(tmp_path / "2_orca_f_dense", "orca_f", "dense", 79)
+    put(tmp_path / "straight_custom", "straight", "custom", 0)
+    put(tmp_path / "mappo_dense", "mappo", "dense", 93)
+    put(tmp_path / "straight_empty", "straight", "empty", 5, n=5, mean_time=12.4)
+    put(tmp_path / "ours_arena", "ours", "arena", 9, n=10)
+    rep = report(tmp_path)
+    t = rep.table
+    assert list(zip(t["scenario"], t["method"], strict=True)) == [
+        ("empty", "straight"), ("sparse", "ours"), ("dense", "mappo"), ("dense", "orca_f"),
+        ("dense", "apf_f"), ("dense", "alpha"), ("dense", "zeta"), ("arena", "ours"), ("custom", "straight")]
+    assert rep.notes == ["cells differ in protocol (episodes, seed): (5, 0), (10, 0), (100, 0); "
+                         "compare only like with like"]
+    csv = pd.read_csv(tmp_path / "results.csv")
+    assert list(csv["method"]) == list(t["method"])
+    row = csv[(csv["scenario"] == "dense") & (csv["method"] == "orca_f")].iloc[0]
+    assert row["success_rate"] == 0.79 and row["collision_rate"] == pytest.approx(0.21)
+    assert (row["success_ci_low"], row["success_ci_high"]) == pytest.approx(wilson_interval(79, 100))
+    assert row["source"] == "2_orca_f_dense/results.json"
+    assert math.isnan(csv[csv["scenario"] == "custom"].iloc[0]["mean_time_s"])  # null: nobody succeeded
+    md = (tmp_path / "results.md").read_text()
+    lo, hi = wilson_interval(79, 100)
+    assert f"79.0 % [{100 * lo:.1f}, {100 * hi:.1f}]" in md
+    assert "| ORCA-F " in md and "| ours (LSTM) " in md and "0.0123" in md and "12.1" in md
+    assert "Beside the paper" not in md
+    assert (tmp_path / "success_rates.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_duplicates_keep_the_newest(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    old = put(tmp_path / "run1" / "0_ours_dense", "ours", "dense", 50)
+    new = put(tmp_path / "run2" / "0_ours_dense", "ours", "dense", 90)
+    put(tmp_path / "run2" / "1_mappo_dense", "mappo", "dense", 80)
+    os.utime(old, (1_000_000, 1_000_000))  # run1 is the older one, whatever the file system did
+    assert main([str(tmp_path)]) == 0
+    t = pd.read_csv(tmp_path / "results.csv")
+    assert len(t) == 2 and t.iloc[0]["success_rate"] == 0.9
+    assert t.iloc[0]["source"] == "run2/0_ours_dense/results.json"
+    err = capsys.readouterr().err
+    assert "duplicate cell (ours, dense): kept the newest run2/0_ours_dense/results.json" in err
+    assert "ignored run1/0_ours_dense/results.json" in err
+    assert "duplicate cell (ours, dense)" in (tmp_path / "results.md").read_text()
+    # The other way round: touching run1 makes it the newest.
+    os.utime(old, (new.stat().st_mtime + 10,) * 2)
+    assert report(tmp_path).table.iloc[0]["success_rate"] == 0.5
+
+
+def test_compare_to_paper(tmp_path: Path):
+    put(tmp_path / "a", "ours", "dense", 97)  # the paper's 97 %: inside our interval
+    put(tmp_path / "b", "orca_f", "sparse", 50)  # the paper's 92 % is far outside
+    put(tmp_path / "c", "straight", "sparse", 0)  # not in the paper
+    rep = report(tmp_path, compare_to_paper=True)
+    t = rep.table.set_index(["scenario", "method"])
+    assert t.loc[("dense", "ours"), "paper_success_rate"] == PAPER[("dense", "ours")][0] == 0.97
+    assert t.loc[("dense", "ours"), "paper_mean_time_s"] == 14.1
+    assert bool(t.loc[("dense", "ours"), "paper_in_ci"])
+    assert not t.loc[("sparse", "orca_f"), "paper_in_ci"]
+    assert math.isnan(t.loc[("sparse", "straight"), "paper_success_rate"])
+    csv = pd.read_csv(tmp_path / "results.csv")
+    assert {"paper_success_rate", "paper_mean_time_s", "paper_in_ci"} <= set(csv.columns)
+    md = (tmp_path / "results.md").read_text()
+    section = md.split("## Beside the paper")[1]
+    assert "92.0 %" in section and "97.0 %" in section and "18.4" in section
+    assert "straight" not in section
+    # APF-F on dense: the paper gives no time.
+    put(tmp_path / "d", "apf_f", "dense", 60)
+    report(tmp_path, compare_to_paper=True)
+    line = next(x for x in (tmp_path / "results.md").read_text().split("## Beside the paper")[1].splitlines()
+                if "APF-F" in x)
+    assert line.rstrip("| ").endswith("-")
+
+
+def _bad(path: Path, text: str) -> Path:
+    path.mkdir(parents=True)
+    (path / "results.json").write_text(text)
+    return path / "results.json"
+
+
+@pytest.mark.parametrize(("case", "expected"), [
+    ("empty", "no results.json below this folder"),
+    ("missing", "no such folder"),
+    ("truncated", "not valid JSON"),
+    ("incomplete", "incomplete, missing success_rate, success_ci95"),
+    ("not_object", "expected a JSON object"),
+    ("bad_rate", "collision_rate=1.5 is not a rate in [0, 1]"),
+    ("bad_ci", "success_ci95='wide' is not [low, high]"),
+])
+def test_bad_input_is_one_line_naming_the_file(tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str,
+                                                expected: str):
+    good = put(tmp_path / "good", "ours", "dense", 90)
+    root = tmp_path
+    named = tmp_path
+    if case == "empty":
+        good.unlink()
+        named = root
+    elif case == "missing":
+        root = named = tmp_path / "nowhere"
+    else:
+        rec = json.loads(good.read_text())
+        partial = {k: v for k, v in rec.items() if k not in ("success_rate", "success_ci95")}
+        text = {"truncated": good.read_text()[:40],
+                "incomplete": json.dumps(partial),
+                "not_object": "[1, 2]",
+                "bad_rate": json.dumps(rec | {"collision_rate": 1.5}),
+                "bad_ci": json.dumps(rec | {"success_ci95": "wide"})}[case]
+        named = _bad(tmp_path / "broken" / "1_x_y", text)
+    assert main([str(root)]) == 2
+    out = capsys.readouterr()
+    lines = out.err.strip().splitlines()
+    assert len(lines) == 1, out.err
+    assert lines[0].startswith(f"error: {named}") and expected in lines[0]
+    assert "Traceback" not in out.err and out.out == ""
+    assert not (root / "results.md").exists()
+
+
+@pytest.mark.filterwarnings("ignore:'formation.report' found in sys.modules:RuntimeWarning")
+def test_module_entry_point_exit_code(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                     monkeypatch: pytest.MonkeyPatch):
+    # `python -m formation.report FOLDER`, run in this process (a new interpreter costs a torch import).
+    bad = _bad(tmp_path / "0_ours_dense", '{"method": "ours", "scen')
+    monkeypatch.setattr(sys, "argv", ["formation.report", str(tmp_path)])
+    with pytest.raises(SystemExit) as exit_info:
+        runpy.run_module("formation.report", run_name="__main__", alter_sys=True)
+    assert exit_info.value.code == 2
+    out = capsys.readouterr()
+    assert out.out == "" and out.err.startswith(f"error: {bad}: not valid JSON (") and out.err.count("\n") == 1
+
+
+@pytest.fixture(scope="module")
+def multiruns(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Two real multiruns, started together: submitit's local executor (the cluster code path without a
+    cluster) and the basic launcher driven by the Table II sweep file (joblib: docs/evaluation.md)."""
+    base = tmp_path_factory.mktemp("multirun")
+    common = ["eval.episodes=5", "eval.record=1", "eval.num_envs=5"]
+    runs = {
+        "submitit": ["run.py", "-m", "method=straight", "scenario=sparse,empty", *common,
+                     "hydra/launcher=submitit_local", f"hydra.sweep.dir={base / 'submitit'}"],
+        # The sweep file's methods are overridden by the command line: straight on sparse, medium, dense.
+        "table2": ["run.py", "-m", "+sweep=table2", "method=straight", *common, "eval.figure=false",
+                   f"hydra.sweep.dir={base / 'table2'}"],
+    }
+    env = os.environ | {"PYTHONWARNINGS": "ignore"}
+    procs = {k: subprocess.Popen([sys.executable, *a], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, text=True) for k, a in runs.items()}
+    for k, p in procs.items():
+        out, _ = p.communicate(timeout=240)
+        assert p.returncode == 0, f"{k}: {out[-3000:]}"
+    return {k: base / k for k in runs}
+
+
+def test_submitit_local_multirun_then_report(multiruns: dict[str, Path], capsys: pytest.CaptureFixture[str]):
+    folder = multiruns["submitit"]
+    found = sorted(p.parent.name for p in folder.rglob("results.json"))
+    assert found == ["0_straight_sparse", "1_straight_empty"]
+    assert (folder / ".submitit").is_dir()  # the jobs really went through submitit
+    assert main([str(folder)]) == 0
+    out = capsys.readouterr().out
+    t = pd.read_csv(folder / "results.csv")
+    assert list(t["scenario"]) == ["empty", "sparse"] and set(t["method"]) == {"straight"}
+    empty = t.iloc[0]
+    assert empty["success_rate"] == 1.0 and empty["mean_time_s"] == pytest.approx(12.4, abs=1e-4)
+    assert t.iloc[1]["success_rate"] == 0.0 and t.iloc[1]["collision_rate"] == 1.0  # SPEC 12
+    assert (folder / "1_straight_empty" / "trajectory.png").is_file()
+    assert "| empty " in out and (folder / "success_rates.png").is_file()
+
+
+def test_sweep_file_multirun_then_report(multiruns: dict[str, Path]):
+    folder = multiruns["table2"]
+    assert sorted(p.parent.name for p in folder.rglob("results.json")) == [
+        "0_straight_sparse", "1_straight_medium", "2_straight_dense"]
+    assert "+sweep=table2" in (folder / "0_straight_sparse" / ".hydra" / "overrides.yaml").read_text()
+    rep = report(folder, compare_to_paper=True)
+    assert list(rep.table["scenario"]) == ["sparse", "medium", "dense"]
+    assert (rep.table["success_rate"] == 0).all() and not rep.notes
+    # The same episodes whatever the launcher: straight on sparse from both multiruns agrees exactly.
+    a = json.loads((folder / "0_straight_sparse" / "results.json").read_text())
+    b = json.loads((multiruns["submitit"] / "0_straight_sparse" / "results.json").read_text())
+    a.pop("wall_time_s"), b.pop("wall_time_s")
+    assert a == b
+    assert (folder / "0_straight_sparse" / "episodes.csv").read_bytes() == (
+        multiruns["submitit"] / "0_straight_sparse" / "episodes.csv").read_bytes()
