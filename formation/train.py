@@ -426,7 +426,10 @@ def train(cfg: DictConfig) -> Path:
     bc = tc.get("bc") or {}
     frozen_until = 0
     if bc.get("enabled") and ckpt is None:
+        t_bc = time.time()
         frozen_until = _warm_start(st, bc, writer, save)
+        elapsed_before += time.time() - t_bc  # wall-clock figures include the warm start
+        wall0 += time.time() - t_bc
     stop_flag = [False]
 
     def _on_signal(signum: int, frame: Any) -> None:

@@ -38,7 +38,7 @@ curriculum:
   stages: [[0, 0], [1, 0], [1, 1], [2, 1], [3, 1], [4, 1], [4, 2], [5, 2], [6, 2], [7, 2], [8, 3],
            [9, 3], [10, 3], [11, 3], [12, 4], [13, 4], [14, 4], [15, 4]]
 bc:                       # warm start: behaviour cloning on expert demonstrations (formation/policies/bc.py)
-  enabled: true
+  enabled: false          # measured slower than from scratch in this form (docs/training.md)
   expert: orca_f          # conf/method/<expert>.yaml
   num_envs: 300
   steps: 200              # demonstration steps per world (worlds at random curriculum stages)
