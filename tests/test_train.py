@@ -120,6 +120,7 @@ def test_mappo_ablation_trains(tmp_path: Path) -> None:
 
 
 def test_warm_start_from_orca_demonstrations(tmp_path: Path) -> None:
+    pytest.importorskip("formation.baselines.orca_f")
     path = train(
         _cfg(
             tmp_path,
