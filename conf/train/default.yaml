@@ -22,7 +22,7 @@ ppo:                      # rsl-rl PPO arguments (SPEC 8: paper values)
   clip_param: 0.2
   gamma: 0.99
   lam: 0.95
-  entropy_coef: 0.01
+  entropy_coef: 0.001     # 0.01 plateaued at 0.38 stage-1 success; 0.001 broke the plateau (docs/training.md)
   value_loss_coef: 1.0
   use_clipped_value_loss: false   # clipping in raw units would fight the value normalisation
   max_grad_norm: 1.0
