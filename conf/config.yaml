@@ -8,6 +8,7 @@ defaults:
   - train: default
   - eval: default
   - robot: mecanum
+  - robustness: default
   - _self_
 
 mode: eval          # eval | train | export | robustness

@@ -1,0 +1,354 @@
+"""On-robot runtime: exported policy + observation builder + Mecanum wheel speeds, no ROS, no env.
+
+A robot program (a ROS node, a script on the Jetson) imports this module, loads the policy that
+``python run.py mode=export method=ours`` wrote, and once per decision (10 Hz) passes the raw world
+positions and velocities it has from motion capture::
+
+    from formation.runtime import FormationRuntime, formation_offsets
+
+    rt = FormationRuntime("outputs/export/.../policy.onnx", offsets, index=0)   # offsets [N, 2], world axes
+    cmd = rt.act(position, velocity, goal, partner_positions, partner_velocities,
+                 obstacle_positions, obstacle_velocities, heading=yaw)
+    cmd.velocity        # (V_x, V_y) world frame, m/s
+    cmd.body_velocity   # (V_x, V_y, omega) robot frame
+    cmd.wheel_speeds    # (V_A, V_B, V_C, V_D), m/s, SPEC 11 order (formation.robot.wheel_speeds)
+
+The observation is built with the same tensor operations as :meth:`FormationEnv._observe` (float32,
+same candidate order, same ``topk``), so for the same world state it is identical to the
+environment's (tests/test_runtime.py checks this bit for bit): own features ``[g_x, g_y, speed,
+heading, v_fx, v_fy]`` with the consensus velocity from the partners' positions and the formation
+offsets, and the sensed entities (partners, obstacles, nearest wall points) within the sensing radius,
+the K nearest, sorted far to near, zero padded. Velocities are what the env calls velocity: the
+displacement over the last decision period divided by dt, i.e. mocap positions differenced at 10 Hz.
+
+World frame: the env's, with the arena centred on the origin (walls are the lines x, y = +-bound).
+Parameters not given to the constructor come from the export's ``policy.json`` (next to the model),
+which records the world it was exported for; pass ``bound=2.85`` etc. to deploy elsewhere.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from formation.env.geometry import consensus_velocity
+from formation.robot import DEFAULT_CONFIG, wheel_speeds
+
+ArrayLike = Sequence[float] | Sequence[Sequence[float]] | np.ndarray | torch.Tensor
+
+# The env's defaults (conf/env/default.yaml), used when neither the caller nor policy.json gives a value.
+DEFAULTS: dict[str, Any] = {
+    "sensing_radius": 6.0,
+    "max_entities": 16,
+    "sense_walls": True,
+    "bound": 9.5,
+    "consensus_gain": 0.5,
+    "max_speed": 1.0,
+    "speed_levels": [0.0, 0.25, 0.5, 0.75, 1.0],
+    "num_directions": 8,
+}
+
+
+@dataclass
+class Command:
+    """One decision for one robot."""
+
+    action: int  # the env's discrete action index (speed_idx * num_directions + dir_idx)
+    velocity: tuple[float, float]  # commanded (V_x, V_y), world frame, m/s
+    body_velocity: tuple[float, float, float]  # (V_x, V_y, omega) in the robot frame
+    wheel_speeds: tuple[float, float, float, float]  # (V_A, V_B, V_C, V_D), m/s
+    logits: np.ndarray  # [40] scores of the world action indices
+
+
+@dataclass
+class Observation:
+    """What the policy sees, for R robots: ``own [R, 6]``, ``entities [R, K, 4]``, ``entity_count [R]``."""
+
+    own: torch.Tensor
+    entities: torch.Tensor
+    entity_count: torch.Tensor
+    entity_kind: torch.Tensor  # [R, K] 0 pad, 1 agent, 2 obstacle, 4 wall (the env's codes; no static/dynamic split)
+
+
+def formation_offsets(canonical: ArrayLike, heading: float) -> np.ndarray:
+    """Canonical offsets ``[N, 2]`` (agent 0 along +x, e.g. policy.json's ``env.offsets_canonical``) rotated
+    to world axes for a formation facing ``heading`` (rad), as the env does for start -> goal."""
+    off = np.asarray(canonical, dtype=np.float64)
+    c, s = math.cos(heading), math.sin(heading)
+    return np.stack([c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]], -1)
+
+
+def _t(x: ArrayLike | None, shape: tuple[int, ...]) -> torch.Tensor:
+    """float32 tensor of ``shape`` (``-1`` entries free); None -> an empty ``[0, 2]``."""
+    if x is None:
+        return torch.zeros(0, 2, dtype=torch.float32)
+    if isinstance(x, torch.Tensor):
+        t = x if x.dtype == torch.float32 else x.to(torch.float32)
+    elif isinstance(x, np.ndarray) and x.dtype == np.float32:
+        t = torch.from_numpy(x)
+    else:
+        t = torch.as_tensor(np.asarray(x, dtype=np.float32))
+    if t.numel() == 0:
+        t = t.reshape(0, *shape[1:])
+    if t.dim() != len(shape) or any(s not in (-1, d) for s, d in zip(shape, t.shape, strict=True)):
+        raise ValueError(f"expected shape {shape} (-1 = any), got {tuple(t.shape)}")
+    return t
+
+
+class _Backend:
+    """(own, entities, count) -> (logits [R, 40] np.float32, action [R] np.int64)."""
+
+    def __init__(self, model_path: Path, backend: str | None, threads: int) -> None:
+        kind = backend or ("onnx" if model_path.suffix == ".onnx" else "torchscript")
+        self.kind = kind
+        if kind == "onnx":
+            from formation.export import onnx_session
+
+            self.session = onnx_session(model_path, threads=threads)
+        elif kind == "torchscript":
+            self.module = torch.jit.load(str(model_path)).eval()
+        else:
+            raise ValueError(f"backend={backend!r}: expected 'onnx' or 'torchscript'")
+
+    def __call__(self, own: torch.Tensor, ent: torch.Tensor, count: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        if self.kind == "onnx":
+            logits, action = self.session.run(
+                ["logits", "action"],
+                {"own": own.numpy(), "entities": ent.numpy(), "entity_count": count.numpy().astype(np.int64)},
+            )
+            return logits, action
+        with torch.inference_mode():
+            logits, action = self.module(own, ent, count)
+        return logits.numpy(), action.numpy()
+
+
+class FormationRuntime:
+    """The exported policy for one robot (or a whole team) of a formation, fed from raw world state.
+
+    ``offsets``: ``[N, 2]`` desired offsets of every robot from the formation centroid, world axes
+    (the env's ``env.offsets[b]``; :func:`formation_offsets` builds them from the canonical shape).
+    ``index``: this robot's row in ``offsets``; partners are passed in formation order without it.
+    ``max_entities`` defaults to the K the policy was exported with (trained with), other parameters
+    to policy.json's ``env`` block, then to the env defaults. ``half_length``/``half_width`` are the
+    chassis' H and W (formation.robot defaults). ``yaw_gain`` (1/s, default 0 as in the simulator)
+    adds omega = -yaw_gain * (heading - yaw_ref) to hold the chassis' heading against drift.
+    """
+
+    def __init__(
+        self,
+        model_path: str | Path,
+        offsets: ArrayLike,
+        index: int = 0,
+        *,
+        sensing_radius: float | None = None,
+        max_entities: int | None = None,
+        sense_walls: bool | None = None,
+        bound: float | None = None,
+        consensus_gain: float | None = None,
+        max_speed: float | None = None,
+        speed_levels: Sequence[float] | None = None,
+        num_directions: int | None = None,
+        half_length: float | None = None,
+        half_width: float | None = None,
+        yaw_gain: float = 0.0,
+        yaw_ref: float = 0.0,
+        backend: str | None = None,
+        threads: int = 1,
+        meta_path: str | Path | None = None,
+    ) -> None:
+        self.model_path = Path(model_path)
+        meta_file = Path(meta_path) if meta_path else self.model_path.with_suffix(".json")
+        self.meta: dict[str, Any] = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
+        env_meta = self.meta.get("env", {})
+
+        def pick(name: str, given: Any, meta_key: str | None = None) -> Any:
+            if given is not None:
+                return given
+            if meta_key and meta_key in self.meta:
+                return self.meta[meta_key]
+            return env_meta.get(name, DEFAULTS[name])
+
+        self.sensing_radius = float(pick("sensing_radius", sensing_radius))
+        self.max_entities = int(pick("max_entities", max_entities, "max_entities"))
+        self.sense_walls = bool(pick("sense_walls", sense_walls))
+        self.bound = float(pick("bound", bound))
+        self.consensus_gain = float(pick("consensus_gain", consensus_gain))
+        self.max_speed = float(pick("max_speed", max_speed))
+        levels = [float(v) for v in pick("speed_levels", speed_levels)]
+        self.num_directions = int(pick("num_directions", num_directions))
+        self.half_length = float(DEFAULT_CONFIG["half_length"] if half_length is None else half_length)
+        self.half_width = float(DEFAULT_CONFIG["half_width"] if half_width is None else half_width)
+        self.yaw_gain, self.yaw_ref = float(yaw_gain), float(yaw_ref)
+        self.offsets = _t(offsets, (-1, 2))
+        self.num_agents = self.offsets.shape[0]
+        if not 0 <= index < self.num_agents:
+            raise ValueError(f"index={index} outside 0..{self.num_agents - 1}")
+        self.index = int(index)
+        self._not_self = ~torch.eye(self.num_agents, dtype=torch.bool)
+        # Action table exactly as FormationEnv builds it (float64, then float32).
+        speeds = torch.tensor(levels, dtype=torch.float64)
+        ang = torch.arange(self.num_directions, dtype=torch.float64) * (2 * math.pi / self.num_directions)
+        dirs = torch.stack([ang.cos(), ang.sin()], -1)
+        self.action_table = (speeds[:, None, None] * dirs[None]).reshape(-1, 2).to(torch.float32)
+        if float(speeds.max()) > self.max_speed + 1e-9:
+            raise ValueError(f"speed_levels {levels} exceed max_speed={self.max_speed}")
+        self.action_table_list = [(float(x), float(y)) for x, y in self.action_table.tolist()]
+        self.policy = _Backend(self.model_path, backend, threads)
+
+    def set_offsets(self, offsets: ArrayLike) -> None:
+        """New formation offsets ``[N, 2]`` (world axes), e.g. for a new mission with another heading."""
+        off = _t(offsets, (self.num_agents, 2))
+        self.offsets = off
+
+    # ------------------------------------------------------------------ observation
+    def observe_team(
+        self,
+        team_positions: ArrayLike,
+        team_velocities: ArrayLike,
+        goals: ArrayLike,
+        obstacle_positions: ArrayLike | None = None,
+        obstacle_velocities: ArrayLike | None = None,
+        rows: Sequence[int] | None = None,
+    ) -> Observation:
+        """Observations of robots ``rows`` (all by default) from the team's ``[N, 2]`` positions and
+        velocities, their goals (``[N, 2]`` or ``[len(rows), 2]``) and the obstacles' ``[M, 2]``.
+
+        Mirrors FormationEnv._observe for one world (b = 1), noise off.
+        """
+        n, K = self.num_agents, self.max_entities
+        ap = _t(team_positions, (n, 2)).unsqueeze(0)
+        av = _t(team_velocities, (n, 2)).unsqueeze(0)
+        gp = _t(goals, (-1, 2))
+        op = _t(obstacle_positions, (-1, 2)).unsqueeze(0)
+        ov = _t(obstacle_velocities, (op.shape[1], 2)).unsqueeze(0) if obstacle_velocities is not None \
+            else torch.zeros_like(op)
+        if ov.shape != op.shape:
+            raise ValueError(f"obstacle velocities {tuple(ov.shape[1:])} do not match positions {tuple(op.shape[1:])}")
+        sel = torch.arange(n) if rows is None else torch.as_tensor(list(rows), dtype=torch.long)
+        if gp.shape[0] == len(sel) and gp.shape[0] != n:
+            full = torch.zeros(n, 2)
+            full[sel] = gp
+            gp = full
+        if gp.shape[0] != n:
+            raise ValueError(f"goals must be [N={n}, 2] or one per requested row, got {tuple(gp.shape)}")
+        gp = gp.unsqueeze(0)
+
+        rel_aa = ap.unsqueeze(1) - ap.unsqueeze(2)  # [1, i, j, 2] = p_j - p_i
+        rel_ao = op.unsqueeze(1) - ap.unsqueeze(2)  # [1, i, m, 2] = o_m - p_i
+        speed = av.norm(dim=-1)
+        heading = torch.atan2(av[..., 1], av[..., 0])
+        vf = consensus_velocity(ap, self.offsets.unsqueeze(0), self.consensus_gain, self.max_speed)
+        own = torch.cat([gp - ap, speed.unsqueeze(-1), heading.unsqueeze(-1), vf], -1)
+
+        m = op.shape[1]
+        rel = [rel_aa, rel_ao]
+        vel = [av.unsqueeze(1).expand(1, n, n, 2), ov.unsqueeze(1).expand(1, n, m, 2)]
+        dist = [rel_aa.norm(dim=-1).masked_fill(~self._not_self, math.inf), rel_ao.norm(dim=-1)]
+        kinds = [torch.full((n,), 1), torch.full((m,), 2)]
+        if self.sense_walls:
+            zero = torch.zeros_like(ap[..., 0])
+            bx, by = self.bound - ap[..., 0], self.bound - ap[..., 1]
+            nx, ny = -self.bound - ap[..., 0], -self.bound - ap[..., 1]
+            wall = torch.stack([torch.stack([bx, zero], -1), torch.stack([nx, zero], -1),
+                                torch.stack([zero, by], -1), torch.stack([zero, ny], -1)], 2)
+            rel.append(wall)
+            vel.append(torch.zeros_like(wall))
+            dist.append(torch.stack([bx.abs(), nx.abs(), by.abs(), ny.abs()], -1))
+            kinds.append(torch.full((4,), 4))
+        feat = torch.cat([torch.cat(rel, 2), torch.cat(vel, 2)], -1)  # [1, N, E, 4]
+        d = torch.cat(dist, 2)
+        d = d.masked_fill(d > self.sensing_radius, math.inf)
+        E = d.shape[-1]
+        k = min(K, E)
+        near_d, near_i = d.topk(k, dim=-1, largest=False, sorted=True)
+        count = torch.isfinite(near_d).sum(-1)
+        j = torch.arange(k)
+        src = (count.unsqueeze(-1) - 1 - j).clamp_min(0)
+        order = near_i.gather(-1, src)
+        valid = j < count.unsqueeze(-1)
+        ent = feat.gather(2, order.unsqueeze(-1).expand(1, n, k, 4)) * valid.unsqueeze(-1)
+        kind = torch.cat(kinds)[order] * valid
+        if k < K:
+            ent = torch.cat([ent, ent.new_zeros(1, n, K - k, 4)], 2)
+            kind = torch.cat([kind, kind.new_zeros(1, n, K - k)], 2)
+        return Observation(own[0, sel], ent[0, sel], count[0, sel], kind[0, sel])
+
+    def observe(
+        self,
+        position: ArrayLike,
+        velocity: ArrayLike,
+        goal: ArrayLike,
+        partner_positions: ArrayLike,
+        partner_velocities: ArrayLike,
+        obstacle_positions: ArrayLike | None = None,
+        obstacle_velocities: ArrayLike | None = None,
+    ) -> Observation:
+        """This robot's observation (a batch of one)."""
+        pos, vel = self._team(position, velocity, partner_positions, partner_velocities)
+        return self.observe_team(pos, vel, _t(goal, (2,)).view(1, 2), obstacle_positions, obstacle_velocities,
+                                 rows=[self.index])
+
+    def _team(self, position: ArrayLike, velocity: ArrayLike, partner_positions: ArrayLike,
+              partner_velocities: ArrayLike) -> tuple[torch.Tensor, torch.Tensor]:
+        n, i = self.num_agents, self.index
+        pp, pv = _t(partner_positions, (n - 1, 2)), _t(partner_velocities, (n - 1, 2))
+        pos = torch.cat([pp[:i], _t(position, (2,)).view(1, 2), pp[i:]])
+        vel = torch.cat([pv[:i], _t(velocity, (2,)).view(1, 2), pv[i:]])
+        return pos, vel
+
+    # ------------------------------------------------------------------ decisions
+    def decide(self, obs: Observation, headings: ArrayLike | float = 0.0) -> list[Command]:
+        """Run the policy on ``obs`` and turn each row's action into velocities and wheel speeds."""
+        logits, action = self.policy(obs.own.contiguous(), obs.entities.contiguous(), obs.entity_count)
+        rows = len(action)
+        yaws = np.broadcast_to(np.asarray(headings, dtype=np.float64), (rows,))
+        table = self.action_table_list
+        out = []
+        for r in range(rows):
+            a = int(action[r])
+            vx, vy = table[a]  # world frame, as FormationEnv.velocity_command (levels <= max_speed)
+            yaw = float(yaws[r])
+            c, s = math.cos(yaw), math.sin(yaw)
+            bx, by = c * vx + s * vy, -s * vx + c * vy  # rotate by -heading into the robot frame
+            omega = -self.yaw_gain * math.atan2(math.sin(yaw - self.yaw_ref), math.cos(yaw - self.yaw_ref))
+            wheels = wheel_speeds(bx, by, omega, self.half_length, self.half_width)
+            out.append(Command(action=a, velocity=(vx, vy), body_velocity=(bx, by, omega),
+                               wheel_speeds=tuple(float(w) for w in wheels),  # type: ignore[arg-type]
+                               logits=np.asarray(logits[r])))
+        return out
+
+    def act(
+        self,
+        position: ArrayLike,
+        velocity: ArrayLike,
+        goal: ArrayLike,
+        partner_positions: ArrayLike,
+        partner_velocities: ArrayLike,
+        obstacle_positions: ArrayLike | None = None,
+        obstacle_velocities: ArrayLike | None = None,
+        heading: float = 0.0,
+    ) -> Command:
+        """One decision for this robot from raw world positions and velocities (``heading``: its yaw, rad)."""
+        obs = self.observe(position, velocity, goal, partner_positions, partner_velocities,
+                           obstacle_positions, obstacle_velocities)
+        return self.decide(obs, heading)[0]
+
+    def act_team(
+        self,
+        team_positions: ArrayLike,
+        team_velocities: ArrayLike,
+        goals: ArrayLike,
+        obstacle_positions: ArrayLike | None = None,
+        obstacle_velocities: ArrayLike | None = None,
+        headings: ArrayLike | float = 0.0,
+    ) -> list[Command]:
+        """Decisions for all N robots in one batched policy call (a central computer driving the team)."""
+        obs = self.observe_team(team_positions, team_velocities, goals, obstacle_positions, obstacle_velocities)
+        return self.decide(obs, headings)

@@ -1,0 +1,112 @@
+"""mode=export: the ONNX and TorchScript files reproduce the live policy, LSTM included (issue 7)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+from formation import make_env
+from formation.env import ConfigError, build_env_config
+from formation.env.config import CONF_DIR
+from formation.export import export, live_logits, load_actor, onnx_ops, onnx_session, random_observations, run_onnx
+from formation.policies.learned import REPO_ROOT, LearnedPolicy
+
+torch.set_num_threads(1)
+# TorchScript is deprecated in torch 2.13 but still the second export format the issue asks for
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
+
+
+def _cfg(method: str, *extra: str) -> DictConfig:
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=[f"method={method}", "mode=export", *extra])
+    shipped = cfg.method.checkpoint
+    if not (shipped and ((REPO_ROOT / str(shipped)).is_file() or Path(str(shipped)).is_file())):
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = compose("config", overrides=[f"method={method}", "mode=export", "+export.random_init=true", *extra])
+    return cfg
+
+
+@pytest.fixture(scope="module", params=["ours", "mappo"])
+def exported(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """Run mode=export for the method (the shipped checkpoint if there is one, else a random network)."""
+    cfg = _cfg(request.param)
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
+    out = tmp_path_factory.mktemp(f"export_{request.param}")
+    paths = export(cfg, env_cfg, out)
+    actor, info = load_actor(cfg, env_cfg)  # the same network again (seeded when random)
+    return request.param, paths, actor, info
+
+
+def test_files_and_lstm(exported) -> None:  # type: ignore[no-untyped-def]
+    method, paths, actor, info = exported
+    for p in (paths.onnx, paths.torchscript, paths.meta):
+        assert p.is_file() and p.stat().st_size > 0
+    meta = json.loads(paths.meta.read_text())
+    assert meta["method"] == method and meta["max_entities"] == info["network"]["max_entities"]
+    assert meta["check"]["onnx_max_abs_logit_diff"] < 1e-4
+    ops = onnx_ops(paths.onnx)
+    graph = str(torch.jit.load(str(paths.torchscript)).inlined_graph)
+    if method == "ours":
+        hidden = info["network"]["encoder_hidden"]
+        assert "LSTM" in ops and "aten::lstm" in graph
+        # the LSTM's weights are in the file: the ONNX LSTM node's hidden_size is the network's
+        import onnx
+
+        node = next(n for n in onnx.load(str(paths.onnx)).graph.node if n.op_type == "LSTM")
+        assert next(a.i for a in node.attribute if a.name == "hidden_size") == hidden
+    else:
+        assert "LSTM" not in ops and "aten::lstm" not in graph
+
+
+@pytest.mark.parametrize("rows,k_factor", [(1, 1), (3, 1), (200, 1), (9, 2)])
+def test_outputs_equal_live_policy(exported, rows: int, k_factor: int) -> None:  # type: ignore[no-untyped-def]
+    """Random observations incl. a row with no entity and a row with all K slots (row 0 and 1)."""
+    _, paths, actor, info = exported
+    k = info["network"]["max_entities"] * k_factor
+    own, ent, count = random_observations(rows, k, torch.Generator().manual_seed(rows))
+    if rows >= 2:
+        assert int(count[0]) == 0 and int(count[1]) == k
+    live = LearnedPolicy(actor)
+    with torch.inference_mode():
+        want_logits = live_logits(actor, own, ent, count)
+        want = live.act({"own": own[:, None], "entities": ent[:, None], "entity_count": count[:, None]})[:, 0]
+        ts_logits, ts_action = torch.jit.load(str(paths.torchscript))(own, ent, count)
+    ox_logits, ox_action = run_onnx(onnx_session(paths.onnx), own, ent, count)
+    assert ox_logits.shape == (rows, 40) and ox_action.shape == (rows,) and ox_action.dtype == np.int64
+    assert torch.allclose(torch.from_numpy(ox_logits), want_logits, atol=1e-5, rtol=1e-5)
+    assert torch.allclose(ts_logits, want_logits, atol=1e-6, rtol=1e-6)
+    assert torch.equal(torch.from_numpy(ox_action), want) and torch.equal(ts_action, want)
+    assert torch.equal(want_logits.argmax(-1) if actor.frame == "world" else want, want)
+
+
+def test_equal_on_env_observations(exported) -> None:  # type: ignore[no-untyped-def]
+    """Observations of real worlds (agents, obstacles and walls in range) give the env policy's actions."""
+    _, paths, actor, info = exported
+    k = info["network"]["max_entities"]
+    env = make_env("dense", num_envs=8, seed=5, max_entities=k)
+    obs, _ = env.reset()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(10):
+        obs, *_ = env.step(torch.randint(0, 40, (8, 3), generator=gen))
+    want = LearnedPolicy(actor).act(obs).reshape(-1)
+    own, ent, count = obs["own"].reshape(-1, 6), obs["entities"].reshape(-1, k, 4), obs["entity_count"].reshape(-1)
+    _, ox_action = run_onnx(onnx_session(paths.onnx), own, ent, count)
+    assert torch.equal(torch.from_numpy(ox_action), want)
+
+
+def test_export_refuses_baselines_and_missing_checkpoint() -> None:
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=["method=straight", "mode=export"])
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
+    with pytest.raises(ConfigError):
+        load_actor(cfg, env_cfg)
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=["method=ours", "mode=export", "eval.checkpoint=/nonexistent/x.pt"])
+    with pytest.raises(FileNotFoundError, match="random_init"):
+        load_actor(cfg, env_cfg)

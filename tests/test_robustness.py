@@ -1,0 +1,89 @@
+"""Robustness suite: the nominal cell is the plain evaluation; the grid's outputs and their combination."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+from formation.env import build_env_config
+from formation.env.config import CONF_DIR
+from formation.evaluate import evaluate
+from formation.methods import make_method
+from formation.robustness import Cell, cell_env_config, combine, grid_cells, robustness, suite_config
+
+torch.set_num_threads(1)
+
+
+def _cfg(*overrides: str) -> DictConfig:
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("config", overrides=["mode=robustness", *overrides])
+
+
+def _baseline_available(name: str) -> bool:
+    try:
+        from formation.baselines import make_baseline  # noqa: F401
+
+        cfg = _cfg(f"method={name}", "scenario=sparse")
+        make_method(cfg, build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot))
+    except Exception:  # noqa: BLE001 - a baseline still being written counts as unavailable
+        return False
+    return True
+
+
+@pytest.mark.parametrize("method", ["straight", "orca_f"])
+def test_nominal_cell_reproduces_plain_evaluation(method: str, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    if method != "straight" and not _baseline_available(method):
+        pytest.skip(f"{method} not available")
+    episodes = 6 if method == "straight" else 3
+    cfg = _cfg(f"method={method}", "scenario=sparse", f"robustness.episodes={episodes}", "eval.num_envs=4",
+               "robustness.scenarios=[sparse]", "robustness.obs_noise=[0.0]", "robustness.action_delay=[0]",
+               "robustness.dynamics=[ideal]", "robustness.figure=false")
+    table = robustness(cfg, tmp_path)
+    assert len(table) == 1 and table.loc[0, "episodes"] == episodes
+    # the plain evaluation, exactly as run.py mode=eval builds it
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
+    plain = evaluate(make_method(cfg, env_cfg), env_cfg, episodes=episodes, seed=int(cfg.eval.seed),
+                     num_envs=int(cfg.eval.num_envs), progress=False).episodes
+    suite = pd.read_csv(tmp_path / "robustness_episodes.csv").set_index("episode")
+    suite = suite[plain.columns]
+    plain = pd.read_csv(pd.io.common.StringIO(plain.to_csv())).set_index("episode")  # same csv round trip
+    pd.testing.assert_frame_equal(suite, plain)
+    assert cell_env_config(cfg, Cell("sparse", "ideal", 0.0, 0)) == env_cfg
+
+
+def test_grid_and_outputs(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    cfg = _cfg("method=straight", "scenario=sparse", "robustness.episodes=2", "eval.num_envs=2",
+               "robustness.obs_noise=[0.0,0.1]", "robustness.action_delay=[0,2]")
+    rc = suite_config(cfg)
+    assert rc["scenarios"] == ["sparse", "arena"] and rc["dynamics"] == ["ideal", "mecanum"]
+    assert len(grid_cells(rc)) == 16
+    assert len(grid_cells({**rc, "grid": "axes"})) == 8  # nominal + one factor at a time, per scenario
+    c = cell_env_config(cfg, Cell("arena", "mecanum", 0.1, 2))
+    assert (c.scenario, c.dynamics, c.obs_noise_pos, c.obs_noise_vel, c.action_delay) == ("arena", "mecanum", 0.1,
+                                                                                          0.1, 2)
+    assert c.bound == 2.85 and c.robot is not None
+    table = robustness(cfg, tmp_path / "straight")
+    assert len(table) == 16
+    for name in ("robustness.csv", "robustness_episodes.csv", "robustness.md", "robustness.png"):
+        assert (tmp_path / "straight" / name).stat().st_size > 0
+    eps = pd.read_csv(tmp_path / "straight" / "robustness_episodes.csv")
+    assert len(eps) == 32
+    # the factors reach the world: each changes what happens in an episode
+    key = ["scenario", "episode"]
+    nominal = eps[(eps.dynamics == "ideal") & (eps.obs_noise_pos == 0) & (eps.action_delay == 0)].set_index(key)
+    metrics = ["path_length_m", "formation_error", "min_separation_m"]
+    for sel in (eps.dynamics == "mecanum", eps.obs_noise_pos > 0, eps.action_delay > 0):
+        other = eps[sel].groupby(key)[metrics].first()
+        assert float((other - nominal[metrics]).abs().max().max()) > 1e-6
+    # combination of several methods' folders
+    fake = pd.read_csv(tmp_path / "straight" / "robustness.csv").assign(method="ours")
+    (tmp_path / "ours").mkdir()
+    fake.to_csv(tmp_path / "ours" / "robustness.csv", index=False)
+    combined = combine([tmp_path], tmp_path / "all")
+    assert list(dict.fromkeys(combined["method"])) == ["ours", "straight"] and len(combined) == 32
+    md = (tmp_path / "all" / "robustness_combined.md").read_text()
+    assert "ours n=0.1" in md and "Sim-to-real summary" in md
+    assert (tmp_path / "all" / "robustness_combined.png").stat().st_size > 0

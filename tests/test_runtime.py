@@ -1,0 +1,124 @@
+"""formation.runtime: the on-robot observation equals the env's, and its actions equal the live policy's."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from formation import make_env
+from formation.env import FormationEnv
+from formation.export import export_actor, random_actor
+from formation.policies.learned import LearnedPolicy
+from formation.policies.models import network_spec
+from formation.robot import wheel_speeds
+from formation.runtime import FormationRuntime
+
+torch.set_num_threads(1)
+# TorchScript is deprecated in torch 2.13 but still the second export format the issue asks for
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
+K = 8
+SPEC = network_spec(
+    {"encoder": "lstm", "encoder_hidden": 32, "hidden_dims": [64, 64, 64], "critic_hidden_dims": [64, 64],
+     "relative_velocity": True, "frame": "goal"},
+    num_agents=3,
+    max_entities=K,
+)
+
+
+def _stepped_env(scenario: str, num_envs: int, seed: int, steps: int, **overrides: object) -> FormationEnv:
+    """An env a few random steps into its episodes (agents moving, some obstacles in range)."""
+    env = make_env(scenario, num_envs=num_envs, seed=seed, **overrides)
+    env.reset()
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        env.step(torch.randint(0, 40, (num_envs, env.num_agents), generator=gen))
+    return env
+
+
+def _world(env: FormationEnv, b: int) -> dict[str, torch.Tensor]:
+    active = env.obs_active[b]
+    return {"team_positions": env.agent_pos[b], "team_velocities": env.agent_vel[b], "goals": env.goal_pos[b],
+            "obstacle_positions": env.obs_pos[b][active], "obstacle_velocities": env.obs_vel[b][active]}
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, LearnedPolicy]:
+    actor = random_actor(SPEC, seed=7)
+    paths = export_actor(actor, tmp_path_factory.mktemp("runtime"), K, {"env": {"sensing_radius": 6.0}},
+                         check=False)
+    return paths.onnx, LearnedPolicy(actor)
+
+
+@pytest.mark.parametrize("scenario,overrides", [("dense", {}), ("arena", {}), ("dense", {"max_entities": 4})])
+def test_observation_equals_env(exported: tuple[Path, LearnedPolicy], scenario: str, overrides: dict) -> None:
+    env = _stepped_env(scenario, num_envs=6, seed=11, steps=15, **overrides)
+    obs = env._observe()
+    cfg = env.cfg
+    rt = FormationRuntime(exported[0], env.offsets[0], index=0, sensing_radius=cfg.sensing_radius,
+                          max_entities=cfg.max_entities, bound=cfg.bound, consensus_gain=cfg.consensus_gain,
+                          max_speed=cfg.max_speed)
+    assert int(obs["entity_count"].max()) > 0 and (env.agent_vel.norm(dim=-1) > 0).any()
+    for b in range(env.num_envs):
+        rt.set_offsets(env.offsets[b])
+        team = rt.observe_team(**_world(env, b))
+        assert torch.equal(team.own, obs["own"][b])
+        assert torch.equal(team.entity_count, obs["entity_count"][b])
+        assert torch.equal(team.entities, obs["entities"][b])
+        kind = obs["entity_kind"][b].clone()
+        kind[kind == 3] = 2  # the runtime does not tell static from dynamic obstacles
+        assert torch.equal(team.entity_kind, kind)
+        # one robot's view from its own state, its partners (in formation order) and the obstacles
+        for i in range(env.num_agents):
+            rt.index = i
+            w = _world(env, b)
+            others = [j for j in range(env.num_agents) if j != i]
+            one = rt.observe(w["team_positions"][i], w["team_velocities"][i], w["goals"][i],
+                             w["team_positions"][others], w["team_velocities"][others],
+                             w["obstacle_positions"], w["obstacle_velocities"])
+            assert torch.equal(one.own[0], obs["own"][b, i])
+            assert torch.equal(one.entities[0], obs["entities"][b, i])
+            assert int(one.entity_count[0]) == int(obs["entity_count"][b, i])
+
+
+def test_actions_equal_policy_in_env(exported: tuple[Path, LearnedPolicy]) -> None:
+    model, policy = exported
+    env = _stepped_env("dense", num_envs=6, seed=3, steps=20, max_entities=K)
+    want = policy.act(env.observation)  # [B, N] world action indices
+    rt = FormationRuntime(model, env.offsets[0], index=1)  # K, bound, ... from policy.json / env defaults
+    assert rt.max_entities == K
+    for b in range(env.num_envs):
+        rt.set_offsets(env.offsets[b])
+        w = _world(env, b)
+        heading = 0.3 * b - 0.7
+        cmds = rt.act_team(**w, headings=heading)
+        assert [c.action for c in cmds] == want[b].tolist()
+        i = 1
+        others = [0, 2]
+        one = rt.act(w["team_positions"][i], w["team_velocities"][i], w["goals"][i], w["team_positions"][others],
+                     w["team_velocities"][others], w["obstacle_positions"], w["obstacle_velocities"], heading=heading)
+        assert one.action == int(want[b, i])
+        # velocity command is the env's, rotated into the robot frame for the wheels
+        v = env.velocity_command(want)[b, i]
+        assert one.velocity == pytest.approx((float(v[0]), float(v[1])), abs=1e-7)
+        c, s = math.cos(heading), math.sin(heading)
+        bx, by = c * float(v[0]) + s * float(v[1]), -s * float(v[0]) + c * float(v[1])
+        assert one.body_velocity == pytest.approx((bx, by, 0.0), abs=1e-6)
+        assert one.wheel_speeds == pytest.approx(wheel_speeds(bx, by, 0.0, 0.1, 0.1), abs=1e-6)
+    # TorchScript backend gives the same decisions
+    ts = FormationRuntime(model.with_suffix(".pt"), env.offsets[0], index=1)
+    ts.set_offsets(env.offsets[2])
+    assert [c.action for c in ts.act_team(**_world(env, 2))] == want[2].tolist()
+
+
+def test_wheel_speeds_follow_heading(exported: tuple[Path, LearnedPolicy]) -> None:
+    """A robot turned by 90 degrees drives a world +x command as robot-frame -y (sideways)."""
+    rt = FormationRuntime(exported[0], [[1.0, 0.0], [-0.5, 0.87], [-0.5, -0.87]], index=0)
+    obs = rt.observe([0.0, 0.0], [0.0, 0.0], [5.0, 0.0], [[-1.5, 0.87], [-1.5, -0.87]], [[0, 0], [0, 0]])
+    cmd = rt.decide(obs, math.pi / 2)[0]
+    vx, vy = cmd.velocity
+    assert cmd.body_velocity[0] == pytest.approx(vy, abs=1e-6)
+    assert cmd.body_velocity[1] == pytest.approx(-vx, abs=1e-6)
+    assert sum(cmd.wheel_speeds) / 4 == pytest.approx(cmd.body_velocity[0], abs=1e-6)
