@@ -25,8 +25,18 @@ def _run(cfg: DictConfig) -> None:
         from formation.methods import make_method
 
         policy = make_method(cfg, env_cfg)
-        result = evaluate(policy, env_cfg, episodes=int(cfg.eval.episodes), seed=int(cfg.eval.seed),
-                          num_envs=int(cfg.eval.num_envs), record=int(cfg.eval.record), device=cfg.device)
+        live = None
+        if cfg.viewer.live:
+            from dashboards.live import LiveView
+
+            live = LiveView(int(cfg.viewer.port), host=str(cfg.viewer.host))
+        try:
+            result = evaluate(policy, env_cfg, episodes=int(cfg.eval.episodes), seed=int(cfg.eval.seed),
+                              num_envs=int(cfg.eval.num_envs), record=int(cfg.eval.record), device=cfg.device,
+                              live=live)
+        finally:
+            if live is not None:
+                live.close()
         s = write_results(result, out_dir, cfg.method.name, cfg.scenario.name, int(cfg.eval.seed), env_cfg,
                           figure=bool(cfg.eval.figure))
         lo, hi = s["success_ci95"]

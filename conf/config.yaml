@@ -14,6 +14,10 @@ defaults:
 mode: eval          # eval | train | export | robustness
 seed: 0             # training seed (evaluation uses eval.seed)
 device: cpu
+viewer:
+  live: false       # stream world 0 and the success chart to a browser while training/evaluating
+  host: 127.0.0.1   # localhost only unless told otherwise
+  port: 8081
 threads: 1          # torch threads; 2 only on an otherwise idle machine (PERF-NOTES)
 
 hydra:

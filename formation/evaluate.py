@@ -43,9 +43,11 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
 
 
 def evaluate(policy: Policy, env_cfg: EnvConfig, episodes: int = 100, seed: int = 0, num_envs: int = 100,
-             record: int = 0, device: str = "cpu", progress: bool = True, env: FormationEnv | None = None
-             ) -> EvalResult:
-    """Run `policy` on episodes 0..episodes-1 of `seed`; each episode is counted once, whatever the batch."""
+             record: int = 0, device: str = "cpu", progress: bool = True, env: FormationEnv | None = None,
+             live: Any = None) -> EvalResult:
+    """Run `policy` on episodes 0..episodes-1 of `seed`; each episode is counted once, whatever the batch.
+
+    `live`, a dashboards.live.LiveView, gets world 0 every step and the running success rate (never blocks)."""
     if episodes < 1:
         raise ValueError(f"eval.episodes={episodes}: must be >= 1")
     B = min(num_envs, episodes)
@@ -75,9 +77,12 @@ def evaluate(policy: Policy, env_cfg: EnvConfig, episodes: int = 100, seed: int 
             actions = policy.act(obs)
             obs, _, _, _, info = env.step(actions)
             done = info["done"]
-            live = ~done
+            if live is not None:
+                live.push_frame(env.agent_pos[0], env.obs_pos[0], env.obs_static[0], env.goal_pos[0],
+                                obstacle_active=env.obs_active[0])
+            running = ~done
             if record:
-                snap(ids_before[live], all_rows[live], env.agent_pos, env.agent_vel, env.obs_pos, env.obs_vel)
+                snap(ids_before[running], all_rows[running], env.agent_pos, env.agent_vel, env.obs_pos, env.obs_vel)
             if done.any():
                 fs = info["final_state"]
                 idx = fs["index"]
@@ -97,6 +102,8 @@ def evaluate(policy: Policy, env_cfg: EnvConfig, episodes: int = 100, seed: int 
                         rows[k] = {key: ep[key][r].item() for key in METRIC_KEYS} | {
                             "cause": CAUSES[int(ep["cause"][r])]}
                         bar.update(1)
+                if live is not None and rows:
+                    live.push_metrics(len(rows), 0.0, sum(r["success"] for r in rows.values()) / len(rows))
                 policy.reset(done)
     bar.close()
     wall = time.perf_counter() - t0
