@@ -22,9 +22,10 @@ def _run(cfg: DictConfig) -> None:
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
     if cfg.mode == "eval":
         from formation.evaluate import evaluate, write_results
-        from formation.methods import make_method
+        from formation.methods import env_for_method, make_method
 
         policy = make_method(cfg, env_cfg)
+        env_cfg = env_for_method(policy, env_cfg)
         live = None
         if cfg.viewer.live:
             from dashboards.live import LiveView

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
@@ -10,6 +11,15 @@ from formation.env import ConfigError, EnvConfig
 from formation.policies.base import Policy
 
 LEARNED = ("ours", "mappo")
+
+
+def env_for_method(policy: Policy, env_cfg: EnvConfig) -> EnvConfig:
+    """The world a method is evaluated in: a learned policy sees as many entity slots as it was trained on
+    (K is part of its observation); everything else, the episodes included, is unchanged."""
+    k = getattr(policy, "max_entities", None)
+    if k is not None and k != env_cfg.max_entities:
+        return dataclasses.replace(env_cfg, max_entities=int(k))
+    return env_cfg
 
 
 def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:

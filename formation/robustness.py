@@ -125,10 +125,11 @@ def cell_env_config(cfg: DictConfig, cell: Cell) -> EnvConfig:
 def run_cell(cfg: DictConfig, cell: Cell, episodes: int, seed: int, num_envs: int) -> tuple[pd.DataFrame, float]:
     """Evaluate cfg's method in one cell; per-episode results (as evaluate returns them) and wall time."""
     from formation.evaluate import evaluate
-    from formation.methods import make_method
+    from formation.methods import env_for_method, make_method
 
     env_cfg = cell_env_config(cfg, cell)
     policy = make_method(cfg, env_cfg)  # per cell: baselines read radii and dt from the world
+    env_cfg = env_for_method(policy, env_cfg)  # a learned policy keeps the K it was trained with
     result = evaluate(policy, env_cfg, episodes=episodes, seed=seed, num_envs=num_envs, record=0,
                       device=str(cfg.device), progress=False)
     return result.episodes, result.wall_time_s

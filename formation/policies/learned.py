@@ -107,6 +107,8 @@ def load_learned_policy(
     actor = build_actor(spec)
     actor.load_state_dict(ckpt["actor_state_dict"])
     actor.to(device)
-    return LearnedPolicy(
+    policy = LearnedPolicy(
         actor, greedy=True if greedy is None else greedy, name=name or str(ckpt.get("method"))
     )
+    policy.max_entities = int(spec["max_entities"])  # evaluation gives the policy the K it was trained with
+    return policy
