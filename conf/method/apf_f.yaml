@@ -2,4 +2,12 @@ name: apf_f
 kind: baseline
 goal_gain: 1.0
 formation_gain: 1.0
+agent_gain: 0.2
+agent_influence: 0.5
+dynamic_gain: 1.0
+dynamic_influence: 1.5
+static_gain: 1.0
 static_influence: 1.5
+wall_gain: 1.0
+wall_influence: 1.0
+min_gap: 0.05

@@ -1,0 +1,130 @@
+"""ORCA-F and APF-F on constructed cases in the real environment."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+from formation import make_env
+from formation.baselines import make_baseline
+from formation.baselines.apf_f import ApfFPolicy, repulsion
+from formation.env import CAUSES, FormationEnv
+from formation.env.geometry import formation_error
+from formation.env.spawn import FAR
+from formation.policies.base import Policy
+
+CONF = OmegaConf.load
+METHOD_DIR = Path(__file__).resolve().parents[1] / "conf" / "method"
+
+
+def method_cfg(name: str, **over) -> dict:
+    cfg = OmegaConf.to_container(CONF(METHOD_DIR / f"{name}.yaml"))
+    cfg.update(over)
+    return cfg
+
+
+def world(num_agents: int = 3, **kw) -> FormationEnv:
+    env = make_env("empty", num_envs=1, seed=0, num_agents=num_agents, max_dynamic=2, max_static=2, **kw)
+    env.reset()
+    return env
+
+
+def place(env: FormationEnv, agents, goals, dynamic=(), static=()) -> dict:
+    """Put agents, goals and obstacles at given places in world 0; returns the fresh observation."""
+    env.agent_pos[0] = torch.tensor(agents, dtype=torch.float32)
+    env.agent_vel[0] = 0.0
+    env.goal_pos[0] = torch.tensor(goals, dtype=torch.float32)
+    env.offsets[0] = env.goal_pos[0] - env.goal_pos[0].mean(0)
+    env._prev_goal_dist = (env.goal_pos - env.agent_pos).norm(dim=-1)
+    env.obs_pos[0], env.obs_vel[0], env.obs_active[0] = FAR, 0.0, False
+    for j, (p, v) in enumerate(dynamic):
+        env.obs_pos[0, j], env.obs_vel[0, j], env.obs_active[0, j] = torch.tensor(p), torch.tensor(v), True
+    for j, p in enumerate(static):
+        s = env.cfg.max_dynamic + j
+        env.obs_pos[0, s], env.obs_active[0, s] = torch.tensor(p), True
+    env._obs = env._observe()
+    return env._obs
+
+
+def run(env: FormationEnv, policy: Policy, obs: dict, steps: int = 600) -> tuple[str, float]:
+    """Step world 0 until its episode ends; returns (cause, minimum body gap seen)."""
+    for _ in range(steps):
+        obs, _, _, _, info = env.step(policy.act(obs))
+        if bool(info["done"][0]):
+            ep = info["episode"]
+            return CAUSES[int(ep["cause"][0])], float(ep["min_separation_m"][0])
+    raise AssertionError("episode did not end")
+
+
+TRI = [[-6.0, 0.0], [-7.7320508, 1.0], [-7.7320508, -1.0]]  # 2 m sides, agent 0 in front (+x)
+TRI_GOAL = [[p[0] + 12.0, p[1]] for p in TRI]
+
+
+def test_orca_f_passes_static_obstacle_straight_ahead() -> None:
+    env = world()
+    obs = place(env, TRI, TRI_GOAL, static=[(0.0, 0.0)])  # on agent 0's straight line, half way
+    cause, gap = run(env, make_baseline("orca_f", method_cfg("orca_f"), env.cfg), obs)
+    assert cause == "success" and gap > 0.0
+
+
+def test_orca_f_passes_dynamic_obstacle_head_on() -> None:
+    env = world()
+    obs = place(env, TRI, TRI_GOAL, dynamic=[((6.0, 0.0), (-1.0, 0.0))])
+    cause, gap = run(env, make_baseline("orca_f", method_cfg("orca_f"), env.cfg), obs)
+    assert cause == "success" and gap > 0.0
+
+
+def test_apf_f_passes_static_obstacle_ahead() -> None:
+    # Slightly off the axis: exactly on it, attraction and repulsion are collinear (APF's local minimum).
+    env = world()
+    obs = place(env, TRI, TRI_GOAL, static=[(0.0, 0.3)])
+    cause, gap = run(env, make_baseline("apf_f", method_cfg("apf_f"), env.cfg), obs)
+    assert cause == "success" and gap > 0.0
+
+
+def test_two_agents_swapping_places_do_not_collide() -> None:
+    for name, lateral in (("orca_f", 0.0), ("apf_f", 0.2)):
+        env = world(num_agents=2)
+        start = [[-4.0, lateral / 2], [4.0, -lateral / 2]]
+        obs = place(env, start, start[::-1])
+        policy = make_baseline(name, method_cfg(name, formation_gain=0.0), env.cfg)
+        cause, gap = run(env, policy, obs)
+        assert cause == "success" and gap > 0.0, (name, cause, gap)
+
+
+def test_formation_term_restores_perturbed_triangle() -> None:
+    for name in ("orca_f", "apf_f"):
+        env = world()
+        perturbed = [list(p) for p in TRI]
+        perturbed[1][1] += 0.5  # one vertex 0.5 m off its place
+        obs = place(env, perturbed, TRI_GOAL)
+        f0 = float(formation_error(env.agent_pos, env.desired_laplacian)[0])
+        policy = make_baseline(name, method_cfg(name, goal_gain=0.0), env.cfg)  # formation term only
+        for _ in range(50):
+            obs, *_ = env.step(policy.act(obs))
+        f1 = float(formation_error(env.agent_pos, env.desired_laplacian)[0])
+        assert f0 > 0.02 and f1 < 0.01 * f0, (name, f0, f1)
+
+
+def test_apf_repulsion_zero_outside_influence_distance() -> None:
+    rel = torch.tensor([[1.0, 0.0]])
+    gain, influence = torch.tensor([2.0]), torch.tensor([1.5])
+    for gap in (1.5, 1.5001, 3.0, 100.0):
+        assert torch.equal(repulsion(rel, torch.tensor([gap]), gain, influence), torch.zeros(1, 2))
+    inside = repulsion(rel, torch.tensor([1.0]), gain, influence)
+    assert inside[0, 0] < 0 and inside[0, 1] == 0  # pushes away from the entity
+    near_edge = repulsion(rel, torch.tensor([1.4999]), gain, influence)
+    assert near_edge.norm() < 1e-3  # continuous at the influence distance
+
+    # In the policy: an obstacle just beyond the influence distance changes nothing.
+    env = world()
+    cfg = method_cfg("apf_f")
+    policy = ApfFPolicy(cfg, env.cfg)
+    reach = cfg["static_influence"] + env.cfg.agent_radius + env.cfg.obstacle_radius
+    base = policy.act(place(env, TRI, TRI_GOAL))
+    far = policy.act(place(env, TRI, TRI_GOAL, static=[(TRI[0][0] + reach + 0.01, 0.0)]))
+    near = policy.act(place(env, TRI, TRI_GOAL, static=[(TRI[0][0] + reach - 0.3, 0.0)]))
+    assert torch.equal(base, far)
+    assert not torch.allclose(base[0, 0], near[0, 0])
