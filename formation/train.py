@@ -173,8 +173,12 @@ class FormationRunner(OnPolicyRunner):
         stop_flag: list[bool] | None = None,
         elapsed_before: float = 0.0,
         actor_frozen_until: int = 0,
+        live: Any = None,
     ) -> int:
-        """Run iterations ``current_learning_iteration .. total_iterations - 1``; returns the count done."""
+        """Run iterations ``current_learning_iteration .. total_iterations - 1``; returns the count done.
+
+        ``live`` (a dashboards.live.LiveView) gets world 0 every step and reward/success every iteration;
+        its calls never block (frames are dropped when no browser keeps up)."""
         env, alg = self.env, self.alg
         stats = _EpisodeStats(env.num_worlds)
         obs = env.get_observations().to(self.device)
@@ -201,6 +205,10 @@ class FormationRunner(OnPolicyRunner):
                         alg.process_env_step(obs, rewards, dones, extras)
                         done, success = stats.add(env.last_reward, env.last_info)
                         curriculum.record(done, success)
+                        if live is not None:
+                            w = env.env
+                            live.push_frame(w.agent_pos[0], w.obs_pos[0], w.obs_static[0], w.goal_pos[0],
+                                            obstacle_active=w.obs_active[0])
                     t1 = time.time()
                     alg.compute_returns(obs)
                 frozen = copy.deepcopy(alg._raw_actor.state_dict()) if it < actor_frozen_until else None
@@ -244,6 +252,8 @@ class FormationRunner(OnPolicyRunner):
                     )
                 stats.clear()
                 sr = row["Episode/success_rate"]
+                if live is not None:
+                    live.push_metrics(it + 1, row["Train/mean_episode_reward"], sr)
                 bar.set_postfix_str(
                     f"stage {curriculum.stage}/{len(curriculum.stages) - 1} {curriculum.counts()} "
                     f"succ {sr:.2f} stage-succ {curriculum.success_rate:.2f} "
@@ -437,6 +447,11 @@ def train(cfg: DictConfig) -> Path:
 
     old = signal.signal(signal.SIGTERM, _on_signal) if _main_thread() else None
     total = int(tc["iterations"])
+    live = None
+    if OmegaConf.select(cfg, "viewer.live", default=False):
+        from dashboards.live import LiveView
+
+        live = LiveView(int(cfg.viewer.port), host=str(cfg.viewer.host))
     try:
         if runner.current_learning_iteration >= total:
             print(f"already at iteration {runner.current_learning_iteration} >= train.iterations={total}")
@@ -454,9 +469,12 @@ def train(cfg: DictConfig) -> Path:
             stop_flag=stop_flag,
             elapsed_before=elapsed_before,
             actor_frozen_until=frozen_until,
+            live=live,
         )
     finally:
         writer.close()
+        if live is not None:
+            live.close()
         if old is not None:
             signal.signal(signal.SIGTERM, old)
     path = out_dir / "last.pt"

@@ -140,3 +140,14 @@ def test_warm_start_from_orca_demonstrations(tmp_path: Path) -> None:
     # iteration 1 was critic warm-up (actor kept), iteration 2 changed the actor
     changed = any(not torch.equal(t, last["actor_state_dict"][k]) for k, t in bc["actor_state_dict"].items())
     assert changed
+
+
+def test_training_with_live_view_and_no_browser(tmp_path):
+    """viewer.live=true must not crash or block training when nobody is watching."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    path = train(_cfg(tmp_path, "train.iterations=2", "viewer.live=true", f"viewer.port={port}"))
+    assert load_checkpoint(path)["iteration"] == 2
