@@ -102,7 +102,7 @@ def test_formation_term_restores_perturbed_triangle() -> None:
         obs = place(env, perturbed, TRI_GOAL)
         f0 = float(formation_error(env.agent_pos, env.desired_laplacian)[0])
         policy = make_baseline(name, method_cfg(name, goal_gain=0.0), env.cfg)  # formation term only
-        for _ in range(50):
+        for _ in range(200):  # 20 s: v_f decays the error at formation_gain * k_f * N per second
             obs, *_ = env.step(policy.act(obs))
         f1 = float(formation_error(env.agent_pos, env.desired_laplacian)[0])
         assert f0 > 0.02 and f1 < 0.01 * f0, (name, f0, f1)
