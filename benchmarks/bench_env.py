@@ -17,8 +17,11 @@ import torch
 from formation import make_env
 
 
-def bench_formation(scenario: str, B: int, steps: int) -> float:
-    env = make_env(scenario, num_envs=B, seed=0)
+def bench_formation(scenario: str, B: int, steps: int, resets: bool = True) -> float:
+    # Without resets (collisions do not end episodes, no time limit) the step alone is measured; with
+    # random actions in dense most episodes end within a few dozen steps, so spawning weighs heavily.
+    extra = {} if resets else {"terminate_on_collision": False, "max_steps": 10**9}
+    env = make_env(scenario, num_envs=B, seed=0, **extra)
     env.reset()
     acts = torch.randint(0, 40, (steps + 10, B, env.num_agents))
     for t in range(10):
@@ -62,10 +65,11 @@ def main() -> None:
     for B in (int(x) for x in args.sizes.split(",")):
         steps = max(20, args.steps if B > 1 else args.steps * 5)
         ours = bench_formation(args.scenario, B, steps)
+        bare = bench_formation(args.scenario, B, steps, resets=False)
         vm = bench_vmas(B, steps)
         vm_s = "-" if vm is None else f"{vm:,.0f}"
         ratio = "-" if vm is None else f"{ours / vm:.2f}x"
-        print(f"| {B} | {ours:,.0f} | {3 * ours:,.0f} | {vm_s} | {ratio} |", flush=True)
+        print(f"| {B} | {ours:,.0f} | {3 * ours:,.0f} | {bare:,.0f} | {vm_s} | {ratio} |", flush=True)
 
 
 if __name__ == "__main__":
