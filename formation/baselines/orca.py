@@ -265,37 +265,43 @@ def _det_t(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _lp1_batched(
-    P: torch.Tensor, D: torch.Tensor, valid: torch.Tensor, i: int, radius: float,
-    opt: torch.Tensor, direction_opt: bool,
+def _lp1_all(
+    P: torch.Tensor, D: torch.Tensor, valid: torch.Tensor, radius: float, opt: torch.Tensor,
+    direction_opt: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """linearProgram1 on line i for every row at once. Returns (result [R,2], feasible [R])."""
-    p, d = P[:, i], D[:, i]
-    dot = (p * d).sum(-1)
-    discriminant = dot * dot + radius * radius - (p * p).sum(-1)
-    feasible = discriminant >= 0.0
+    """linearProgram1 on every line i (bounded by the valid lines j < i) of every row at once.
+
+    lp1's answer for line i depends only on lines 0..i and ``opt``, not on lp2's running result, so all of
+    them are computed up front ([R, L, L] pairwise terms); lp2 then only scans. Returns (result [R,L,2],
+    feasible [R,L]).
+    """
+    L = valid.shape[1]
+    px, py, dx, dy = P[..., 0], P[..., 1], D[..., 0], D[..., 1]
+    dot = px * dx + py * dy
+    discriminant = dot * dot + radius * radius - (px * px + py * py)
+    feasible = discriminant >= 0.0  # else the speed circle fully invalidates line i
     sqrt_disc = discriminant.clamp_min(0.0).sqrt()
     t_left, t_right = -dot - sqrt_disc, -dot + sqrt_disc
-    if i > 0:
-        q, e, vj = P[:, :i], D[:, :i], valid[:, :i]
-        denominator = _det_t(d[:, None], e)
-        numerator = _det_t(e, p[:, None] - q)
-        parallel = denominator.abs() <= RVO_EPSILON
-        feasible = feasible & ~(vj & parallel & (numerator < 0.0)).any(1)
-        t = numerator / torch.where(parallel, torch.ones_like(denominator), denominator)
-        bounds_right = vj & ~parallel & (denominator >= 0.0)
-        bounds_left = vj & ~parallel & (denominator < 0.0)
-        inf = torch.full_like(t, math.inf)
-        t_right = torch.minimum(t_right, torch.where(bounds_right, t, inf).amin(1))
-        t_left = torch.maximum(t_left, torch.where(bounds_left, t, -inf).amax(1))
-        # RVO2 stops at the first j with t_left > t_right; min/max are monotone, so the end test agrees.
-        feasible = feasible & (t_left <= t_right)
+
+    # [R, i, j]: denominator det(d_i, d_j), numerator det(d_j, p_i - p_j), for the valid j < i.
+    denominator = dx[:, :, None] * dy[:, None, :] - dy[:, :, None] * dx[:, None, :]
+    numerator = dx[:, None, :] * (py[:, :, None] - py[:, None, :]) - dy[:, None, :] * (px[:, :, None] - px[:, None, :])
+    earlier = torch.ones(L, L, dtype=torch.bool, device=P.device).tril(-1) & valid[:, None, :]
+    parallel = denominator.abs() <= RVO_EPSILON
+    feasible = feasible & ~(earlier & parallel & (numerator < 0.0)).any(-1)  # parallel, wrong side
+    t = numerator / torch.where(parallel, torch.ones_like(denominator), denominator)
+    inf = torch.full_like(t, math.inf)
+    t_right = torch.minimum(t_right, torch.where(earlier & ~parallel & (denominator >= 0.0), t, inf).amin(-1))
+    t_left = torch.maximum(t_left, torch.where(earlier & ~parallel & (denominator < 0.0), t, -inf).amax(-1))
+    # RVO2 stops at the first j with t_left > t_right; min/max are monotone, so the end test agrees.
+    feasible = feasible & (t_left <= t_right)
+
     if direction_opt:
-        t = torch.where((opt * d).sum(-1) > 0.0, t_right, t_left)
+        t = torch.where((opt[:, None] * D).sum(-1) > 0.0, t_right, t_left)
     else:
-        t = ((opt - p) * d).sum(-1)
+        t = ((opt[:, None] - P) * D).sum(-1)
         t = torch.where(t < t_left, t_left, torch.where(t > t_right, t_right, t))
-    return p + t[:, None] * d, feasible
+    return P + t[..., None] * D, feasible
 
 
 def _lp2_batched(
@@ -311,14 +317,16 @@ def _lp2_batched(
         scale = torch.where(norm_sq > radius * radius, radius / norm_sq.clamp_min(1e-30).sqrt(), 1.0)
         result = opt * scale
     fail = torch.full((R,), L, dtype=torch.long, device=P.device)
+    if L == 0:
+        return fail, result
+    on_line, feasible = _lp1_all(P, D, valid, radius, opt, direction_opt)
     running = torch.ones(R, dtype=torch.bool, device=P.device)
     for i in range(L):
         violated = running & valid[:, i] & (_det_t(D[:, i], P[:, i] - result) > 0.0)
         if not bool(violated.any()):
             continue
-        new, feasible = _lp1_batched(P, D, valid, i, radius, opt, direction_opt)
-        result = torch.where((violated & feasible)[:, None], new, result)
-        failed = violated & ~feasible
+        result = torch.where((violated & feasible[:, i])[:, None], on_line[:, i], result)
+        failed = violated & ~feasible[:, i]
         fail = torch.where(failed, i, fail)
         running = running & ~failed
     return fail, result

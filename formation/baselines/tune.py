@@ -1,0 +1,93 @@
+"""Tuning runs for the baselines (docs/baselines.md): score one gain setting on training seeds.
+
+    python -m formation.baselines.tune orca_f --seeds 1000,1001,1002 --cfg '{"formation_gain": 0.5}'
+
+Loads conf/method/<name>.yaml, applies the JSON overrides, runs `make_env(scenario, num_envs=episodes,
+seed=seed)` until every world has finished one episode and counts only each world's first episode (so the
+episodes are 0..episodes-1 of the seed, as in the evaluation). Seeds >= 1000 are training seeds; the
+evaluation seed 0 is refused unless --allow-eval-seed is given. One JSON line per (seed, scenario).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import OmegaConf
+
+from formation import make_env
+from formation.baselines import make_baseline
+from formation.env import CAUSES
+
+CONF_METHOD = Path(__file__).resolve().parents[2] / "conf" / "method"
+
+
+def method_config(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """conf/method/<name>.yaml as a dict, with overrides applied."""
+    cfg: dict[str, Any] = OmegaConf.to_container(OmegaConf.load(CONF_METHOD / f"{name}.yaml"))  # type: ignore
+    cfg.update(overrides or {})
+    return cfg
+
+
+@torch.no_grad()
+def score(name: str, cfg: dict[str, Any], scenario: str, seed: int, episodes: int = 100) -> dict[str, Any]:
+    """Outcome counts, mean time to goal of the successes, mean formation error, and timings."""
+    env = make_env(scenario, num_envs=episodes, seed=seed)
+    obs, _ = env.reset(seed=seed)
+    policy = make_baseline(name, cfg, env.cfg)
+    policy.reset(None)
+    finished = torch.zeros(episodes, dtype=torch.bool)
+    cause = torch.full((episodes,), -1, dtype=torch.long)
+    time_s, f_err = torch.zeros(episodes), torch.zeros(episodes)
+    t_policy = t_env = 0.0
+    steps = 0
+    while not bool(finished.all()):
+        t0 = time.perf_counter()
+        action = policy.act(obs)
+        t1 = time.perf_counter()
+        obs, _, _, _, info = env.step(action)
+        t_policy, t_env, steps = t_policy + t1 - t0, t_env + time.perf_counter() - t1, steps + 1
+        new = info["done"] & ~finished
+        if bool(new.any()):
+            ep = info["episode"]
+            cause[new], time_s[new], f_err[new] = ep["cause"][new], ep["time_s"][new], ep["formation_error"][new]
+            finished |= new
+        policy.reset(info["done"])
+    success = cause == CAUSES.index("success")
+    out: dict[str, Any] = {c: int((cause == i).sum()) for i, c in enumerate(CAUSES)}
+    out["time_s"] = float(time_s[success].mean()) if bool(success.any()) else math.nan
+    out["formation_error"] = round(float(f_err.mean()), 4)
+    out.update(steps=steps, policy_s=round(t_policy, 2), env_s=round(t_env, 2))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("name", choices=["orca_f", "apf_f"])
+    ap.add_argument("--seeds", default="1000", help="comma-separated training seeds (>= 1000)")
+    ap.add_argument("--scenarios", default="sparse,medium,dense")
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--cfg", default="{}", help="JSON overrides of conf/method/<name>.yaml")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--allow-eval-seed", action="store_true", help="permit seeds < 1000 (evaluation seeds)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    if any(s < 1000 for s in seeds) and not args.allow_eval_seed:
+        ap.error("seeds below 1000 are evaluation seeds; tune on training seeds (>= 1000)")
+    overrides = json.loads(args.cfg)
+    cfg = method_config(args.name, overrides)
+    for seed in seeds:
+        for scenario in args.scenarios.split(","):
+            row = {"method": args.name, "overrides": overrides, "seed": seed, "scenario": scenario}
+            row.update(score(args.name, cfg, scenario, seed, args.episodes))
+            print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
