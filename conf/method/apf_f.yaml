@@ -12,7 +12,7 @@ goal_gain: 1.0          # 1/s, attraction gain * (slot - p) saturated at max_spe
 formation_gain: 0.25    # weight of the consensus velocity v_f; of {0.25, 0.5, 1.0}, 0.25 scored best
                         # (1.0: -7 points in dense, from deadlocks of the formation term), 0 would drop the "F"
 dynamic_gain: 0.05      # m^3/s, repulsion gain for dynamic obstacles; grid 0.05-2.0: larger gains freeze the
-                        # formation in front of obstacles (timeouts 30-68 % in dense at >= 0.5)
+                        # formation in front of obstacles (timeouts 35-68 % in dense at >= 0.5)
 dynamic_influence: 1.5  # m of body gap; grid 0.5-2.0, flat between 0.75 and 1.5 at this gain
 static_gain: 0.05       # m^3/s, the same field for static obstacles (tuned together with the dynamic one)
 static_influence: 1.5   # m of body gap
