@@ -2,4 +2,4 @@
 name: mappo
 kind: learned
 encoder: nearest
-checkpoint: null          # shipped policy (set once trained); eval.checkpoint overrides
+checkpoint: formation/policies/shipped/mappo.pt   # shipped policy (docs/training.md); eval.checkpoint overrides

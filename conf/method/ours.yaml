@@ -2,4 +2,4 @@
 name: ours
 kind: learned
 encoder: lstm
-checkpoint: null          # shipped policy (set once trained); eval.checkpoint overrides
+checkpoint: formation/policies/shipped/ours.pt   # shipped policy (docs/training.md); eval.checkpoint overrides
