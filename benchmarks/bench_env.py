@@ -60,8 +60,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} thread(s), scenario {args.scenario}, {args.steps} steps")
-    print("| B | formation steps/s | formation agent-steps/s | VMAS navigation steps/s | ratio |")
-    print("| --- | --- | --- | --- | --- |")
+    print("| B | formation steps/s | formation agent-steps/s | formation steps/s without resets "
+          "| VMAS navigation steps/s | ratio |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for B in (int(x) for x in args.sizes.split(",")):
         steps = max(20, args.steps if B > 1 else args.steps * 5)
         ours = bench_formation(args.scenario, B, steps)

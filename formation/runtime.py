@@ -13,9 +13,9 @@ positions and velocities it has from motion capture::
     cmd.body_velocity   # (V_x, V_y, omega) robot frame
     cmd.wheel_speeds    # (V_A, V_B, V_C, V_D), m/s, SPEC 11 order (formation.robot.wheel_speeds)
 
-The observation is built with the same tensor operations as :meth:`FormationEnv._observe` (float32,
-same candidate order, same ``topk``), so for the same world state it is identical to the
-environment's (tests/test_runtime.py checks this bit for bit): own features ``[g_x, g_y, speed,
+The observation is built by the environment's own function (:func:`formation.env.observation.observe`),
+so for the same world state it is identical to the environment's (tests/test_runtime.py checks this bit
+for bit): own features ``[g_x, g_y, speed,
 heading, v_fx, v_fy]`` with the consensus velocity from the partners' positions and the formation
 offsets, and the sensed entities (partners, obstacles, nearest wall points) within the sensing radius,
 the K nearest, sorted far to near, zero padded. Velocities are what the env calls velocity: the
@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from formation.env.geometry import consensus_velocity
+from formation.env.observation import Sensing, observe
 from formation.robot import DEFAULT_CONFIG, wheel_speeds
 
 ArrayLike = Sequence[float] | Sequence[Sequence[float]] | np.ndarray | torch.Tensor
@@ -191,7 +191,6 @@ class FormationRuntime:
         if not 0 <= index < self.num_agents:
             raise ValueError(f"index={index} outside 0..{self.num_agents - 1}")
         self.index = int(index)
-        self._not_self = ~torch.eye(self.num_agents, dtype=torch.bool)
         # Action table exactly as FormationEnv builds it (float64, then float32).
         speeds = torch.tensor(levels, dtype=torch.float64)
         ang = torch.arange(self.num_directions, dtype=torch.float64) * (2 * math.pi / self.num_directions)
@@ -220,7 +219,7 @@ class FormationRuntime:
         """Observations of robots ``rows`` (all by default) from the team's ``[N, 2]`` positions and
         velocities, their goals (``[N, 2]`` or ``[len(rows), 2]``) and the obstacles' ``[M, 2]``.
 
-        Mirrors FormationEnv._observe for one world (b = 1), noise off.
+        The environment's observation function for one world (b = 1), noise off.
         """
         n, K = self.num_agents, self.max_entities
         ap = _t(team_positions, (n, 2)).unsqueeze(0)
@@ -240,44 +239,11 @@ class FormationRuntime:
             raise ValueError(f"goals must be [N={n}, 2] or one per requested row, got {tuple(gp.shape)}")
         gp = gp.unsqueeze(0)
 
-        rel_aa = ap.unsqueeze(1) - ap.unsqueeze(2)  # [1, i, j, 2] = p_j - p_i
-        rel_ao = op.unsqueeze(1) - ap.unsqueeze(2)  # [1, i, m, 2] = o_m - p_i
-        speed = av.norm(dim=-1)
-        heading = torch.atan2(av[..., 1], av[..., 0])
-        vf = consensus_velocity(ap, self.offsets.unsqueeze(0), self.consensus_gain, self.max_speed)
-        own = torch.cat([gp - ap, speed.unsqueeze(-1), heading.unsqueeze(-1), vf], -1)
-
         m = op.shape[1]
-        rel = [rel_aa, rel_ao]
-        vel = [av.unsqueeze(1).expand(1, n, n, 2), ov.unsqueeze(1).expand(1, n, m, 2)]
-        dist = [rel_aa.norm(dim=-1).masked_fill(~self._not_self, math.inf), rel_ao.norm(dim=-1)]
-        kinds = [torch.full((n,), 1), torch.full((m,), 2)]
-        if self.sense_walls:
-            zero = torch.zeros_like(ap[..., 0])
-            bx, by = self.bound - ap[..., 0], self.bound - ap[..., 1]
-            nx, ny = -self.bound - ap[..., 0], -self.bound - ap[..., 1]
-            wall = torch.stack([torch.stack([bx, zero], -1), torch.stack([nx, zero], -1),
-                                torch.stack([zero, by], -1), torch.stack([zero, ny], -1)], 2)
-            rel.append(wall)
-            vel.append(torch.zeros_like(wall))
-            dist.append(torch.stack([bx.abs(), nx.abs(), by.abs(), ny.abs()], -1))
-            kinds.append(torch.full((4,), 4))
-        feat = torch.cat([torch.cat(rel, 2), torch.cat(vel, 2)], -1)  # [1, N, E, 4]
-        d = torch.cat(dist, 2)
-        d = d.masked_fill(d > self.sensing_radius, math.inf)
-        E = d.shape[-1]
-        k = min(K, E)
-        near_d, near_i = d.topk(k, dim=-1, largest=False, sorted=True)
-        count = torch.isfinite(near_d).sum(-1)
-        j = torch.arange(k)
-        src = (count.unsqueeze(-1) - 1 - j).clamp_min(0)
-        order = near_i.gather(-1, src)
-        valid = j < count.unsqueeze(-1)
-        ent = feat.gather(2, order.unsqueeze(-1).expand(1, n, k, 4)) * valid.unsqueeze(-1)
-        kind = torch.cat(kinds)[order] * valid
-        if k < K:
-            ent = torch.cat([ent, ent.new_zeros(1, n, K - k, 4)], 2)
-            kind = torch.cat([kind, kind.new_zeros(1, n, K - k)], 2)
+        kinds = torch.tensor([1] * n + [2] * m + [4] * (4 if self.sense_walls else 0))
+        sensing = Sensing(self.sensing_radius, K, self.sense_walls, self.bound, self.consensus_gain, self.max_speed)
+        obs = observe(ap, av, gp, self.offsets.unsqueeze(0), op, ov, kinds, sensing)
+        own, ent, count, kind = obs["own"], obs["entities"], obs["entity_count"], obs["entity_kind"]
         return Observation(own[0, sel], ent[0, sel], count[0, sel], kind[0, sel])
 
     def observe(

@@ -315,6 +315,66 @@ def test_auto_reset_assigns_fresh_episode_ids_and_final_obs():
     assert len(seen) > 8
 
 
+def test_final_obs_is_the_observation_of_the_final_state():
+    env = make_env("dense", num_envs=16, seed=0, obs_noise_pos=0.05, obs_noise_vel=0.05)
+    env.reset()
+    checked = 0
+    for _ in range(150):
+        before = {name: getattr(env, name).clone() for name in env._STATE}
+        obs, _, _, _, info = env.step(torch.randint(0, 40, (16, 3)))
+        if not info["done"].any():
+            continue
+        idx = info["final_state"]["index"]
+        state = {name: getattr(env, name) for name in env._STATE}
+        # the last state of a finished world: one step on from `before`, with the old episode id and count
+        final = {"agent_pos": info["final_state"]["agent_pos"], "agent_vel": info["final_state"]["agent_vel"],
+                 "obs_pos": info["final_state"]["obs_pos"], "obs_vel": info["final_state"]["obs_vel"],
+                 "goal_pos": before["goal_pos"][idx], "offsets": before["offsets"][idx],
+                 "episode_id": before["episode_id"][idx], "step_count": before["step_count"][idx] + 1}
+        expect = env._observe(**final)
+        for k in expect:
+            assert torch.equal(info["final_obs"][k], expect[k]), k
+        fresh = env._observe(**{name: state[name][idx] for name in env._STATE})
+        assert torch.equal(obs["entities"][idx], fresh["entities"]) and (state["step_count"][idx] == 0).all()
+        checked += 1
+    assert checked > 3
+
+
+def test_spawn_pool_and_candidate_chunks_do_not_change_episodes(monkeypatch):
+    """The pool (episodes spawned ahead) and testing the first candidates first only change the cost."""
+    import formation.env.spawn as spawn_module
+
+    def run(**kw):
+        env = make_env("dense", num_envs=7, seed=5, **kw)
+        obs, _ = env.reset()
+        g = torch.Generator().manual_seed(1)
+        out, ids = [obs["entities"]], []
+        for _ in range(150):
+            obs, r, _, _, info = env.step(torch.randint(0, 40, (7, 3), generator=g))
+            out += [obs["entities"], r]
+            if "episode" in info:
+                ids.append(info["episode"]["episode_id"][info["done"]])
+        return out, torch.cat(ids)
+
+    pooled, pooled_ids = run()
+    direct, direct_ids = run(spawn_pool=0)
+    monkeypatch.setattr(spawn_module, "FIRST_CHUNK", 10**6)  # test all candidates of a round at once
+    whole, whole_ids = run(spawn_pool=0)
+    assert pooled_ids.numel() > 7
+    assert torch.equal(pooled_ids, direct_ids) and torch.equal(pooled_ids, whole_ids)
+    assert all(torch.equal(a, b) and torch.equal(a, c) for a, b, c in zip(pooled, direct, whole, strict=True))
+
+
+def test_uniform_at_is_uniform_at_those_positions():
+    from formation.env.rng import uniform, uniform_at
+
+    ep = torch.tensor([0, 3, 2**40 + 1])
+    full = uniform(9, ep, 17, 50)
+    index = torch.tensor([49, 0, 7, 7])
+    assert torch.equal(uniform_at(9, ep, 17, index), full[:, index])
+    assert 0 < full.min() and full.max() < 1
+
+
 def test_reward_terms_sum_to_reward():
     env = make_env("dense", num_envs=32, seed=0)
     env.reset()

@@ -75,6 +75,7 @@ class EnvConfig:
     static_clear_static: float
     spawn_attempts: int
     spawn_rounds: int
+    spawn_pool: int  # episodes spawned ahead in one batch for the auto-resets (0: spawn each reset alone)
     terminate_on_collision: bool
     dynamics: str  # "ideal" (p += v dt) or "mecanum" (wheel PID chain of formation.robot)
     obs_noise_pos: float  # std of Gaussian noise on observed positions, m
@@ -161,6 +162,7 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, **
     fields = {f.name for f in dataclasses.fields(EnvConfig)}
     known = fields - {"scenario", "offsets", "num_dynamic", "num_static", "reward", "max_dynamic", "max_static",
                       "robot"}
+    env_d.setdefault("spawn_pool", 1024)  # configs written before the pool existed lack it
     unknown = set(env_d) - known - {"max_dynamic", "max_static"}
     if unknown:
         raise ConfigError(f"env: unknown key(s) {sorted(unknown)}")
@@ -201,6 +203,8 @@ def validate(cfg: EnvConfig) -> None:
     for name in positive:
         if not getattr(cfg, name) > 0:
             raise ConfigError(f"env.{name}={getattr(cfg, name)}: must be > 0")
+    if not isinstance(cfg.spawn_pool, int) or isinstance(cfg.spawn_pool, bool) or cfg.spawn_pool < 0:
+        raise ConfigError(f"env.spawn_pool={cfg.spawn_pool!r}: must be an integer >= 0")
     for name in ("max_steps", "max_entities", "num_directions", "spawn_attempts", "spawn_rounds"):
         v = getattr(cfg, name)
         if not isinstance(v, int) or v < 1:

@@ -6,9 +6,15 @@ against hand-computed answers and invariances.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
+
+
+@functools.lru_cache(maxsize=16)
+def _eye(n: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    return torch.eye(n, dtype=dtype, device=device)
 
 
 def regular_polygon_offsets(num_agents: int, side: float) -> torch.Tensor:
@@ -28,7 +34,7 @@ def normalized_laplacian(positions: torch.Tensor) -> torch.Tensor:
     adjacency = (diff * diff).sum(-1)  # diagonal is exactly 0
     degree = adjacency.sum(-1).clamp_min(1e-12)
     inv_sqrt = degree.rsqrt()
-    eye = torch.eye(positions.shape[-2], dtype=positions.dtype, device=positions.device)
+    eye = _eye(positions.shape[-2], positions.dtype, positions.device)
     return eye - inv_sqrt.unsqueeze(-1) * adjacency * inv_sqrt.unsqueeze(-2)
 
 

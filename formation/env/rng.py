@@ -25,10 +25,17 @@ def _mix32(x: torch.Tensor) -> torch.Tensor:
 
 def uniform(seed: int, episode: torch.Tensor, stream: int, count: int) -> torch.Tensor:
     """float64 uniforms in (0, 1), shape [len(episode), count], a pure function of its arguments."""
+    return uniform_at(seed, episode, stream, torch.arange(count, dtype=torch.int64, device=episode.device))
+
+
+def uniform_at(seed: int, episode: torch.Tensor, stream: int, index: torch.Tensor) -> torch.Tensor:
+    """The draws of `uniform(seed, episode, stream, count)` at the positions `index` [n] only, [len(episode), n].
+
+    Every draw hashes its own counter, so any subset can be computed alone: rejection sampling hashes the
+    first few candidates and reaches for the rest only where those fail."""
     episode = episode.to(torch.int64)
     base = _mix32(torch.full_like(episode, (seed * 0x9E3779B9) & _M32) ^ _mix32(episode & _M32))
     base = _mix32(base ^ _mix32(episode >> 32) ^ (stream * 0x85EBCA6B & _M32))
-    idx = torch.arange(count, dtype=torch.int64, device=episode.device)
-    h = _mix32(base.unsqueeze(-1) + idx * 0x2545F491)
+    h = _mix32(base.unsqueeze(-1) + index.to(torch.int64) * 0x2545F491)
     h = _mix32(h ^ (h >> 7) ^ base.unsqueeze(-1))
     return (h.to(torch.float64) + 0.5) / 4294967296.0

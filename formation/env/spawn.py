@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from formation.env.config import ConfigError, EnvConfig
-from formation.env.rng import uniform
+from formation.env.rng import uniform_at
 
 FAR = 1.0e4  # inactive obstacle slots are parked here: never sensed, never hit
 
@@ -69,43 +69,78 @@ def _clear(points: torch.Tensor, others: torch.Tensor, clearance: float | torch.
     return ok.all(-1)
 
 
+FIRST_CHUNK = 4  # candidates hashed and tested up front; the rest of a round only where all of these fail
+
+
 def spawn(cfg: EnvConfig, seed: int, episode: torch.Tensor, num_dynamic: torch.Tensor,
           num_static: torch.Tensor) -> Episode:
     """Generate episodes `episode` [R] (int64) with per-world obstacle counts [R]. float64 throughout."""
     dev = episode.device
     R = episode.shape[0]
     A = cfg.spawn_attempts
+    C = min(A, FIRST_CHUNK)
     f64 = torch.float64
 
-    # Round 0 (which nearly always succeeds) takes all its draws in one hashed block; retry rounds hash
-    # their own streams. Stream 0: start (3 per attempt); 1+j: dynamic slot j (5); 1+max_dynamic+j: static (2).
+    # Every placement takes the first valid of A candidates per rejection round. Most placements succeed within
+    # the first few, so round 0 hashes only the first C candidates of every stream, in one block, and a search
+    # reaches for candidates C..A-1 only in the worlds where those failed. The draws are counter-based, so the
+    # result is exactly that of testing all A at once. Stream 0: start (3 per candidate); 1+j: dynamic slot j
+    # (5); 1+max_dynamic+j: static slot j (2).
     widths = [3] + [5] * cfg.max_dynamic + [2] * cfg.max_static
-    starts = [0]
+    starts, chunk = [0], [0]
     for w in widths:
         starts.append(starts[-1] + A * w)
-    block = uniform(seed, episode, 1 << 20, starts[-1])
+        chunk.append(chunk[-1] + C * w)
+    first = torch.cat([torch.arange(starts[k], starts[k] + C * w) for k, w in enumerate(widths)]).to(dev)
+    block = uniform_at(seed, episode, 1 << 20, first)
 
-    def draws(stream: int, width: int, rnd: int, rows: torch.Tensor | None = None) -> torch.Tensor:
-        ep = episode if rows is None else episode[rows]
-        if rnd == 0:
+    def draws(stream: int, width: int, rnd: int, rows: torch.Tensor | None = None, a0: int = 0,
+              a1: int = C) -> torch.Tensor:
+        """Candidates a0..a1-1 of round `rnd` for worlds `rows` (None: all): [r, a1 - a0, width]."""
+        if rnd == 0 and a0 == 0 and a1 == C:
             b = block if rows is None else block[rows]
-            return b[:, starts[stream]:starts[stream + 1]].view(-1, A, width)
-        return uniform(seed, ep, stream * 1024 + rnd, A * width).view(-1, A, width)
+            return b[:, chunk[stream]:chunk[stream + 1]].view(-1, C, width)
+        ep = episode if rows is None else episode[rows]
+        offset, key = (starts[stream], 1 << 20) if rnd == 0 else (0, stream * 1024 + rnd)
+        index = torch.arange(offset + a0 * width, offset + a1 * width, device=dev)
+        return uniform_at(seed, ep, key, index).view(-1, a1 - a0, width)
+
+    def search(make, n: int, want: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """First valid of one round's A candidates in each of n worlds. make(loc, a0, a1) -> (ok [r, a],
+        value [r, a, D]) for the worlds loc (None: all n) and candidates a0..a1-1. -> (value [n, D], found [n])."""
+        ok, value = make(None, 0, C)
+        idx, found = _first_valid(ok)
+        out = _pick(value, idx)
+        if C < A:
+            miss = ~found if want is None else want & ~found
+            if miss.any():
+                loc = miss.nonzero().squeeze(-1)
+                ok, value = make(loc, C, A)
+                idx, got = _first_valid(ok)
+                out[loc] = torch.where(got[:, None], _pick(value, idx), out[loc])
+                found[loc] = got
+        return out, found
 
     # Start centroid and heading, redrawn until the goal centroid is inside the start box too.
     centroid = torch.zeros(R, 2, dtype=f64, device=dev)
     heading = torch.zeros(R, dtype=f64, device=dev)
     todo = torch.ones(R, dtype=torch.bool, device=dev)
     for rnd in range(cfg.spawn_rounds):
-        u = draws(0, 3, rnd)
-        s = (u[..., :2] * 2 - 1) * cfg.start_box
-        th = u[..., 2] * 2 * math.pi
-        g = s + cfg.goal_distance * torch.stack([th.cos(), th.sin()], -1)
-        idx, ok = _first_valid((g.abs() <= cfg.start_box).all(-1))
-        take = todo & ok
-        centroid[take] = _pick(s, idx)[take]
-        heading[take] = th.gather(1, idx[:, None]).squeeze(1)[take]
-        todo &= ~take
+        rows = None if rnd == 0 else todo.nonzero().squeeze(-1)
+
+        def start_candidates(loc, a0, a1, rnd=rnd, rows=rows):
+            g = loc if rows is None else (rows if loc is None else rows[loc])
+            u = draws(0, 3, rnd, g, a0, a1)
+            s = (u[..., :2] * 2 - 1) * cfg.start_box
+            th = u[..., 2] * 2 * math.pi
+            goal = s + cfg.goal_distance * torch.stack([th.cos(), th.sin()], -1)
+            return (goal.abs() <= cfg.start_box).all(-1), torch.cat([s, th.unsqueeze(-1)], -1)
+
+        value, found = search(start_candidates, R if rows is None else rows.numel())
+        got = found.nonzero().squeeze(-1) if rows is None else rows[found]
+        centroid[got] = value[found, :2]
+        heading[got] = value[found, 2]
+        todo[got] = False
         if not todo.any():
             break
     if todo.any():
@@ -144,16 +179,22 @@ def spawn(cfg: EnvConfig, seed: int, episode: torch.Tensor, num_dynamic: torch.T
         jammed = torch.zeros(r, dtype=torch.bool, device=dev)
         for j in range(cfg.max_static):
             want = j < num_static[rows]
-            u = draws(1 + cfg.max_dynamic + j, 2, rnd, rows)
-            prog = lo + (hi - lo) * u[..., 0]
-            lat = (u[..., 1] * 2 - 1) * cfg.static_lateral
-            p = centroid[rows, None] + (prog * L)[..., None] * u_dir[rows, None] + lat[..., None] * n_dir[rows, None]
-            ok = _clear(p, slots[rows], cfg.static_clear_slot) & _clear(p, pos, cfg.static_clear_static, placed)
-            idx, any_ok = _first_valid(ok)
-            take = want & any_ok
-            pos[take, j] = _pick(p, idx)[take]
+
+            def static_candidates(loc, a0, a1, j=j, rnd=rnd, rows=rows, pos=pos, placed=placed):
+                g = rows if loc is None else rows[loc]
+                u = draws(1 + cfg.max_dynamic + j, 2, rnd, g, a0, a1)
+                prog = lo + (hi - lo) * u[..., 0]
+                lat = (u[..., 1] * 2 - 1) * cfg.static_lateral
+                p = centroid[g, None] + (prog * L)[..., None] * u_dir[g, None] + lat[..., None] * n_dir[g, None]
+                mine, mine_ok = (pos, placed) if loc is None else (pos[loc], placed[loc])
+                return _clear(p, slots[g], cfg.static_clear_slot) & _clear(p, mine, cfg.static_clear_static,
+                                                                              mine_ok), p
+
+            value, found = search(static_candidates, r, want)
+            take = want & found
+            pos[take, j] = value[take]
             placed[take, j] = True
-            jammed |= want & ~any_ok
+            jammed |= want & ~found
         good = rows[~jammed]
         obs_pos[good, cfg.max_dynamic:] = pos[~jammed]
         active[good, cfg.max_dynamic:] = placed[~jammed]
@@ -193,26 +234,35 @@ def spawn(cfg: EnvConfig, seed: int, episode: torch.Tensor, num_dynamic: torch.T
         return _clear(p, fixed, fixed_clearance, fixed_ok)
 
     if D:
-        # Round 0 for every slot at once: validity against the fixed things does not depend on the order.
-        u_all = torch.stack([draws(1 + j, 5, 0) for j in range(D)], 1)  # [R, D, A, 5]
+        # Round 0's first candidates for every slot at once: clearance from the fixed things does not depend
+        # on the order of the dynamic slots.
+        u_all = torch.stack([draws(1 + j, 5, 0) for j in range(D)], 1)  # [R, D, C, 5]
         cand_p, cand_v = dyn_candidates(u_all, slice(None))
-        fixed_ok = clear_of_fixed(cand_p.flatten(1, 2), slice(None)).view(R, D, A)
+        fixed_ok = clear_of_fixed(cand_p.flatten(1, 2), slice(None)).view(R, D, C)
     for j in range(D):
         # Sequential part: clearance from the dynamic obstacles placed before this one.
         want = j < num_dynamic
-        p, v = cand_p[:, j], cand_v[:, j]
-        ok = fixed_ok[:, j] & _clear(p, obs_pos[:, :j], cfg.dyn_clear_obstacle, active[:, :j])
-        idx, any_ok = _first_valid(ok)
-        take = (want & any_ok)[:, None]
-        obs_pos[:, j] = torch.where(take, _pick(p, idx), obs_pos[:, j])
-        obs_vel[:, j] = torch.where(take, _pick(v, idx), obs_vel[:, j])
+
+        def dyn_round0(loc, a0, a1, j=j):
+            if loc is None:  # the precomputed first candidates
+                p, v, ok = cand_p[:, j], cand_v[:, j], fixed_ok[:, j]
+            else:
+                p, v = dyn_candidates(draws(1 + j, 5, 0, loc, a0, a1), loc)
+                ok = clear_of_fixed(p, loc)
+            mine, mine_ok = (obs_pos[:, :j], active[:, :j]) if loc is None else (obs_pos[loc, :j], active[loc, :j])
+            return ok & _clear(p, mine, cfg.dyn_clear_obstacle, mine_ok), torch.cat([p, v], -1)
+
+        value, found = search(dyn_round0, R, want)
+        take = (want & found)[:, None]
+        obs_pos[:, j] = torch.where(take, value[:, :2], obs_pos[:, j])
+        obs_vel[:, j] = torch.where(take, value[:, 2:], obs_vel[:, j])
         active[:, j] = take[:, 0]
-        todo = want & ~any_ok
+        todo = want & ~found
         for rnd in range(1, cfg.spawn_rounds):  # rare: redraw this slot for the worlds where it failed
             if not todo.any():
                 break
             rows = todo.nonzero().squeeze(-1)
-            p, v = dyn_candidates(draws(1 + j, 5, rnd, rows), rows)
+            p, v = dyn_candidates(draws(1 + j, 5, rnd, rows, 0, A), rows)
             ok = clear_of_fixed(p, rows) & _clear(p, obs_pos[rows, :j], cfg.dyn_clear_obstacle, active[rows, :j])
             idx, any_ok = _first_valid(ok)
             got = rows[any_ok]

@@ -7,6 +7,7 @@ info["final_obs"] and their episode metrics in info["episode"].
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -16,20 +17,14 @@ import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from formation.env.config import ConfigError, EnvConfig
-from formation.env.geometry import (
-    clip_norm,
-    consensus_velocity,
-    distance_error,
-    formation_error,
-    normalized_laplacian,
-    pair_penalty,
-)
-from formation.env.spawn import FAR, spawn
+from formation.env.geometry import clip_norm, formation_error, normalized_laplacian, pair_penalty
+from formation.env.observation import ENTITY_DIM, OWN_DIM, Sensing, observe
+from formation.env.spawn import FAR, Episode, spawn
 
 # Episode outcome codes, in the order used by info["episode"]["cause"].
 CAUSES = ("success", "collision_agent", "collision_dynamic", "collision_static", "out_of_bounds", "timeout")
 ENTITY_PAD, ENTITY_AGENT, ENTITY_DYNAMIC, ENTITY_STATIC, ENTITY_WALL = 0, 1, 2, 3, 4
-OWN_DIM, ENTITY_DIM = 6, 4
+__all__ = ["CAUSES", "ENTITY_DIM", "OWN_DIM", "FormationEnv"]
 
 
 class FormationEnv(VectorEnv):
@@ -62,12 +57,17 @@ class FormationEnv(VectorEnv):
             torch.full((N,), ENTITY_AGENT), torch.full((cfg.max_dynamic,), ENTITY_DYNAMIC),
             torch.full((cfg.max_static,), ENTITY_STATIC), torch.full((4 if cfg.sense_walls else 0,), ENTITY_WALL),
         ]).to(dev)
-        self._not_self = ~torch.eye(N, dtype=torch.bool, device=dev)
-        # Column masks of the [B, N, N + M] gap tensor: self, dynamic-obstacle and static-obstacle columns.
-        self._self_col = torch.cat([~self._not_self, torch.zeros(N, M, dtype=torch.bool, device=dev)], -1)
+        # Columns of the [B, N, N + M] distance tensor: the other agents, then the obstacles. A body gap is the
+        # distance minus the two radii; an agent's own column never counts.
+        self._self_col = torch.cat([torch.eye(N, dtype=torch.bool), torch.zeros(N, M, dtype=torch.bool)], -1).to(dev)
+        self._radii = torch.tensor([2 * cfg.agent_radius] * N + [cfg.agent_radius + cfg.obstacle_radius] * M,
+                                   dtype=f32, device=dev)
         kinds = torch.cat([torch.zeros(N, dtype=torch.long), torch.ones(cfg.max_dynamic, dtype=torch.long),
                            torch.full((cfg.max_static,), 2, dtype=torch.long)]).to(dev)
         self._dyn_col, self._sta_col = kinds == 1, kinds == 2
+        self.sensing = Sensing(cfg.sensing_radius, cfg.max_entities, cfg.sense_walls, cfg.bound, cfg.consensus_gain,
+                               cfg.max_speed)
+        self._noise_scale = torch.tensor([cfg.obs_noise_pos] * 2 + [cfg.obs_noise_vel] * 2, dtype=f32, device=dev)
 
         # World state.
         self.agent_pos = torch.zeros(B, N, 2, dtype=f32, device=dev)
@@ -110,6 +110,10 @@ class FormationEnv(VectorEnv):
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, B)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, B)
         self._obs: dict[str, torch.Tensor] | None = None
+        # Auto-resets take episodes from a batch spawned ahead (see _episodes); spawning is a pure function of
+        # (seed, episode id, counts), so the pool changes the cost, never the episodes.
+        self._pool_size = min(cfg.spawn_pool, max(64, 4 * B))
+        self._pool: tuple[tuple[int, int, int], int, Episode] | None = None
 
     # ------------------------------------------------------------------ reset
     def set_obstacle_counts(self, num_dynamic: int | torch.Tensor, num_static: int | torch.Tensor) -> None:
@@ -133,8 +137,33 @@ class FormationEnv(VectorEnv):
         self._obs = self._observe()
         return self._obs, {}
 
+    def _episodes(self, episode_ids: torch.Tensor, num_dynamic: torch.Tensor, num_static: torch.Tensor) -> Episode:
+        """The episodes `episode_ids` with these counts; from the pool when it can serve them.
+
+        A spawn call costs milliseconds of fixed overhead however few worlds it serves, and auto-resets come a
+        few worlds per step, so consecutive episode ids are spawned ahead, `_pool_size` at a time. Only resets
+        whose worlds share one obstacle count use the pool (evaluation, benchmarks, a fixed scenario); a
+        curriculum's mixed counts spawn directly."""
+        n, P = episode_ids.numel(), self._pool_size
+        if P == 0 or n == 0 or n >= P:
+            return spawn(self.cfg, self.seed, episode_ids, num_dynamic, num_static)
+        nd, ns = num_dynamic[0], num_static[0]
+        if not bool(((num_dynamic == nd) & (num_static == ns)).all()):
+            return spawn(self.cfg, self.seed, episode_ids, num_dynamic, num_static)
+        key = (self.seed, int(nd), int(ns))
+        lo, hi = int(episode_ids.min()), int(episode_ids.max())
+        if hi - lo >= P:
+            return spawn(self.cfg, self.seed, episode_ids, num_dynamic, num_static)
+        if self._pool is None or self._pool[0] != key or lo < self._pool[1] or hi >= self._pool[1] + P:
+            ids = torch.arange(lo, lo + P, device=self.device)
+            full = torch.full((P,), 1, dtype=torch.int64, device=self.device)
+            self._pool = (key, lo, spawn(self.cfg, self.seed, ids, full * key[1], full * key[2]))
+        _, start, pool = self._pool
+        rows = episode_ids - start
+        return Episode(*(getattr(pool, f.name)[rows] for f in dataclasses.fields(Episode)))
+
     def _reset_worlds(self, idx: torch.Tensor, episode_ids: torch.Tensor) -> None:
-        ep = spawn(self.cfg, self.seed, episode_ids, self.num_dynamic[idx], self.num_static[idx])
+        ep = self._episodes(episode_ids, self.num_dynamic[idx], self.num_static[idx])
         f32 = torch.float32
         self.agent_pos[idx] = ep.start_pos.to(f32)
         self.agent_vel[idx] = 0.0
@@ -164,9 +193,10 @@ class FormationEnv(VectorEnv):
             if actions.shape != (self.num_envs, self.num_agents):
                 raise ValueError(f"discrete actions must have shape {(self.num_envs, self.num_agents)}, "
                                  f"got {tuple(actions.shape)}")
-            if (actions < 0).any() or (actions >= self.cfg.num_actions).any():
+            lo, hi = torch.aminmax(actions)
+            if lo < 0 or hi >= self.cfg.num_actions:
                 raise ValueError(f"action indices must lie in 0..{self.cfg.num_actions - 1}")
-            return self.action_table[actions.long()]
+            return self.action_table[actions]
         if actions.shape != (self.num_envs, self.num_agents, 2):
             raise ValueError(f"velocity actions must have shape {(self.num_envs, self.num_agents, 2)}, "
                              f"got {tuple(actions.shape)}")
@@ -185,19 +215,17 @@ class FormationEnv(VectorEnv):
         self.agent_vel = vel
         self.agent_pos = self.agent_pos + vel * cfg.dt
         p = self.obs_pos + self.obs_vel * cfg.dt
-        over, under = p > cfg.bound, p < -cfg.bound
-        moving = (self.obs_active & ~self.obs_static).unsqueeze(-1)
-        p = torch.where(over & moving, 2 * cfg.bound - p, torch.where(under & moving, -2 * cfg.bound - p, p))
-        self.obs_vel = torch.where((over | under) & moving, -self.obs_vel, self.obs_vel)
-        self.obs_pos = p
+        wall = p.clamp(-cfg.bound, cfg.bound)  # p past a wall is mirrored at it: 2 * wall - p
+        out = (p != wall) & (self.obs_active & ~self.obs_static).unsqueeze(-1)
+        self.obs_pos = torch.where(out, 2 * wall - p, p)
+        self.obs_vel = torch.where(out, -self.obs_vel, self.obs_vel)
         self.step_count += 1
 
-        # Geometry shared by events, reward and observation. One gap tensor [B, N, N + M] holds body gaps to
-        # the other agents and to every obstacle, so the penalty and the events are computed once.
-        geo = self._geometry()
-        gap = torch.cat([geo["dist_aa"] - 2 * cfg.agent_radius,
-                         geo["dist_ao"] - (cfg.agent_radius + cfg.obstacle_radius)], -1)
-        gap = gap.masked_fill(self._self_col, math.inf)
+        # Geometry shared by events, reward and observation: every agent's vector to and distance from the
+        # other agents and every obstacle, [B, N, N + M]; the body gaps give the penalty and the events at once.
+        rel = torch.cat([self.agent_pos, self.obs_pos], 1).unsqueeze(1) - self.agent_pos.unsqueeze(2)
+        dist = rel.norm(dim=-1)
+        gap = (dist - self._radii).masked_fill(self._self_col, math.inf)
 
         # Events.
         hit = (gap < 0).any(1)  # [B, N + M]: some agent overlaps this column's body
@@ -223,7 +251,9 @@ class FormationEnv(VectorEnv):
 
         # Per-episode accumulators.
         self._acc_f += f
-        self._acc_derr += distance_error(self.agent_pos, self.offsets)
+        # Mean |d_ij - d*_ij| over pairs: both triangles of the symmetric matrices, the diagonals are 0 - 0.
+        desired = (self.offsets.unsqueeze(1) - self.offsets.unsqueeze(2)).norm(dim=-1)
+        self._acc_derr += (dist[..., :N] - desired).abs().sum((1, 2)) / (N * (N - 1))
         self._acc_path += vel.norm(dim=-1).mean(-1) * cfg.dt
         min_gap = gap.flatten(1).min(-1).values
         self._min_sep = torch.minimum(self._min_sep, min_gap)
@@ -234,9 +264,10 @@ class FormationEnv(VectorEnv):
         truncated = timeout & ~terminated
         done = terminated | truncated
 
-        obs = self._observe(geo)
         info: dict[str, Any] = {"reward_terms": terms, "done": done}
-        if done.any():
+        if not done.any():
+            obs = self._observe(rel=rel, dist=dist)
+        else:
             idx = done.nonzero().squeeze(-1)
             steps = self.step_count.to(torch.float32)
             cause = torch.full_like(self.step_count, CAUSES.index("timeout"))
@@ -259,92 +290,47 @@ class FormationEnv(VectorEnv):
                 "path_length_m": self._acc_path.clone(),
                 "min_separation_m": self._min_sep.clone(),
             }
-            info["final_obs"] = {k: v[idx] for k, v in obs.items()}
-            info["final_state"] = {"index": idx, "agent_pos": self.agent_pos[idx], "agent_vel": self.agent_vel[idx],
-                                   "obs_pos": self.obs_pos[idx], "obs_vel": self.obs_vel[idx]}
+            final = {name: getattr(self, name)[idx] for name in self._STATE}
+            info["final_state"] = {"index": idx, "agent_pos": final["agent_pos"], "agent_vel": final["agent_vel"],
+                                   "obs_pos": final["obs_pos"], "obs_vel": final["obs_vel"]}
             n = idx.numel()
             ids = torch.arange(self._next_episode, self._next_episode + n, device=self.device)
             self._next_episode += n
             self._reset_worlds(idx, ids)
-            fresh = self._observe(self._geometry(idx), idx)
-            for k in obs:
-                obs[k][idx] = fresh[k]
+            # One observation call for the B fresh rows and the n finished worlds' last states together.
+            both = self._observe(**{name: torch.cat([getattr(self, name), final[name]]) for name in self._STATE})
+            obs = {k: v[:self.num_envs] for k, v in both.items()}
+            info["final_obs"] = {k: v[self.num_envs:] for k, v in both.items()}
         self._obs = obs
         return obs, reward, terminated, truncated, info
 
     # ------------------------------------------------------------------ observation
-    def _geometry(self, idx: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        ap = self.agent_pos if idx is None else self.agent_pos[idx]
-        op = self.obs_pos if idx is None else self.obs_pos[idx]
-        rel_aa = ap.unsqueeze(1) - ap.unsqueeze(2)  # [b, i, j, 2] = p_j - p_i
-        rel_ao = op.unsqueeze(1) - ap.unsqueeze(2)  # [b, i, m, 2] = o_m - p_i
-        return {"rel_aa": rel_aa, "rel_ao": rel_ao, "dist_aa": rel_aa.norm(dim=-1), "dist_ao": rel_ao.norm(dim=-1)}
+    # The state an observation is a function of (the noise is seeded by episode id and step).
+    _STATE = ("agent_pos", "agent_vel", "goal_pos", "offsets", "obs_pos", "obs_vel", "episode_id", "step_count")
 
-    def _observe(self, geo: dict[str, torch.Tensor] | None = None, idx: torch.Tensor | None = None
-                 ) -> dict[str, torch.Tensor]:
+    def _observe(self, idx: torch.Tensor | None = None, rel: torch.Tensor | None = None,
+                 dist: torch.Tensor | None = None, **state: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Observation of the current worlds (or rows idx), or of the given state tensors (see _STATE)."""
+        for name in self._STATE:
+            if name not in state:
+                state[name] = getattr(self, name) if idx is None else getattr(self, name)[idx]
         cfg = self.cfg
-        if geo is None:
-            geo = self._geometry(idx)
-        sel = (lambda t: t) if idx is None else (lambda t: t[idx])
-        ap, av, gp = sel(self.agent_pos), sel(self.agent_vel), sel(self.goal_pos)
-        b, N = ap.shape[:2]
-        K = cfg.max_entities
+        own_noise = entity_noise = None
+        if cfg.obs_noise_pos > 0 or cfg.obs_noise_vel > 0:
+            b, N = state["agent_pos"].shape[:2]
+            k = min(cfg.max_entities, self._kinds.shape[0])
+            ep, st = state["episode_id"], state["step_count"]
+            own_noise = self._noise(ep, st, N) * self._noise_scale
+            entity_noise = self._noise(ep, st, N * k, stream=2).view(b, N, k, ENTITY_DIM) * self._noise_scale
+        return observe(state["agent_pos"], state["agent_vel"], state["goal_pos"], state["offsets"], state["obs_pos"],
+                       state["obs_vel"], self._kinds, self.sensing, own_noise, entity_noise, rel, dist)
 
-        noisy = cfg.obs_noise_pos > 0 or cfg.obs_noise_vel > 0
-        if noisy:
-            noise = self._noise(b, N, idx)
-            av = av + noise[..., 2:4] * cfg.obs_noise_vel
-            gp = gp + noise[..., 0:2] * cfg.obs_noise_pos
-        speed = av.norm(dim=-1)
-        heading = torch.atan2(av[..., 1], av[..., 0])
-        vf = consensus_velocity(ap, sel(self.offsets), cfg.consensus_gain, cfg.max_speed)
-        own = torch.cat([gp - ap, speed.unsqueeze(-1), heading.unsqueeze(-1), vf], -1)
-
-        # Candidate entities: other agents, obstacles, nearest points of the four out-of-bounds lines.
-        rel = [geo["rel_aa"], geo["rel_ao"]]
-        vel = [av.unsqueeze(1).expand(b, N, N, 2), sel(self.obs_vel).unsqueeze(1).expand(b, N, -1, 2)]
-        dist = [geo["dist_aa"].masked_fill(~self._not_self, math.inf), geo["dist_ao"]]
-        if cfg.sense_walls:
-            zero = torch.zeros_like(ap[..., 0])
-            bx, by = cfg.bound - ap[..., 0], cfg.bound - ap[..., 1]
-            nx, ny = -cfg.bound - ap[..., 0], -cfg.bound - ap[..., 1]
-            wall = torch.stack([torch.stack([bx, zero], -1), torch.stack([nx, zero], -1),
-                                torch.stack([zero, by], -1), torch.stack([zero, ny], -1)], 2)  # [b, N, 4, 2]
-            rel.append(wall)
-            vel.append(torch.zeros_like(wall))
-            dist.append(torch.stack([bx.abs(), nx.abs(), by.abs(), ny.abs()], -1))
-        rel_all = torch.cat(rel, 2)
-        feat = torch.cat([rel_all, torch.cat(vel, 2)], -1)  # [b, N, E, 4]
-        d = torch.cat(dist, 2)
-        d = d.masked_fill(d > cfg.sensing_radius, math.inf)
-        E = d.shape[-1]
-        k = min(K, E)
-        near_d, near_i = d.topk(k, dim=-1, largest=False, sorted=True)  # ascending distance
-        count = torch.isfinite(near_d).sum(-1)
-        # Far to near, valid entries first: slot j holds the (count-1-j)-th nearest.
-        j = torch.arange(k, device=self.device)
-        src = (count.unsqueeze(-1) - 1 - j).clamp_min(0)
-        order = near_i.gather(-1, src)
-        valid = j < count.unsqueeze(-1)
-        ent = feat.gather(2, order.unsqueeze(-1).expand(b, N, k, 4)) * valid.unsqueeze(-1)
-        kind = self._kinds[order] * valid
-        if noisy:
-            ent_noise = self._noise(b, N * k, idx, stream=2).view(b, N, k, 4)
-            scale = torch.tensor([cfg.obs_noise_pos] * 2 + [cfg.obs_noise_vel] * 2, device=self.device)
-            ent = ent + ent_noise * scale * valid.unsqueeze(-1)
-        if k < K:
-            ent = torch.cat([ent, ent.new_zeros(b, N, K - k, 4)], 2)
-            kind = torch.cat([kind, kind.new_zeros(b, N, K - k)], 2)
-        state = torch.cat([own, ent.flatten(2)], -1).flatten(1)
-        return {"own": own, "entities": ent, "entity_count": count, "entity_kind": kind, "state": state}
-
-    def _noise(self, b: int, rows: int, idx: torch.Tensor | None, stream: int = 1) -> torch.Tensor:
+    def _noise(self, episode: torch.Tensor, step: torch.Tensor, rows: int, stream: int = 1) -> torch.Tensor:
         """Standard normal noise [b, rows, 4], a pure function of (seed, episode, step), like the episodes."""
         from formation.env.rng import uniform
 
-        ep = self.episode_id if idx is None else self.episode_id[idx]
-        st = self.step_count if idx is None else self.step_count[idx]
-        u = uniform(self.seed + 7919 * stream, ep * 4096 + st, 1 << 21, rows * 4).view(b, rows, 2, 2)
+        b = episode.shape[0]
+        u = uniform(self.seed + 7919 * stream, episode * 4096 + step, 1 << 21, rows * 4).view(b, rows, 2, 2)
         z = (-2 * u[..., 0].log()).sqrt().unsqueeze(-1) * torch.stack([torch.cos(2 * math.pi * u[..., 1]),
                                                           torch.sin(2 * math.pi * u[..., 1])], -1)  # Box-Muller
         return z.reshape(b, rows, 4).to(torch.float32)
