@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
-from formation.env.geometry import consensus_velocity
+from formation.env.geometry import consensus_velocity, distance
 
 OWN_DIM, ENTITY_DIM = 6, 4
 
@@ -74,7 +74,7 @@ def observe(agent_pos: torch.Tensor, agent_vel: torch.Tensor, goal_pos: torch.Te
     # Candidates: other agents and obstacles (relative position, velocity), then the wall points (velocity 0).
     if rel is None:
         rel = torch.cat([agent_pos, obs_pos], 1).unsqueeze(1) - agent_pos.unsqueeze(2)
-        dist = rel.norm(dim=-1)
+        dist = distance(rel)
     vel = torch.cat([agent_vel, obs_vel], 1).unsqueeze(1).expand(b, N, -1, 2)
     feat = torch.cat([rel, vel], -1)  # [b, N, N + M, 4]
     if sensing.sense_walls:

@@ -17,7 +17,7 @@ import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from formation.env.config import ConfigError, EnvConfig
-from formation.env.geometry import clip_norm, formation_error, normalized_laplacian, pair_penalty
+from formation.env.geometry import clip_norm, distance, formation_error, normalized_laplacian, pair_penalty
 from formation.env.observation import ENTITY_DIM, OWN_DIM, Sensing, observe
 from formation.env.spawn import FAR, Episode, spawn
 
@@ -224,7 +224,7 @@ class FormationEnv(VectorEnv):
         # Geometry shared by events, reward and observation: every agent's vector to and distance from the
         # other agents and every obstacle, [B, N, N + M]; the body gaps give the penalty and the events at once.
         rel = torch.cat([self.agent_pos, self.obs_pos], 1).unsqueeze(1) - self.agent_pos.unsqueeze(2)
-        dist = rel.norm(dim=-1)
+        dist = distance(rel)
         gap = (dist - self._radii).masked_fill(self._self_col, math.inf)
 
         # Events.
