@@ -128,3 +128,26 @@ def test_apf_repulsion_zero_outside_influence_distance() -> None:
     near = policy.act(place(env, TRI, TRI_GOAL, static=[(TRI[0][0] + reach - 0.3, 0.0)]))
     assert torch.equal(base, far)
     assert not torch.allclose(base[0, 0], near[0, 0])
+
+
+def test_per_scenario_values_apply_only_to_their_scenario() -> None:
+    import pytest
+
+    from formation.baselines import scenario_params
+
+    cfg = method_cfg("apf_f")
+    arena, dense = scenario_params(cfg, "arena"), scenario_params(cfg, "dense")
+    assert arena["agent_influence"] == cfg["per_scenario"]["arena"]["agent_influence"] != dense["agent_influence"]
+    assert dense == {k: v for k, v in cfg.items() if k != "per_scenario"}
+    with pytest.raises(ValueError, match=r"per_scenario.arena: unknown key\(s\) \['agent_gian'\]"):
+        scenario_params({"agent_gain": 1.0, "per_scenario": {"arena": {"agent_gian": 2.0}}}, "arena")
+
+
+def test_apf_f_reaches_the_goal_in_the_arena() -> None:
+    """With the dense-field gains the arena formation sits inside its own repulsion and never arrives."""
+    from formation.evaluate import evaluate
+
+    cfg = make_env("arena", num_envs=1).cfg
+    res = evaluate(make_baseline("apf_f", method_cfg("apf_f"), cfg), cfg, episodes=40, seed=1000, num_envs=40,
+                   progress=False)
+    assert res.episodes["success"].mean() >= 0.8

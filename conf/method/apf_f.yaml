@@ -22,3 +22,14 @@ agent_influence: 0.5    # m of body gap: below the formation's 1 m gap, so a for
 wall_gain: 1.0          # m^3/s for wall points (rho = centre distance to the bound); 0.2 within noise
 wall_influence: 1.0     # m; 0.5 within noise (nobody left the field in tuning)
 min_gap: 0.05           # m: rho is clamped here so the field stays finite at contact; 0.01/0.1 within noise
+per_scenario:           # the paper's arena (scenario=arena) is 0.3x the size at the same speeds; the values above
+  arena:                # keep a formation in shape inside agent_influence there and time out in every episode.
+    agent_influence: 0.35     # 0.25 (below the arena formation's 0.3 m body gap) scored 1-2 points lower
+    dynamic_influence: 1.05   # 0.7 x; tuned on seeds 1000-1001 (docs/baselines.md), never the evaluation seed
+    static_influence: 1.05
+    wall_influence: 0.7
+    min_gap: 0.015
+    agent_gain: 0.11          # 0.55 x
+    dynamic_gain: 0.0275
+    static_gain: 0.0275
+    wall_gain: 0.55
