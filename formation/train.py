@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
-from formation.env import FormationEnv, build_env_config
+from formation.env import ConfigError, FormationEnv, build_env_config
 from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
 from formation.policies.curriculum import DensityCurriculum
 from formation.policies.models import ACTOR_GROUPS, CRITIC_GROUPS, actor_cfg, critic_cfg, network_spec
@@ -303,6 +303,11 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         )
     resume = tc.get("resume")
     ckpt = load_checkpoint(resume) if resume else None
+    init_from = tc.get("init_from")
+    if init_from and resume:
+        raise ConfigError("train.init_from and train.resume are exclusive: resume continues a run, init_from "
+                          "starts a new one from another run's weights")
+    init = load_checkpoint(init_from) if init_from else None
 
     stages = _stages(tc, cfg.scenario)
     overrides: dict[str, Any] = {
@@ -317,6 +322,8 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     spec = network_spec(net, env_cfg.num_agents, env_cfg.max_entities)
     if ckpt is not None:
         check_network(ckpt, spec, resume)  # one-line error before any work
+    if init is not None:
+        check_network(init, spec, init_from)
 
     out_dir = _out_dir(cfg, tc, resume)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -358,6 +365,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         "net": net,
         "method": method,
         "ckpt": ckpt,
+        "init": init,
         "resume": resume,
         "stages": stages,
         "env_cfg": env_cfg,
@@ -398,12 +406,19 @@ def train(cfg: DictConfig) -> Path:
             f"resumed {resume} at iteration {runner.current_learning_iteration}, "
             f"curriculum stage {curriculum.stage} {curriculum.counts()}"
         )
+    elif st["init"] is not None:
+        # Fine-tuning (e.g. the field policy for the arena): the weights, value normalisation included, carry
+        # over; optimiser, iteration count, curriculum and wall clock start fresh.
+        alg._raw_actor.load_state_dict(st["init"]["actor_state_dict"])
+        alg._raw_critic.load_state_dict(st["init"]["critic_state_dict"])
+        print(f"initialised from {tc['init_from']} (its iteration {int(st['init']['iteration'])})")
 
     meta = {
         "method": str(method.get("name", "learned")),
         "network": spec,
         "rsl_rl_cfg": saved_cfg,
         "train": {k: v for k, v in tc.items() if k != "resume"},
+        "init_from": str(tc.get("init_from") or ""),
         "stages": [list(x) for x in stages],
         "scenario": str(cfg.scenario.name),
     }

@@ -199,3 +199,28 @@ def test_action_frames_round_trip() -> None:
     )
     assert torch.equal(nearest_action(table, table)[8:], torch.arange(8, 40))
     assert int(to_local_actions(torch.tensor([3]), torch.tensor([5]))) == 0  # all zero-speed actions -> 0
+
+
+def test_per_scenario_checkpoint_is_used_only_in_its_scenario(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """conf/method/ours.yaml may name a checkpoint per scenario (the arena's fine-tuned policy)."""
+    import shutil
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    from formation import make_env
+    from formation.policies.learned import load_learned_policy
+
+    conf = str(Path(__file__).resolve().parents[1] / "conf")
+    missing = tmp_path / "arena_policy.pt"
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        cfg = compose("config", overrides=["method=ours", f"+method.per_scenario.extreme.checkpoint={missing}"])
+    load_learned_policy(cfg, make_env("dense", num_envs=1).cfg)  # the shipped policy
+    try:
+        load_learned_policy(cfg, make_env("extreme", num_envs=1).cfg)
+    except FileNotFoundError as err:
+        assert str(missing) in str(err)
+    else:
+        raise AssertionError("the per-scenario checkpoint was not used")
+    shutil.copy(Path(conf).parent / "formation/policies/shipped/ours.pt", missing)
+    assert load_learned_policy(cfg, make_env("extreme", num_envs=1).cfg) is not None

@@ -95,6 +95,20 @@ def test_resume_continues_iteration_and_state(tmp_path: Path) -> None:
     assert steps == before["optimizer_state_dict"]["state"][0]["step"] * 3 / 2
 
 
+def test_init_from_starts_a_new_run_from_the_weights(tmp_path: Path) -> None:
+    source = load_checkpoint(train(_cfg(tmp_path / "source", "train.iterations=2")))
+    # zero iterations: the new run's first checkpoint holds exactly the source's weights, at iteration 0
+    fresh = load_checkpoint(train(_cfg(tmp_path / "tuned", "train.iterations=0",
+                                       f"train.init_from={tmp_path / 'source' / 'last.pt'}")))
+    assert fresh["iteration"] == 0
+    for key in ("actor_state_dict", "critic_state_dict"):
+        for name, t in source[key].items():
+            assert torch.equal(t, fresh[key][name]), name
+    with pytest.raises(Exception, match="exclusive"):
+        train(_cfg(tmp_path / "x", f"train.init_from={tmp_path / 'source' / 'last.pt'}",
+                   f"train.resume={tmp_path / 'source' / 'last.pt'}"))
+
+
 def test_network_mismatch_is_one_clear_line(tmp_path: Path) -> None:
     path = train(_cfg(tmp_path, "train.iterations=1"))
     with pytest.raises(CheckpointMismatchError) as err:

@@ -11,6 +11,7 @@ device: null              # null = the top-level device
 reward_scale: 0.01        # rewards are divided by 100 before PPO (SPEC 12: avoidance dominates)
 save_interval: 5          # iterations between atomic writes of last.pt
 resume: null              # path of a checkpoint (last.pt) to continue a killed run in its folder
+init_from: null           # a checkpoint whose weights start a new run (fine-tuning; fresh optimiser and count)
 out_dir: null             # null = the Hydra run folder
 progress: true            # tqdm bar (false: one summary line every log_every iterations)
 log_every: 10

@@ -75,15 +75,19 @@ def load_learned_policy(
 ) -> LearnedPolicy:
     """Load a trained actor from a checkpoint path, or from the Hydra config of a learned method.
 
-    With a config: ``eval.checkpoint`` if set, else the method's shipped ``method.checkpoint``
-    (relative paths are taken from the repository root); ``eval.greedy`` picks argmax or sampling;
+    With a config: ``eval.checkpoint`` if set, else the method's checkpoint for env_cfg's scenario
+    (``method.per_scenario.<scenario>.checkpoint``, e.g. a policy fine-tuned for the arena), else its shipped
+    ``method.checkpoint`` (relative paths are taken from the repository root); ``eval.greedy`` picks argmax or sampling;
     the checkpoint's encoder must match ``method.encoder``.
     """
     expect: dict[str, Any] = {}
     name = None
     if isinstance(source, DictConfig):
         cfg = source
-        path = OmegaConf.select(cfg, "eval.checkpoint") or OmegaConf.select(cfg, "method.checkpoint")
+        scenario = getattr(env_cfg, "scenario", None)
+        per_scenario = OmegaConf.select(cfg, f"method.per_scenario.{scenario}.checkpoint") if scenario else None
+        path = (OmegaConf.select(cfg, "eval.checkpoint") or per_scenario
+                or OmegaConf.select(cfg, "method.checkpoint"))
         if not path:
             raise FileNotFoundError(
                 f"method {cfg.method.name} has no checkpoint: train one (python run.py mode=train "
