@@ -39,7 +39,7 @@ def _run(cfg: DictConfig) -> None:
             if live is not None:
                 live.close()
         s = write_results(result, out_dir, cfg.method.name, cfg.scenario.name, int(cfg.eval.seed), env_cfg,
-                          figure=bool(cfg.eval.figure))
+                          figure=bool(cfg.eval.figure), checkpoint=getattr(policy, "checkpoint", None))
         lo, hi = s["success_ci95"]
         t = "-" if s["mean_time_s"] is None else f"{s['mean_time_s']:.1f} s"
         print(f"{s['method']} on {s['scenario']} ({s['episodes']} episodes, seed {s['seed']}): "

@@ -167,12 +167,14 @@ def summarize(df: pd.DataFrame, method: str, scenario: str, seed: int) -> dict[s
 
 
 def write_results(result: EvalResult, out_dir: Path, method: str, scenario: str, seed: int, cfg: EnvConfig,
-                  figure: bool = True) -> dict[str, Any]:
+                  figure: bool = True, checkpoint: str | None = None) -> dict[str, Any]:
     """results.json, episodes.csv, episodes/*.npz and trajectory.png into out_dir; returns the summary."""
     from dashboards.recording import write_recording
 
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summarize(result.episodes, method, scenario, seed) | {"wall_time_s": round(result.wall_time_s, 3)}
+    if checkpoint:
+        summary["checkpoint"] = checkpoint
     (out_dir / "results.json").write_text(json.dumps(summary, indent=2))
     result.episodes.to_csv(out_dir / "episodes.csv")
     rec_dir = out_dir / "episodes"

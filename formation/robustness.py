@@ -122,8 +122,10 @@ def cell_env_config(cfg: DictConfig, cell: Cell) -> EnvConfig:
 # --------------------------------------------------------------------------------------
 # Running
 # --------------------------------------------------------------------------------------
-def run_cell(cfg: DictConfig, cell: Cell, episodes: int, seed: int, num_envs: int) -> tuple[pd.DataFrame, float]:
-    """Evaluate cfg's method in one cell; per-episode results (as evaluate returns them) and wall time."""
+def run_cell(cfg: DictConfig, cell: Cell, episodes: int, seed: int, num_envs: int
+             ) -> tuple[pd.DataFrame, float, str]:
+    """Evaluate cfg's method in one cell; per-episode results (as evaluate returns them), wall time and the
+    learned policy's checkpoint ("" for a baseline)."""
     from formation.evaluate import evaluate
     from formation.methods import env_for_method, make_method
 
@@ -132,10 +134,11 @@ def run_cell(cfg: DictConfig, cell: Cell, episodes: int, seed: int, num_envs: in
     env_cfg = env_for_method(policy, env_cfg)  # a learned policy keeps the K it was trained with
     result = evaluate(policy, env_cfg, episodes=episodes, seed=seed, num_envs=num_envs, record=0,
                       device=str(cfg.device), progress=False)
-    return result.episodes, result.wall_time_s
+    return result.episodes, result.wall_time_s, str(getattr(policy, "checkpoint", ""))
 
 
-def cell_row(method: str, cell: Cell, episodes: pd.DataFrame, seed: int, wall: float) -> dict[str, Any]:
+def cell_row(method: str, cell: Cell, episodes: pd.DataFrame, seed: int, wall: float,
+             checkpoint: str = "") -> dict[str, Any]:
     from formation.evaluate import summarize
 
     s = summarize(episodes, method, cell.scenario, seed)
@@ -146,7 +149,7 @@ def cell_row(method: str, cell: Cell, episodes: pd.DataFrame, seed: int, wall: f
             "episodes": s.pop("episodes"), "seed": seed, "success_rate": s.pop("success_rate"),
             "success_ci_lo": lo, "success_ci_hi": hi,
             **{k: v for k, v in s.items() if k not in ("method", "scenario")},
-            **{f"n_{k}": v for k, v in causes.items()}, "wall_time_s": round(wall, 2)}
+            **{f"n_{k}": v for k, v in causes.items()}, "wall_time_s": round(wall, 2), "checkpoint": checkpoint}
 
 
 def robustness(cfg: DictConfig, out_dir: Path) -> pd.DataFrame:
@@ -161,8 +164,8 @@ def robustness(cfg: DictConfig, out_dir: Path) -> pd.DataFrame:
     rows, per_episode = [], []
     t0 = time.perf_counter()
     for i, cell in enumerate(cells):
-        df, wall = run_cell(cfg, cell, episodes, seed, num_envs)
-        row = cell_row(method, cell, df, seed, wall)
+        df, wall, checkpoint = run_cell(cfg, cell, episodes, seed, num_envs)
+        row = cell_row(method, cell, df, seed, wall, checkpoint)
         rows.append(row)
         ep = df.reset_index()
         for key, value in zip(CELL_KEYS, (cell.scenario, cell.dynamics, cell.noise, cell.noise, cell.delay),

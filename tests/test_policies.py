@@ -215,7 +215,8 @@ def test_per_scenario_checkpoint_is_used_only_in_its_scenario(tmp_path) -> None:
     missing = tmp_path / "arena_policy.pt"
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
         cfg = compose("config", overrides=["method=ours", f"+method.per_scenario.extreme.checkpoint={missing}"])
-    load_learned_policy(cfg, make_env("dense", num_envs=1).cfg)  # the shipped policy
+    shipped = load_learned_policy(cfg, make_env("dense", num_envs=1).cfg)
+    assert shipped.checkpoint == "formation/policies/shipped/ours.pt"  # provenance in results.json
     try:
         load_learned_policy(cfg, make_env("extreme", num_envs=1).cfg)
     except FileNotFoundError as err:
@@ -223,4 +224,4 @@ def test_per_scenario_checkpoint_is_used_only_in_its_scenario(tmp_path) -> None:
     else:
         raise AssertionError("the per-scenario checkpoint was not used")
     shutil.copy(Path(conf).parent / "formation/policies/shipped/ours.pt", missing)
-    assert load_learned_policy(cfg, make_env("extreme", num_envs=1).cfg) is not None
+    assert load_learned_policy(cfg, make_env("extreme", num_envs=1).cfg).checkpoint == str(missing)

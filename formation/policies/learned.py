@@ -115,4 +115,8 @@ def load_learned_policy(
         actor, greedy=True if greedy is None else greedy, name=name or str(ckpt.get("method"))
     )
     policy.max_entities = int(spec["max_entities"])  # evaluation gives the policy the K it was trained with
+    try:  # provenance for results.json and the robustness tables
+        policy.checkpoint = str(Path(path).resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        policy.checkpoint = str(path)
     return policy
