@@ -158,8 +158,8 @@ def load_actor(cfg: DictConfig, env_cfg: EnvConfig) -> tuple[EntityActor, dict[s
         policy = load_learned_policy(cfg, env_cfg)
     except FileNotFoundError as err:
         raise FileNotFoundError(f"{err}; or pass +export.random_init=true to export an untrained network") from err
-    path = Path(str(OmegaConf.select(cfg, "eval.checkpoint") or OmegaConf.select(cfg, "method.checkpoint")))
-    if not path.is_absolute() and not path.exists():
+    path = Path(policy.checkpoint)  # the file load_learned_policy chose (eval, per-scenario or shipped)
+    if not path.is_absolute():
         path = REPO_ROOT / path
     spec = dict(load_checkpoint(path)["network"])
     sha = hashlib.sha256(path.read_bytes()).hexdigest()

@@ -3,3 +3,6 @@ name: ours
 kind: learned
 encoder: lstm
 checkpoint: formation/policies/shipped/ours.pt   # shipped policy (docs/training.md); eval.checkpoint overrides
+per_scenario:   # the field policy does not transfer to the 0.3-scale arena (0 %): a policy trained there
+  arena:        # (python run.py mode=train method=ours scenario=arena, docs/training.md)
+    checkpoint: formation/policies/shipped/ours_arena.pt
