@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
@@ -11,6 +12,19 @@ from formation.env import ConfigError, EnvConfig
 from formation.policies.base import Policy
 
 LEARNED = ("ours", "mappo")
+
+
+def scenario_params(cfg: Mapping[str, Any], scenario: str) -> dict[str, Any]:
+    """A method's parameters (a conf/method dict) with its `per_scenario[scenario]` entries applied: values
+    tuned for one world do not carry over to another (APF-F's gains, a learned policy's checkpoint in the
+    0.3-scale arena), so a method config may name some per scenario. Unknown keys fail."""
+    per = dict(cfg.get("per_scenario") or {})
+    params = {k: v for k, v in cfg.items() if k != "per_scenario"}
+    unknown = set(per.get(scenario) or {}) - set(params)
+    if unknown:
+        raise ValueError(f"per_scenario.{scenario}: unknown key(s) {sorted(unknown)}")
+    params.update(per.get(scenario) or {})
+    return params
 
 
 def env_for_method(policy: Policy, env_cfg: EnvConfig) -> EnvConfig:

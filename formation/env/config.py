@@ -162,7 +162,6 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, **
     fields = {f.name for f in dataclasses.fields(EnvConfig)}
     known = fields - {"scenario", "offsets", "num_dynamic", "num_static", "reward", "max_dynamic", "max_static",
                       "robot"}
-    env_d.setdefault("spawn_pool", 1024)  # configs written before the pool existed lack it
     unknown = set(env_d) - known - {"max_dynamic", "max_static"}
     if unknown:
         raise ConfigError(f"env: unknown key(s) {sorted(unknown)}")

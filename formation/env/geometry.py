@@ -44,13 +44,21 @@ def formation_error(positions: torch.Tensor, desired_laplacian: torch.Tensor) ->
     return (delta * delta).sum((-1, -2))
 
 
+def pairwise_distances(positions: torch.Tensor) -> torch.Tensor:
+    """[..., N, 2] -> [..., N, N] distances between every pair (0 on the diagonal)."""
+    return distance(positions.unsqueeze(-2) - positions.unsqueeze(-3))
+
+
 def distance_error(positions: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
     """Mean absolute error of inter-agent distances against the desired shape, in metres."""
-    n = positions.shape[-2]
-    iu = torch.triu_indices(n, n, 1, device=positions.device)
-    d = (positions.unsqueeze(-2) - positions.unsqueeze(-3)).norm(dim=-1)[..., iu[0], iu[1]]
-    d_des = (offsets.unsqueeze(-2) - offsets.unsqueeze(-3)).norm(dim=-1)[..., iu[0], iu[1]]
-    return (d - d_des).abs().mean(-1)
+    return distance_error_from(pairwise_distances(positions), pairwise_distances(offsets))
+
+
+def distance_error_from(dist: torch.Tensor, desired: torch.Tensor) -> torch.Tensor:
+    """distance_error from the pairwise distance matrices [..., N, N] the caller already has: both triangles
+    are summed (the matrices are symmetric, the diagonals 0 - 0)."""
+    n = dist.shape[-1]
+    return (dist - desired).abs().sum((-1, -2)) / (n * (n - 1))
 
 
 def distance(rel: torch.Tensor) -> torch.Tensor:

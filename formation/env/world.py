@@ -17,7 +17,15 @@ import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from formation.env.config import ConfigError, EnvConfig
-from formation.env.geometry import clip_norm, distance, formation_error, normalized_laplacian, pair_penalty
+from formation.env.geometry import (
+    clip_norm,
+    distance,
+    distance_error_from,
+    formation_error,
+    normalized_laplacian,
+    pair_penalty,
+    pairwise_distances,
+)
 from formation.env.observation import ENTITY_DIM, OWN_DIM, Sensing, observe
 from formation.env.spawn import FAR, Episode, spawn
 
@@ -156,8 +164,8 @@ class FormationEnv(VectorEnv):
             return spawn(self.cfg, self.seed, episode_ids, num_dynamic, num_static)
         if self._pool is None or self._pool[0] != key or lo < self._pool[1] or hi >= self._pool[1] + P:
             ids = torch.arange(lo, lo + P, device=self.device)
-            full = torch.full((P,), 1, dtype=torch.int64, device=self.device)
-            self._pool = (key, lo, spawn(self.cfg, self.seed, ids, full * key[1], full * key[2]))
+            counts = [torch.full((P,), c, dtype=torch.int64, device=self.device) for c in key[1:]]
+            self._pool = (key, lo, spawn(self.cfg, self.seed, ids, *counts))
         _, start, pool = self._pool
         rows = episode_ids - start
         return Episode(*(getattr(pool, f.name)[rows] for f in dataclasses.fields(Episode)))
@@ -251,9 +259,7 @@ class FormationEnv(VectorEnv):
 
         # Per-episode accumulators.
         self._acc_f += f
-        # Mean |d_ij - d*_ij| over pairs: both triangles of the symmetric matrices, the diagonals are 0 - 0.
-        desired = (self.offsets.unsqueeze(1) - self.offsets.unsqueeze(2)).norm(dim=-1)
-        self._acc_derr += (dist[..., :N] - desired).abs().sum((1, 2)) / (N * (N - 1))
+        self._acc_derr += distance_error_from(dist[..., :N], pairwise_distances(self.offsets))
         self._acc_path += vel.norm(dim=-1).mean(-1) * cfg.dt
         min_gap = gap.flatten(1).min(-1).values
         self._min_sep = torch.minimum(self._min_sep, min_gap)
@@ -308,12 +314,11 @@ class FormationEnv(VectorEnv):
     # The state an observation is a function of (the noise is seeded by episode id and step).
     _STATE = ("agent_pos", "agent_vel", "goal_pos", "offsets", "obs_pos", "obs_vel", "episode_id", "step_count")
 
-    def _observe(self, idx: torch.Tensor | None = None, rel: torch.Tensor | None = None,
-                 dist: torch.Tensor | None = None, **state: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Observation of the current worlds (or rows idx), or of the given state tensors (see _STATE)."""
+    def _observe(self, rel: torch.Tensor | None = None, dist: torch.Tensor | None = None,
+                 **state: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Observation of the current worlds, or of the given state tensors (see _STATE)."""
         for name in self._STATE:
-            if name not in state:
-                state[name] = getattr(self, name) if idx is None else getattr(self, name)[idx]
+            state.setdefault(name, getattr(self, name))
         cfg = self.cfg
         own_noise = entity_noise = None
         if cfg.obs_noise_pos > 0 or cfg.obs_noise_vel > 0:

@@ -84,10 +84,10 @@ def load_learned_policy(
     name = None
     if isinstance(source, DictConfig):
         cfg = source
-        scenario = getattr(env_cfg, "scenario", None)
-        per_scenario = OmegaConf.select(cfg, f"method.per_scenario.{scenario}.checkpoint") if scenario else None
-        path = (OmegaConf.select(cfg, "eval.checkpoint") or per_scenario
-                or OmegaConf.select(cfg, "method.checkpoint"))
+        from formation.methods import scenario_params
+
+        method = scenario_params(OmegaConf.to_container(cfg.method, resolve=True), getattr(env_cfg, "scenario", ""))
+        path = OmegaConf.select(cfg, "eval.checkpoint") or method.get("checkpoint")
         if not path:
             raise FileNotFoundError(
                 f"method {cfg.method.name} has no checkpoint: train one (python run.py mode=train "
