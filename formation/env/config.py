@@ -81,6 +81,7 @@ class EnvConfig:
     obs_noise_pos: float  # std of Gaussian noise on observed positions, m
     obs_noise_vel: float  # std of Gaussian noise on observed velocities, m/s
     action_delay: int  # decisions between choosing a command and the robot executing it
+    compile: bool  # torch.compile the step (same results; faster after a one-off compile of ~20-60 s)
     reward: RewardConfig
     robot: dict | None = None  # conf/robot/<name>.yaml when dynamics is "mecanum"
 
@@ -233,6 +234,8 @@ def validate(cfg: EnvConfig) -> None:
         if d.min() < 2 * cfg.agent_radius:
             raise ConfigError(f"env.formation: agents' desired slots overlap (closest pair {d.min():.3f} m apart "
                               f"< 2 * agent_radius = {2 * cfg.agent_radius})")
+    if not isinstance(cfg.compile, bool):
+        raise ConfigError(f"env.compile={cfg.compile!r}: must be true or false")
     if cfg.dynamics not in ("ideal", "mecanum"):
         raise ConfigError(f"env.dynamics={cfg.dynamics!r}: expected 'ideal' or 'mecanum'")
     if cfg.obs_noise_pos < 0 or cfg.obs_noise_vel < 0:

@@ -35,13 +35,61 @@ class Sensing:
 @functools.lru_cache(maxsize=64)
 def _constants(n: int, e: int, k: int, bound: float, device: torch.device) -> tuple[torch.Tensor, ...]:
     """Per-shape constants, built once: the self mask [N, E], slot numbers [k], the wall points' parts."""
-    self_mask = torch.zeros(n, e, dtype=torch.bool, device=device)
-    self_mask[:, :n] = torch.eye(n, dtype=torch.bool, device=device)
+    # Built without in-place writes: under torch.compile this is traced, and inductor 2.13 miscompiles the
+    # slice assignment fused with the distance mask.
+    self_mask = torch.cat([torch.eye(n, dtype=torch.bool, device=device),
+                           torch.zeros(n, e - n, dtype=torch.bool, device=device)], 1)
     slots = torch.arange(k, device=device)
     # Nearest point of the wall x = +-bound is (+-bound, y): relative (+-bound - x, 0); likewise for y.
     wall_at = torch.tensor([[bound, 0.0], [-bound, 0.0], [0.0, bound], [0.0, -bound]], device=device)
     wall_axis = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 1.0]], device=device)
     return self_mask, slots, wall_at, wall_axis
+
+
+@functools.lru_cache(maxsize=32)
+def sorting_network(n: int, keep: int) -> tuple[tuple[int, int], ...]:
+    """Comparators (i, j), i < j, that leave the `keep` smallest of n values sorted in positions 0..keep-1.
+
+    Batcher's odd-even merge sort for the next power of two; comparators reaching past n are dropped (padding
+    with +inf never moves, so they are no-ops), then those that cannot reach an output below `keep`."""
+    p2 = 1 << max(0, (n - 1).bit_length())
+    comparators = []
+    p = 1
+    while p < p2:
+        k = p
+        while k >= 1:
+            for j in range(k % p, p2 - k, 2 * k):
+                for i in range(min(k, p2 - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p) and i + j + k < n:
+                        comparators.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    live, kept = set(range(keep)), []
+    for a, b in reversed(comparators):
+        if a in live or b in live:
+            kept.append((a, b))
+            live |= {a, b}
+    return tuple(reversed(kept))
+
+
+def nearest(d: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices of the k smallest of d [..., E] (non-negative or +inf) in ascending order, and how many of them
+    are finite [...]. Ties go to the lower index.
+
+    Eager code calls topk. Under torch.compile a sorting network runs instead: each value is packed with its
+    index into one int64 key (a non-negative float's bits order like the float), so the network is ~150 pairs
+    of min/max that the compiler fuses into one loop, 4-5x faster than topk's per-row sort here."""
+    count = torch.isfinite(d).sum(-1).clamp_max(k)
+    if not torch.compiler.is_compiling():
+        return d.topk(k, dim=-1, largest=False, sorted=True).indices, count
+    E = d.shape[-1]
+    bits = max(1, (E - 1).bit_length())
+    index = torch.arange(E, device=d.device)
+    keys = ((d + 0.0).view(torch.int32).to(torch.int64) << bits) | index  # + 0.0 turns -0.0 into 0.0
+    cols = list(keys.unbind(-1))
+    for a, b in sorting_network(E, k):
+        cols[a], cols[b] = torch.minimum(cols[a], cols[b]), torch.maximum(cols[a], cols[b])
+    return torch.stack(cols[:k], -1) & ((1 << bits) - 1), count
 
 
 def observe(agent_pos: torch.Tensor, agent_vel: torch.Tensor, goal_pos: torch.Tensor, offsets: torch.Tensor,
@@ -83,8 +131,7 @@ def observe(agent_pos: torch.Tensor, agent_vel: torch.Tensor, goal_pos: torch.Te
         dist = torch.cat([dist, wall.abs().sum(-1)], -1)
     d = dist.masked_fill(self_mask | (dist > sensing.sensing_radius), math.inf)
 
-    near_d, near_i = d.topk(k, dim=-1, largest=False, sorted=True)  # ascending distance
-    count = torch.isfinite(near_d).sum(-1)
+    near_i, count = nearest(d, k)
     # Far to near, valid entries first: slot j holds the (count-1-j)-th nearest.
     order = near_i.gather(-1, (count.unsqueeze(-1) - 1 - slots).clamp_min(0))
     valid = slots < count.unsqueeze(-1)

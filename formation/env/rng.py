@@ -23,6 +23,17 @@ def _mix32(x: torch.Tensor) -> torch.Tensor:
     return x
 
 
+_hash = _mix32  # the compiled twin when an env with compile=true exists: integer ops, the same bits
+
+
+def compile_hash() -> None:
+    """Hash through torch.compile from now on (one fused loop instead of ~11 passes: spawning ~1.8x faster).
+    Integer arithmetic is exact either way, so every draw stays bit-identical (tested)."""
+    global _hash
+    if _hash is _mix32:
+        _hash = torch.compile(_mix32, dynamic=True)
+
+
 def uniform(seed: int, episode: torch.Tensor, stream: int, count: int) -> torch.Tensor:
     """float64 uniforms in (0, 1), shape [len(episode), count], a pure function of its arguments."""
     return uniform_at(seed, episode, stream, torch.arange(count, dtype=torch.int64, device=episode.device))
@@ -34,8 +45,8 @@ def uniform_at(seed: int, episode: torch.Tensor, stream: int, index: torch.Tenso
     Every draw hashes its own counter, so any subset can be computed alone: rejection sampling hashes the
     first few candidates and reaches for the rest only where those fail."""
     episode = episode.to(torch.int64)
-    base = _mix32(torch.full_like(episode, (seed * 0x9E3779B9) & _M32) ^ _mix32(episode & _M32))
-    base = _mix32(base ^ _mix32(episode >> 32) ^ (stream * 0x85EBCA6B & _M32))
-    h = _mix32(base.unsqueeze(-1) + index.to(torch.int64) * 0x2545F491)
-    h = _mix32(h ^ (h >> 7) ^ base.unsqueeze(-1))
+    base = _hash(torch.full_like(episode, (seed * 0x9E3779B9) & _M32) ^ _hash(episode & _M32))
+    base = _hash(base ^ _hash(episode >> 32) ^ (stream * 0x85EBCA6B & _M32))
+    h = _hash(base.unsqueeze(-1) + index.to(torch.int64) * 0x2545F491)
+    h = _hash(h ^ (h >> 7) ^ base.unsqueeze(-1))
     return (h.to(torch.float64) + 0.5) / 4294967296.0

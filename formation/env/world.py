@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -33,6 +35,31 @@ from formation.env.spawn import FAR, Episode, spawn
 CAUSES = ("success", "collision_agent", "collision_dynamic", "collision_static", "out_of_bounds", "timeout")
 ENTITY_PAD, ENTITY_AGENT, ENTITY_DYNAMIC, ENTITY_STATIC, ENTITY_WALL = 0, 1, 2, 3, 4
 __all__ = ["CAUSES", "ENTITY_DIM", "OWN_DIM", "FormationEnv"]
+
+
+class _FinalObs(Mapping):
+    """info["final_obs"] of the compiled step: a read-only dict of the finished worlds' last observation,
+    computed on first access from their final state."""
+
+    def __init__(self, observe: Callable[..., dict[str, torch.Tensor]], state: dict[str, torch.Tensor]):
+        self._observe, self._state, self._obs = observe, state, None
+
+    def _get(self) -> dict[str, torch.Tensor]:
+        if self._obs is None:
+            n = self._state["agent_pos"].shape[0]
+            # Rows are padded to 2 so one compiled graph serves every count (size 1 would get its own).
+            state = self._state if n > 1 else {k: v.repeat(2, *[1] * (v.dim() - 1)) for k, v in self._state.items()}
+            self._obs = {k: v[:n] for k, v in self._observe(**state).items()}
+        return self._obs
+
+    def __getitem__(self, key: str) -> torch.Tensor:
+        return self._get()[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._get())
+
+    def __len__(self) -> int:
+        return len(self._get())
 
 
 class FormationEnv(VectorEnv):
@@ -121,7 +148,25 @@ class FormationEnv(VectorEnv):
         # Auto-resets take episodes from a batch spawned ahead (see _episodes); spawning is a pure function of
         # (seed, episode id, counts), so the pool changes the cost, never the episodes.
         self._pool_size = min(cfg.spawn_pool, max(64, 4 * B))
+        if cfg.compile and cfg.spawn_pool:
+            self._pool_size = max(self._pool_size, 4 * B)  # the fused step needs room for all B to finish at once
         self._pool: tuple[tuple[int, int, int], int, Episode] | None = None
+        # The step and the observation of reset rows, compiled when cfg.compile (the step's shapes never change;
+        # the reset rows' count does, hence dynamic there). Eager and compiled give the same episodes (tested).
+        self._advance = self._step_worlds
+        self._observe_state = self._observe
+        self._fused = None
+        self._pool_f32: tuple[torch.Tensor, ...] | None = None
+        if cfg.compile:
+            from formation.env.rng import compile_hash
+
+            # Dynamo traces the lru_cache'd constant builders instead of caching them: right here (pure
+            # functions of shapes), so its warning about them is noise.
+            warnings.filterwarnings("ignore", message="Dynamo detected a call to a `functools.lru_cache`")
+            compile_hash()
+            self._advance = torch.compile(self._step_worlds, dynamic=False)
+            self._observe_state = torch.compile(self._observe, dynamic=True)
+            self._fused = torch.compile(self._step_and_restart, dynamic=False)
 
     # ------------------------------------------------------------------ reset
     def set_obstacle_counts(self, num_dynamic: int | torch.Tensor, num_static: int | torch.Tensor) -> None:
@@ -142,7 +187,7 @@ class FormationEnv(VectorEnv):
             ids, dtype=torch.int64, device=self.device)
         self._next_episode = int(ids.max()) + 1
         self._reset_worlds(torch.arange(self.num_envs, device=self.device), ids)
-        self._obs = self._observe()
+        self._obs = self._observe_state()
         return self._obs, {}
 
     def _episodes(self, episode_ids: torch.Tensor, num_dynamic: torch.Tensor, num_static: torch.Tensor) -> Episode:
@@ -162,13 +207,19 @@ class FormationEnv(VectorEnv):
         lo, hi = int(episode_ids.min()), int(episode_ids.max())
         if hi - lo >= P:
             return spawn(self.cfg, self.seed, episode_ids, num_dynamic, num_static)
+        start, pool = self._pool_covering(key, lo, hi)
+        rows = episode_ids - start
+        return Episode(*(getattr(pool, f.name)[rows] for f in dataclasses.fields(Episode)))
+
+    def _pool_covering(self, key: tuple[int, int, int], lo: int, hi: int) -> tuple[int, Episode]:
+        """The pool (its first episode id and its episodes) holding ids lo..hi of `key`, respawned if needed."""
+        P = self._pool_size
         if self._pool is None or self._pool[0] != key or lo < self._pool[1] or hi >= self._pool[1] + P:
             ids = torch.arange(lo, lo + P, device=self.device)
             counts = [torch.full((P,), c, dtype=torch.int64, device=self.device) for c in key[1:]]
             self._pool = (key, lo, spawn(self.cfg, self.seed, ids, *counts))
-        _, start, pool = self._pool
-        rows = episode_ids - start
-        return Episode(*(getattr(pool, f.name)[rows] for f in dataclasses.fields(Episode)))
+            self._pool_f32 = None
+        return self._pool[1], self._pool[2]
 
     def _reset_worlds(self, idx: torch.Tensor, episode_ids: torch.Tensor) -> None:
         ep = self._episodes(episode_ids, self.num_dynamic[idx], self.num_static[idx])
@@ -211,83 +262,38 @@ class FormationEnv(VectorEnv):
         return clip_norm(actions.to(self.agent_pos.dtype), self.cfg.max_speed)
 
     def step(self, actions: torch.Tensor) -> tuple[dict, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
-        cfg, rw = self.cfg, self.cfg.reward
-        N = self.num_agents
+        cfg = self.cfg
         cmd = self.velocity_command(actions)
         if cfg.action_delay:
             self._cmd_queue = torch.cat([self._cmd_queue, cmd.unsqueeze(0)])
             cmd, self._cmd_queue = self._cmd_queue[0], self._cmd_queue[1:]
         vel = cmd if self.dynamics is None else self.dynamics.step(cmd, cfg.dt)
-
-        # Motion: agents integrate kinematically; obstacles move straight and reflect at +-bound.
+        state = [getattr(self, name) for name in self._STEP_STATE]
+        restart = self._restart_args() if self._fused is not None else None
+        if restart is None:
+            post, terms, reward, events, obs = self._advance(vel, *state)
+            fresh = None
+        else:
+            post, terms, reward, events, obs, fresh = self._fused(vel, *restart, *state)
+        for name, value in zip(self._STEP_STATE, post, strict=True):
+            setattr(self, name, value)
         self.agent_vel = vel
-        self.agent_pos = self.agent_pos + vel * cfg.dt
-        p = self.obs_pos + self.obs_vel * cfg.dt
-        wall = p.clamp(-cfg.bound, cfg.bound)  # p past a wall is mirrored at it: 2 * wall - p
-        out = (p != wall) & (self.obs_active & ~self.obs_static).unsqueeze(-1)
-        self.obs_pos = torch.where(out, 2 * wall - p, p)
-        self.obs_vel = torch.where(out, -self.obs_vel, self.obs_vel)
-        self.step_count += 1
-
-        # Geometry shared by events, reward and observation: every agent's vector to and distance from the
-        # other agents and every obstacle, [B, N, N + M]; the body gaps give the penalty and the events at once.
-        rel = torch.cat([self.agent_pos, self.obs_pos], 1).unsqueeze(1) - self.agent_pos.unsqueeze(2)
-        dist = distance(rel)
-        gap = (dist - self._radii).masked_fill(self._self_col, math.inf)
-
-        # Events.
-        hit = (gap < 0).any(1)  # [B, N + M]: some agent overlaps this column's body
-        hit_agent = hit[:, :N].any(-1)
-        hit_dyn = (hit & self._dyn_col).any(-1)
-        hit_sta = (hit & self._sta_col).any(-1)
-        oob = (self.agent_pos.abs() > cfg.bound).flatten(1).any(-1)
-        goal_dist = (self.goal_pos - self.agent_pos).norm(dim=-1)
-        all_at_goal = (goal_dist <= cfg.goal_tolerance).all(-1)
-        failed = hit_agent | hit_dyn | hit_sta | oob
-        success = all_at_goal & ~failed & ~self._collided
-        self._collided |= failed
-
-        # Reward (SPEC 6): one shared team reward per step; agent pairs count once per ordered pair.
-        r_avoid = -pair_penalty(gap, rw.collision_penalty, rw.danger_distance, rw.danger_b, rw.danger_c).sum((1, 2))
-        r_nav = (self._prev_goal_dist - goal_dist).sum(-1)
-        r_goal = success.to(r_nav.dtype) * rw.goal_bonus
-        f = formation_error(self.agent_pos, self.desired_laplacian)
-        terms = {"avoid": rw.avoid_weight * r_avoid, "nav": rw.nav_weight * r_nav,
-                 "goal": rw.nav_weight * r_goal, "formation": -rw.formation_weight * f}
-        reward = terms["avoid"] + terms["nav"] + terms["goal"] + terms["formation"]
-        self._prev_goal_dist = goal_dist
-
-        # Per-episode accumulators.
-        self._acc_f += f
-        self._acc_derr += distance_error_from(dist[..., :N], pairwise_distances(self.offsets))
-        self._acc_path += vel.norm(dim=-1).mean(-1) * cfg.dt
-        min_gap = gap.flatten(1).min(-1).values
-        self._min_sep = torch.minimum(self._min_sep, min_gap)
-
-        timeout = self.step_count >= cfg.max_steps
-        ended_by_failure = failed & cfg.terminate_on_collision
-        terminated = success | ended_by_failure
-        truncated = timeout & ~terminated
-        done = terminated | truncated
+        terminated, truncated, done = events["terminated"], events["truncated"], events["done"]
 
         info: dict[str, Any] = {"reward_terms": terms, "done": done}
-        if not done.any():
-            obs = self._observe(rel=rel, dist=dist)
-        else:
+        if done.any():
             idx = done.nonzero().squeeze(-1)
             steps = self.step_count.to(torch.float32)
             cause = torch.full_like(self.step_count, CAUSES.index("timeout"))
             # A world that collided earlier (continue mode) keeps the first failure's kind of cause only
             # approximately; the terminating default records the exact cause of the ending step.
-            for name, flag in (("out_of_bounds", oob), ("collision_static", hit_sta),
-                               ("collision_dynamic", hit_dyn), ("collision_agent", hit_agent)):
-                cause = torch.where(flag, CAUSES.index(name), cause)
-            cause = torch.where(success, CAUSES.index("success"), cause)
+            for name in ("out_of_bounds", "collision_static", "collision_dynamic", "collision_agent", "success"):
+                cause = torch.where(events[name], CAUSES.index(name), cause)
             info["episode"] = {
                 "episode_id": self.episode_id.clone(),
-                "success": success.clone(),
-                "collision": hit_agent | hit_dyn | hit_sta,
-                "out_of_bounds": oob,
+                "success": events["success"],
+                "collision": events["collision_agent"] | events["collision_dynamic"] | events["collision_static"],
+                "out_of_bounds": events["out_of_bounds"],
                 "timeout": truncated,
                 "cause": cause,
                 "time_s": steps * cfg.dt,
@@ -296,19 +302,154 @@ class FormationEnv(VectorEnv):
                 "path_length_m": self._acc_path.clone(),
                 "min_separation_m": self._min_sep.clone(),
             }
-            final = {name: getattr(self, name)[idx] for name in self._STATE}
-            info["final_state"] = {"index": idx, "agent_pos": final["agent_pos"], "agent_vel": final["agent_vel"],
-                                   "obs_pos": final["obs_pos"], "obs_vel": final["obs_vel"]}
+            info["final_state"] = {"index": idx, **{name: getattr(self, name)[idx] for name in
+                                                    ("agent_pos", "agent_vel", "obs_pos", "obs_vel")}}
             n = idx.numel()
-            ids = torch.arange(self._next_episode, self._next_episode + n, device=self.device)
+            if fresh is None:
+                # The step's observation is the finished worlds' last one; their rows are redone after reset.
+                info["final_obs"] = {k: v[idx] for k, v in obs.items()}
+                ids = torch.arange(self._next_episode, self._next_episode + n, device=self.device)
+                self._reset_worlds(idx, ids)
+                redo = self._observe_state(**{name: getattr(self, name)[idx] for name in self._STATE})
+                for k, v in redo.items():
+                    obs[k][idx] = v
+            else:
+                # The compiled step already reset them (fresh) and observed the new episodes; the last
+                # observation of the finished ones is computed for their rows only.
+                # observation of the finished worlds' rows is computed when first read (training never does).
+                info["final_obs"] = _FinalObs(self._observe_state, {name: getattr(self, name)[idx]
+                                                                    for name in self._STATE})
             self._next_episode += n
-            self._reset_worlds(idx, ids)
-            # One observation call for the B fresh rows and the n finished worlds' last states together.
-            both = self._observe(**{name: torch.cat([getattr(self, name), final[name]]) for name in self._STATE})
-            obs = {k: v[:self.num_envs] for k, v in both.items()}
-            info["final_obs"] = {k: v[self.num_envs:] for k, v in both.items()}
+        for name, value in (fresh or {}).items():
+            setattr(self, name, value)
         self._obs = obs
         return obs, reward, terminated, truncated, info
+
+    # The per-world state a step reads and writes (agent_vel is the command itself).
+    _STEP_STATE = ("agent_pos", "obs_pos", "obs_vel", "step_count", "_prev_goal_dist", "_collided", "_acc_f",
+                   "_acc_derr", "_acc_path", "_min_sep", "goal_pos", "offsets", "episode_id", "obs_active")
+
+    def _step_worlds(self, vel: torch.Tensor, agent_pos: torch.Tensor, obs_pos: torch.Tensor, obs_vel: torch.Tensor,
+                     step_count: torch.Tensor, prev_goal_dist: torch.Tensor, collided: torch.Tensor,
+                     acc_f: torch.Tensor, acc_derr: torch.Tensor, acc_path: torch.Tensor, min_sep: torch.Tensor,
+                     goal_pos: torch.Tensor, offsets: torch.Tensor, episode_id: torch.Tensor, obs_active: torch.Tensor,
+                     with_obs: bool = True) -> tuple:
+        """One step of every world as a pure function of its state (fixed shapes, so torch.compile can take
+        it whole): motion, events, reward, episode accumulators and the observation of the new state."""
+        cfg, rw = self.cfg, self.cfg.reward
+        N = self.num_agents
+
+        # Motion: agents integrate kinematically; obstacles move straight and reflect at +-bound.
+        agent_pos = agent_pos + vel * cfg.dt
+        p = obs_pos + obs_vel * cfg.dt
+        wall = p.clamp(-cfg.bound, cfg.bound)  # p past a wall is mirrored at it: 2 * wall - p
+        out = (p != wall) & (obs_active & ~self.obs_static).unsqueeze(-1)
+        obs_pos = torch.where(out, 2 * wall - p, p)
+        obs_vel = torch.where(out, -obs_vel, obs_vel)
+        step_count = step_count + 1
+
+        # Geometry shared by events, reward and observation: every agent's vector to and distance from the
+        # other agents and every obstacle, [B, N, N + M]; the body gaps give the penalty and the events at once.
+        rel = torch.cat([agent_pos, obs_pos], 1).unsqueeze(1) - agent_pos.unsqueeze(2)
+        dist = distance(rel)
+        gap = (dist - self._radii).masked_fill(self._self_col, math.inf)
+
+        # Events.
+        hit = (gap < 0).any(1)  # [B, N + M]: some agent overlaps this column's body
+        hit_agent = hit[:, :N].any(-1)
+        hit_dyn = (hit & self._dyn_col).any(-1)
+        hit_sta = (hit & self._sta_col).any(-1)
+        oob = (agent_pos.abs() > cfg.bound).flatten(1).any(-1)
+        goal_dist = (goal_pos - agent_pos).norm(dim=-1)
+        all_at_goal = (goal_dist <= cfg.goal_tolerance).all(-1)
+        failed = hit_agent | hit_dyn | hit_sta | oob
+        success = all_at_goal & ~failed & ~collided
+        collided = collided | failed
+
+        # Reward (SPEC 6): one shared team reward per step; agent pairs count once per ordered pair.
+        r_avoid = -pair_penalty(gap, rw.collision_penalty, rw.danger_distance, rw.danger_b, rw.danger_c).sum((1, 2))
+        r_nav = (prev_goal_dist - goal_dist).sum(-1)
+        r_goal = success.to(r_nav.dtype) * rw.goal_bonus
+        f = formation_error(agent_pos, self.desired_laplacian)
+        terms = {"avoid": rw.avoid_weight * r_avoid, "nav": rw.nav_weight * r_nav,
+                 "goal": rw.nav_weight * r_goal, "formation": -rw.formation_weight * f}
+        reward = terms["avoid"] + terms["nav"] + terms["goal"] + terms["formation"]
+
+        # Per-episode accumulators.
+        acc_f = acc_f + f
+        acc_derr = acc_derr + distance_error_from(dist[..., :N], pairwise_distances(offsets))
+        acc_path = acc_path + vel.norm(dim=-1).mean(-1) * cfg.dt
+        min_sep = torch.minimum(min_sep, gap.flatten(1).min(-1).values)
+
+        timeout = step_count >= cfg.max_steps
+        terminated = success | (failed & cfg.terminate_on_collision)
+        truncated = timeout & ~terminated
+        events = {"success": success, "collision_agent": hit_agent, "collision_dynamic": hit_dyn,
+                  "collision_static": hit_sta, "out_of_bounds": oob, "terminated": terminated,
+                  "truncated": truncated, "done": terminated | truncated}
+        post = (agent_pos, obs_pos, obs_vel, step_count, goal_dist, collided, acc_f, acc_derr, acc_path, min_sep,
+                goal_pos, offsets, episode_id, obs_active)
+        obs = None
+        if with_obs:
+            obs = self._observe(agent_pos=agent_pos, agent_vel=vel, goal_pos=goal_pos, offsets=offsets,
+                                obs_pos=obs_pos, obs_vel=obs_vel, episode_id=episode_id, step_count=step_count,
+                                rel=rel, dist=dist)
+        return post, terms, reward, events, obs
+
+    # ------------------------------------------------------------------ compiled step with its resets
+    # With cfg.compile the auto-reset joins the step in one fixed-shape graph: every world reads its would-be
+    # next episode from the pool and `where(done, ...)` keeps it only where the world finished, so a step costs
+    # one observation of the B worlds instead of ~50 small indexing ops and a second observation. It serves the
+    # common case (one obstacle count for all worlds, ideal dynamics, no delay); anything else, and eager
+    # mode, reset through _reset_worlds.
+    _FRESH = ("agent_pos", "agent_vel", "goal_pos", "offsets", "obs_pos", "obs_vel", "obs_active", "step_count",
+              "episode_id", "_prev_goal_dist", "_collided", "_acc_f", "_acc_derr", "_acc_path", "_min_sep")
+
+    def _restart_args(self) -> tuple[torch.Tensor, ...] | None:
+        """The pool rows a fused step may hand out (enough for every world to finish), or None if it can't."""
+        if self.dynamics is not None or self.cfg.action_delay or self._pool_size < 2 * self.num_envs:
+            return None
+        nd, ns = self.num_dynamic[0], self.num_static[0]
+        if not bool(((self.num_dynamic == nd) & (self.num_static == ns)).all()):
+            return None
+        lo = self._next_episode
+        start, pool = self._pool_covering((self.seed, int(nd), int(ns)), lo, lo + self.num_envs - 1)
+        if self._pool_f32 is None:
+            self._pool_f32 = (*(getattr(pool, f).to(torch.float32) for f in ("start_pos", "goal_pos", "offsets",
+                                                                            "obs_pos", "obs_vel")), pool.obs_active)
+        return torch.tensor([self._next_episode, start], device=self.device), *self._pool_f32
+
+    def _step_and_restart(self, vel: torch.Tensor, ids: torch.Tensor, start_pos: torch.Tensor,
+                          goal_pos: torch.Tensor, offsets: torch.Tensor, obs_pos: torch.Tensor,
+                          obs_vel: torch.Tensor, obs_active: torch.Tensor, *state: torch.Tensor) -> tuple:
+        """_step_worlds, then worlds that finished take the next episode ids in world order (from ids[0]; the
+        pool's rows start at ids[1]), then the observation of every world: the same episodes as _reset_worlds."""
+        post, terms, reward, events, _ = self._step_worlds(vel, *state, with_obs=False)
+        done = events["done"]
+        episode = ids[0] + done.cumsum(0) - 1
+        row = (episode - ids[1]).clamp(0, start_pos.shape[0] - 1)
+        d1, d2 = done.view(-1, 1), done.view(-1, 1, 1)
+        old = dict(zip(self._STEP_STATE, post, strict=True))
+        fresh = {
+            "agent_pos": torch.where(d2, start_pos[row], old["agent_pos"]),
+            "agent_vel": vel.masked_fill(d2, 0.0),
+            "goal_pos": torch.where(d2, goal_pos[row], old["goal_pos"]),
+            "offsets": torch.where(d2, offsets[row], old["offsets"]),
+            "obs_pos": torch.where(d2, obs_pos[row], old["obs_pos"]),
+            "obs_vel": torch.where(d2, obs_vel[row], old["obs_vel"]),
+            "obs_active": torch.where(d1, obs_active[row], old["obs_active"]),
+            "step_count": old["step_count"].masked_fill(done, 0),
+            "episode_id": torch.where(done, episode, old["episode_id"]),
+            "_collided": old["_collided"] & ~done,
+            "_acc_f": old["_acc_f"].masked_fill(done, 0.0),
+            "_acc_derr": old["_acc_derr"].masked_fill(done, 0.0),
+            "_acc_path": old["_acc_path"].masked_fill(done, 0.0),
+            "_min_sep": old["_min_sep"].masked_fill(done, math.inf),
+        }
+        fresh["_prev_goal_dist"] = torch.where(d1, (fresh["goal_pos"] - fresh["agent_pos"]).norm(dim=-1),
+                                               old["_prev_goal_dist"])
+        obs = self._observe(**{name: fresh[name] for name in self._STATE})
+        return post, terms, reward, events, obs, fresh
 
     # ------------------------------------------------------------------ observation
     # The state an observation is a function of (the noise is seeded by episode id and step).
