@@ -1,7 +1,7 @@
-"""Where a step of the environment goes: torch calls per step, topk's share of the op time, and what
-torch.compile of the whole step gives (dense scenario, random discrete actions, 1 thread).
+"""Where an eager step of the environment goes: torch calls per step and topk's share of the op time
+(dense scenario, random discrete actions, 1 thread). `bench_env.py --compile` times env.compile=true.
 
-    python benchmarks/profile_env.py [--sizes 300,1024] [--compile]
+    python benchmarks/profile_env.py [--sizes 300,1024]
 
 The numbers behind README's "The environment" paragraph after the speed table.
 """
@@ -45,7 +45,6 @@ def steps_per_second(env, acts, n: int = 150) -> float:  # noqa: ANN001
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="300,1024")
-    ap.add_argument("--compile", action="store_true", help="also time torch.compile of the step (B = 300)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     for B in (int(x) for x in args.sizes.split(",")):
@@ -63,17 +62,6 @@ def main() -> None:
         topk = sum(k.self_cpu_time_total for k in ka if k.key == "aten::topk")
         print(f"B={B}: {_Count.calls / 20:.0f} torch calls per step, topk {100 * topk / total:.0f} % of the op time, "
               f"{total / 50 / 1e3:.2f} ms of op time per step")
-    if args.compile:
-        for resets in (False, True):
-            env, acts = _env(300, resets)
-            eager = steps_per_second(env, acts)
-            t0 = time.perf_counter()
-            env.step = torch.compile(env.step)
-            for t in range(30):
-                env.step(acts[200 + t])
-            compile_s = time.perf_counter() - t0
-            print(f"B=300 {'with' if resets else 'without'} resets: eager {eager:,.0f} steps/s, compiled "
-                  f"{steps_per_second(env, acts):,.0f} steps/s after {compile_s:.0f} s of compiling")
 
 
 if __name__ == "__main__":

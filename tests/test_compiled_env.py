@@ -1,6 +1,7 @@
 """env.compile=true: the compiled step (its sorting network, its fused auto-reset, the compiled hash) plays the
 same episodes as the eager step; observations agree up to float rounding."""
 
+import dataclasses
 import random
 
 import pytest
@@ -9,6 +10,7 @@ import torch
 from formation import ConfigError, make_env
 from formation.env import rng
 from formation.env.observation import nearest, sorting_network
+from formation.env.spawn import Episode, compile_kernels, spawn
 
 
 @pytest.mark.parametrize("n,keep", [(2, 2), (5, 3), (27, 20), (27, 27), (40, 20)])
@@ -39,11 +41,16 @@ def test_compiled_nearest_matches_topk():
     assert torch.equal(idx[valid], stable[valid])
 
 
-def test_compiled_hash_gives_the_same_draws():
-    ep = torch.arange(50) * 7919
-    before = rng.uniform(3, ep, 11, 40)
-    rng.compile_hash()
-    assert torch.equal(rng.uniform(3, ep, 11, 40), before)
+def test_compiled_spawning_gives_the_same_episodes():
+    cfg = make_env("dense", num_envs=1).cfg
+    ep = torch.arange(300) * 7919
+    counts = torch.full((300,), 15), torch.full((300,), 4)
+    draws, before = rng.uniform(3, ep, 11, 40), spawn(cfg, 3, ep, *counts)
+    compile_kernels()
+    assert torch.equal(rng.uniform(3, ep, 11, 40), draws)
+    after = spawn(cfg, 3, ep, *counts)
+    for field in dataclasses.fields(Episode):
+        assert torch.equal(getattr(after, field.name), getattr(before, field.name)), field.name
 
 
 def test_compiled_env_plays_the_same_episodes_as_eager():

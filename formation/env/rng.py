@@ -27,7 +27,7 @@ _hash = _mix32  # the compiled twin when an env with compile=true exists: intege
 
 
 def compile_hash() -> None:
-    """Hash through torch.compile from now on (one fused loop instead of ~11 passes: spawning ~1.8x faster).
+    """Hash through torch.compile from now on (one fused loop instead of ~11 passes over the draws).
     Integer arithmetic is exact either way, so every draw stays bit-identical (tested)."""
     global _hash
     if _hash is _mix32:

@@ -37,6 +37,11 @@ ENTITY_PAD, ENTITY_AGENT, ENTITY_DYNAMIC, ENTITY_STATIC, ENTITY_WALL = 0, 1, 2, 
 __all__ = ["CAUSES", "ENTITY_DIM", "OWN_DIM", "FormationEnv"]
 
 
+def _shared_count(num_dynamic: torch.Tensor, num_static: torch.Tensor) -> tuple[int, int] | None:
+    nd, ns = int(num_dynamic[0]), int(num_static[0])
+    return (nd, ns) if bool(((num_dynamic == nd) & (num_static == ns)).all()) else None
+
+
 class _FinalObs(Mapping):
     """info["final_obs"] of the compiled step: a read-only dict of the finished worlds' last observation,
     computed on first access from their final state."""
@@ -124,6 +129,7 @@ class FormationEnv(VectorEnv):
         # Per-world obstacle counts used at each world's next reset (a curriculum changes them).
         self.num_dynamic = torch.full((B,), cfg.num_dynamic, dtype=torch.int64, device=dev)
         self.num_static = torch.full((B,), cfg.num_static, dtype=torch.int64, device=dev)
+        self._one_count = _shared_count(self.num_dynamic, self.num_static)  # (dynamic, static) if all alike
         # Optional robot model between command and motion: .reset(mask), .step(cmd_vel, dt) -> velocity.
         self.dynamics = None
         if cfg.dynamics == "mecanum":
@@ -158,12 +164,12 @@ class FormationEnv(VectorEnv):
         self._fused = None
         self._pool_f32: tuple[torch.Tensor, ...] | None = None
         if cfg.compile:
-            from formation.env.rng import compile_hash
+            from formation.env.spawn import compile_kernels
 
             # Dynamo traces the lru_cache'd constant builders instead of caching them: right here (pure
             # functions of shapes), so its warning about them is noise.
             warnings.filterwarnings("ignore", message="Dynamo detected a call to a `functools.lru_cache`")
-            compile_hash()
+            compile_kernels()
             self._advance = torch.compile(self._step_worlds, dynamic=False)
             self._observe_state = torch.compile(self._observe, dynamic=True)
             self._fused = torch.compile(self._step_and_restart, dynamic=False)
@@ -177,6 +183,7 @@ class FormationEnv(VectorEnv):
             raise ConfigError(f"obstacle counts must lie in 0..{self.cfg.max_dynamic} dynamic and "
                               f"0..{self.cfg.max_static} static (got up to {int(nd.max())} and {int(ns.max())})")
         self.num_dynamic, self.num_static = nd, ns
+        self._one_count = _shared_count(nd, ns)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         """Start episodes 0..B-1 of `seed` (or `options["episode_ids"]`, a [B] tensor) in every world."""
@@ -409,11 +416,10 @@ class FormationEnv(VectorEnv):
         """The pool rows a fused step may hand out (enough for every world to finish), or None if it can't."""
         if self.dynamics is not None or self.cfg.action_delay or self._pool_size < 2 * self.num_envs:
             return None
-        nd, ns = self.num_dynamic[0], self.num_static[0]
-        if not bool(((self.num_dynamic == nd) & (self.num_static == ns)).all()):
+        if self._one_count is None:
             return None
         lo = self._next_episode
-        start, pool = self._pool_covering((self.seed, int(nd), int(ns)), lo, lo + self.num_envs - 1)
+        start, pool = self._pool_covering((self.seed, *self._one_count), lo, lo + self.num_envs - 1)
         if self._pool_f32 is None:
             self._pool_f32 = (*(getattr(pool, f).to(torch.float32) for f in ("start_pos", "goal_pos", "offsets",
                                                                             "obs_pos", "obs_vel")), pool.obs_active)
