@@ -10,7 +10,7 @@ import torch
 from formation import ConfigError, make_env
 from formation.env import rng
 from formation.env.observation import nearest, sorting_network
-from formation.env.spawn import Episode, compile_kernels, spawn
+from formation.env.spawn import Episode, spawn
 
 
 @pytest.mark.parametrize("n,keep", [(2, 2), (5, 3), (27, 20), (27, 27), (40, 20)])
@@ -46,7 +46,7 @@ def test_compiled_spawning_gives_the_same_episodes():
     ep = torch.arange(300) * 7919
     counts = torch.full((300,), 15), torch.full((300,), 4)
     draws, before = rng.uniform(3, ep, 11, 40), spawn(cfg, 3, ep, *counts)
-    compile_kernels()
+    rng.compile_hash()
     assert torch.equal(rng.uniform(3, ep, 11, 40), draws)
     after = spawn(cfg, 3, ep, *counts)
     for field in dataclasses.fields(Episode):

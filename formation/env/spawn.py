@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import torch
 
-from formation.env import rng
 from formation.env.config import ConfigError, EnvConfig
 from formation.env.rng import uniform_at
 
@@ -68,19 +67,6 @@ def _clear(points: torch.Tensor, others: torch.Tensor, clearance: float | torch.
     if others_ok is not None:
         ok |= ~others_ok.unsqueeze(1)
     return ok.all(-1)
-
-
-_clear_eager = _clear
-
-
-def compile_kernels() -> None:
-    """Spawn through torch.compile from now on: the counter hash and the clearance test each become one fused
-    loop (spawning ~2x faster). Integer and IEEE float64 arithmetic without contraction are exact either way,
-    so every episode stays bit-identical (tested)."""
-    global _clear
-    rng.compile_hash()
-    if _clear is _clear_eager:
-        _clear = torch.compile(_clear_eager, dynamic=True)
 
 
 FIRST_CHUNK = 4  # candidates hashed and tested up front; the rest of a round only where all of these fail

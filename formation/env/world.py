@@ -164,12 +164,12 @@ class FormationEnv(VectorEnv):
         self._fused = None
         self._pool_f32: tuple[torch.Tensor, ...] | None = None
         if cfg.compile:
-            from formation.env.spawn import compile_kernels
+            from formation.env.rng import compile_hash
 
             # Dynamo traces the lru_cache'd constant builders instead of caching them: right here (pure
             # functions of shapes), so its warning about them is noise.
             warnings.filterwarnings("ignore", message="Dynamo detected a call to a `functools.lru_cache`")
-            compile_kernels()
+            compile_hash()
             self._advance = torch.compile(self._step_worlds, dynamic=False)
             self._observe_state = torch.compile(self._observe, dynamic=True)
             self._fused = torch.compile(self._step_and_restart, dynamic=False)
