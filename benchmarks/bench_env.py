@@ -4,7 +4,7 @@ dense scenario, and VMAS's navigation scenario (3 agents) side by side when vmas
     python benchmarks/bench_env.py [--threads 1] [--steps 200] [--scenario dense] [--compile]
 
 One environment step = every agent of every world acts once; agent-steps = steps x 3. Auto-resets (and their
-spawning) are included, as in training.
+spawning) are included, as in training. Each figure is the best of 3 timed windows, for both simulators.
 """
 
 from __future__ import annotations
@@ -24,12 +24,19 @@ def bench_formation(scenario: str, B: int, steps: int, resets: bool = True, comp
     env = make_env(scenario, num_envs=B, seed=0, compile=compile, **extra)
     env.reset()
     warmup = 40  # includes torch.compile's one-off compile when asked (the first resets included)
-    acts = torch.randint(0, 40, (steps + warmup, B, env.num_agents))
+    acts = torch.randint(0, 40, (warmup + REPEATS * steps, B, env.num_agents))
     for t in range(warmup):
         env.step(acts[t])
+    return max(_timed(B, steps, lambda t, r=r: env.step(acts[warmup + r * steps + t])) for r in range(REPEATS))
+
+
+REPEATS = 3  # the best of 3 windows, as timeit does: this shared machine's load only ever slows a window down
+
+
+def _timed(B: int, steps: int, step) -> float:  # noqa: ANN001
     t0 = time.perf_counter()
     for t in range(steps):
-        env.step(acts[warmup + t])
+        step(t)
     return steps * B / (time.perf_counter() - t0)
 
 
@@ -40,16 +47,17 @@ def bench_vmas(B: int, steps: int) -> float | None:
         return None
     env = vmas.make_env("navigation", num_envs=B, device="cpu", continuous_actions=True, n_agents=3, seed=0)
     env.reset()
-    acts = [[torch.rand(B, 2) * 2 - 1 for _ in range(3)] for _ in range(steps + 10)]
+    acts = [[torch.rand(B, 2) * 2 - 1 for _ in range(3)] for _ in range(10 + REPEATS * steps)]
     for t in range(10):
         env.step(acts[t])
-    t0 = time.perf_counter()
-    for t in range(steps):
-        _, _, dones, _ = env.step(acts[10 + t])
+
+    def step(t: int) -> None:
+        _, _, dones, _ = env.step(acts[t])
         if dones.any():
             for i in dones.nonzero().flatten().tolist():
                 env.reset_at(i)
-    return steps * B / (time.perf_counter() - t0)
+
+    return max(_timed(B, steps, lambda t, r=r: step(10 + r * steps + t)) for r in range(REPEATS))
 
 
 def main() -> None:
