@@ -135,6 +135,17 @@ def test_out_of_bounds():
     assert bool(term[0]) and CAUSES[int(info["episode"]["cause"][0])] == "out_of_bounds"
 
 
+@pytest.mark.parametrize("penalty", [0.0, 5.0])
+def test_out_of_bounds_penalty_per_agent_out(penalty):
+    """The paper gives no reward for leaving the field (0); the option charges each agent that left."""
+    env = blank(out_of_bounds_penalty=penalty)
+    place(env, [[9.45, 4.0], [9.45, 0.0], [8.0, -4.0]])  # far apart: no danger terms
+    cmd = still(env)
+    cmd[0, :2] = torch.tensor([1.0, 0.0])
+    _, _, _, _, info = env.step(cmd)
+    assert float(info["reward_terms"]["avoid"][0]) == pytest.approx(-env.cfg.reward.avoid_weight * 2 * penalty)
+
+
 def test_goal_reaching_success_time_and_bonus_once():
     env = blank()
     goals = [[-4.5, 0.0], [-5.5, 1.0], [-5.5, -1.0]]

@@ -7,3 +7,5 @@ danger_distance: 0.5      # delta: danger zone width between body boundaries
 danger_b: 0.5
 danger_c: 0.5
 goal_bonus: 5.0           # r_goal, once when all agents reach their slots
+out_of_bounds_penalty: 0.0  # beyond the paper (0 = SPEC 6): r_avoid also loses this per agent out of the field,
+                            # so leaving is no cheaper than a collision (5.0 = r_collision makes the wall a body)

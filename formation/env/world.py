@@ -366,7 +366,8 @@ class FormationEnv(VectorEnv):
         hit_agent = hit[:, :N].any(-1)
         hit_dyn = (hit & self._dyn_col).any(-1)
         hit_sta = (hit & self._sta_col).any(-1)
-        oob = (agent_pos.abs() > cfg.bound).flatten(1).any(-1)
+        out_agent = (agent_pos.abs() > cfg.bound).any(-1)  # [B, N]
+        oob = out_agent.any(-1)
         goal_dist = (goal_pos - agent_pos).norm(dim=-1)
         all_at_goal = (goal_dist <= cfg.goal_tolerance).all(-1)
         failed = hit_agent | hit_dyn | hit_sta | oob
@@ -375,6 +376,8 @@ class FormationEnv(VectorEnv):
 
         # Reward (SPEC 6): one shared team reward per step; agent pairs count once per ordered pair.
         r_avoid = -pair_penalty(gap, rw.collision_penalty, rw.danger_distance, rw.danger_b, rw.danger_c).sum((1, 2))
+        if rw.out_of_bounds_penalty:
+            r_avoid = r_avoid - rw.out_of_bounds_penalty * out_agent.sum(-1)
         r_nav = (prev_goal_dist - goal_dist).sum(-1)
         r_goal = success.to(r_nav.dtype) * rw.goal_bonus
         f = formation_error(agent_pos, self.desired_laplacian)
