@@ -321,9 +321,9 @@ class FormationEnv(VectorEnv):
                 for k, v in redo.items():
                     obs[k][idx] = v
             else:
-                # The compiled step already reset them (fresh) and observed the new episodes; the last
-                # observation of the finished ones is computed for their rows only.
-                # observation of the finished worlds' rows is computed when first read (training never does).
+                # The compiled step already reset them (fresh) and observed the new episodes; the finished
+                # worlds' last observation is computed from their final state when first read (training never
+                # reads it).
                 info["final_obs"] = _FinalObs(self._observe_state, {name: getattr(self, name)[idx]
                                                                     for name in self._STATE})
             self._next_episode += n
