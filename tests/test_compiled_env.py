@@ -11,6 +11,9 @@ from formation import ConfigError, make_env
 from formation.env import rng
 from formation.env.observation import nearest, sorting_network
 from formation.env.spawn import Episode, spawn
+from formation.env.world import _cxx_compiler
+
+needs_compiler = pytest.mark.skipif(_cxx_compiler() is None, reason="torch.compile needs a C++ compiler")
 
 
 @pytest.mark.parametrize("n,keep", [(2, 2), (5, 3), (27, 20), (27, 27), (40, 20)])
@@ -27,6 +30,7 @@ def test_sorting_network_leaves_the_smallest_sorted(n, keep):
         assert y[:keep] == sorted(x)[:keep]
 
 
+@needs_compiler
 def test_compiled_nearest_matches_topk():
     d = torch.rand(64, 3, 27)
     d[d > 0.7] = float("inf")
@@ -41,6 +45,7 @@ def test_compiled_nearest_matches_topk():
     assert torch.equal(idx[valid], stable[valid])
 
 
+@needs_compiler
 def test_compiled_spawning_gives_the_same_episodes():
     cfg = make_env("dense", num_envs=1).cfg
     ep = torch.arange(300) * 7919
@@ -53,6 +58,7 @@ def test_compiled_spawning_gives_the_same_episodes():
         assert torch.equal(getattr(after, field.name), getattr(before, field.name)), field.name
 
 
+@needs_compiler
 def test_compiled_env_plays_the_same_episodes_as_eager():
     B, T = 48, 160
     eager, comp = (make_env("dense", num_envs=B, seed=5, compile=c) for c in (False, True))
@@ -84,6 +90,13 @@ def _close_obs(a, b):
     torch.testing.assert_close(a["own"], b["own"], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(a["entities"][..., :2].norm(dim=-1), b["entities"][..., :2].norm(dim=-1),
                                rtol=1e-5, atol=1e-5)
+
+
+def test_compile_without_a_compiler_fails_in_one_line(monkeypatch):
+    monkeypatch.setenv("PATH", "/nonexistent")
+    monkeypatch.delenv("CXX", raising=False)
+    with pytest.raises(ConfigError, match="needs a C\\+\\+ compiler"):
+        make_env("dense", num_envs=2, compile=True)
 
 
 def test_compile_must_be_a_boolean():

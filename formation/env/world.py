@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import warnings
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
@@ -35,6 +36,13 @@ from formation.env.spawn import FAR, Episode, spawn
 CAUSES = ("success", "collision_agent", "collision_dynamic", "collision_static", "out_of_bounds", "timeout")
 ENTITY_PAD, ENTITY_AGENT, ENTITY_DYNAMIC, ENTITY_STATIC, ENTITY_WALL = 0, 1, 2, 3, 4
 __all__ = ["CAUSES", "ENTITY_DIM", "OWN_DIM", "FormationEnv"]
+
+
+def _cxx_compiler() -> str | None:
+    import shutil
+
+    return next((path for cxx in (os.environ.get("CXX"), "g++", "clang++") if cxx and (path := shutil.which(cxx))),
+                None)
 
 
 def _shared_count(num_dynamic: torch.Tensor, num_static: torch.Tensor) -> tuple[int, int] | None:
@@ -165,6 +173,10 @@ class FormationEnv(VectorEnv):
         self._pool_f32: tuple[torch.Tensor, ...] | None = None
         if cfg.compile:
             from formation.env.rng import compile_hash
+
+            if not _cxx_compiler():
+                raise ConfigError("env.compile=true: torch.compile needs a C++ compiler on this machine "
+                                  "(g++, clang++ or $CXX) and none was found")
 
             # Dynamo traces the lru_cache'd constant builders instead of caching them: right here (pure
             # functions of shapes), so its warning about them is noise.
