@@ -46,7 +46,13 @@ def test_compiled_nearest_matches_topk():
 
 
 @needs_compiler
-def test_compiled_spawning_gives_the_same_episodes():
+def test_overflow_free_hash_gives_the_same_bits():
+    x = torch.cat([torch.arange(0, 1 << 16), torch.randint(0, 1 << 32, (100_000,)), torch.tensor([(1 << 32) - 1])])
+    assert torch.equal(rng._mix32_no_overflow(x), rng._mix32(x))
+
+
+def test_compiled_spawning_gives_the_same_episodes(monkeypatch):
+    monkeypatch.setattr(rng, "_hash", rng._hash)  # the compiled hash is process-wide: undone after the test
     cfg = make_env("dense", num_envs=1).cfg
     ep = torch.arange(300) * 7919
     counts = torch.full((300,), 15), torch.full((300,), 4)
@@ -59,7 +65,8 @@ def test_compiled_spawning_gives_the_same_episodes():
 
 
 @needs_compiler
-def test_compiled_env_plays_the_same_episodes_as_eager():
+def test_compiled_env_plays_the_same_episodes_as_eager(monkeypatch):
+    monkeypatch.setattr(rng, "_hash", rng._hash)
     B, T = 48, 160
     eager, comp = (make_env("dense", num_envs=B, seed=5, compile=c) for c in (False, True))
     obs_e, _ = eager.reset()

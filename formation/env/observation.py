@@ -73,19 +73,20 @@ def sorting_network(n: int, keep: int) -> tuple[tuple[int, int], ...]:
 
 
 def nearest(d: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Indices of the k smallest of d [..., E] (non-negative or +inf) in ascending order, and how many of them
-    are finite [...]. Ties go to the lower index.
+    """Indices of the k smallest of d [..., E] (+0.0 or more, or +inf; never -0.0, which hypot and abs do not
+    give) in ascending order, and how many of them are finite [...].
 
     Eager code calls topk. Under torch.compile a sorting network runs instead: each value is packed with its
     index into one int64 key (a non-negative float's bits order like the float), so the network is ~150 pairs
-    of min/max that the compiler fuses into one loop, 4-5x faster than topk's per-row sort here."""
+    of min/max that the compiler fuses into one loop, 4-5x faster than topk's per-row sort here. The network
+    puts exact ties lower index first, topk in no specified order; only finite distances' order is used."""
     count = torch.isfinite(d).sum(-1).clamp_max(k)
     if not torch.compiler.is_compiling():
         return d.topk(k, dim=-1, largest=False, sorted=True).indices, count
     E = d.shape[-1]
     bits = max(1, (E - 1).bit_length())
     index = torch.arange(E, device=d.device)
-    keys = ((d + 0.0).view(torch.int32).to(torch.int64) << bits) | index  # + 0.0 turns -0.0 into 0.0
+    keys = (d.view(torch.int32).to(torch.int64) << bits) | index
     cols = list(keys.unbind(-1))
     for a, b in sorting_network(E, k):
         cols[a], cols[b] = torch.minimum(cols[a], cols[b]), torch.maximum(cols[a], cols[b])

@@ -23,6 +23,23 @@ def _mix32(x: torch.Tensor) -> torch.Tensor:
     return x
 
 
+def _mul_low32(x: torch.Tensor, c: int) -> torch.Tensor:
+    """(x * c) & _M32 for x, c < 2^32 without a product past 2^63: signed overflow is undefined in the C++
+    torch.compile generates (eager torch wraps). Low 32 bits of x c = low 32 of x_lo c + ((x_hi c) mod 2^16) 2^16."""
+    return ((x & 0xFFFF) * c + (((x >> 16) * c) & 0xFFFF) * 65536) & _M32
+
+
+def _mix32_no_overflow(x: torch.Tensor) -> torch.Tensor:
+    """_mix32 with overflow-free products: the same bits (tested), for the compiled twin."""
+    x = x & _M32
+    x = x ^ (x >> 16)
+    x = _mul_low32(x, 0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = _mul_low32(x, 0x846CA68B)
+    x = x ^ (x >> 16)
+    return x
+
+
 _hash = _mix32  # compile_hash() swaps in the compiled twin: integer ops, the same bits
 
 
@@ -32,7 +49,7 @@ def compile_hash() -> None:
     global _hash
     if _hash is not _mix32:
         return
-    compiled = torch.compile(_mix32, dynamic=True)
+    compiled = torch.compile(_mix32_no_overflow, dynamic=True)
 
     def hash_flat(x: torch.Tensor) -> torch.Tensor:
         # One graph for every shape: a rank-1 tensor of its own (a view's base would be guarded on), and sizes

@@ -336,8 +336,10 @@ class FormationEnv(VectorEnv):
                 # The compiled step already reset them (fresh) and observed the new episodes; the finished
                 # worlds' last observation is computed from their final state when first read (training never
                 # reads it).
-                info["final_obs"] = _FinalObs(self._observe_state, {name: getattr(self, name)[idx]
-                                                                    for name in self._STATE})
+                final = _FinalObs(self._observe_state, {name: getattr(self, name)[idx] for name in self._STATE})
+                if cfg.obs_noise_pos > 0 or cfg.obs_noise_vel > 0:
+                    final = dict(final)  # its noise is drawn from self.seed, which a later reset(seed) changes
+                info["final_obs"] = final
             self._next_episode += n
         for name, value in (fresh or {}).items():
             setattr(self, name, value)
@@ -424,9 +426,6 @@ class FormationEnv(VectorEnv):
     # one observation of the B worlds instead of ~50 small indexing ops and a second observation. It serves the
     # common case (one obstacle count for all worlds, ideal dynamics, no delay); anything else, and eager
     # mode, reset through _reset_worlds.
-    _FRESH = ("agent_pos", "agent_vel", "goal_pos", "offsets", "obs_pos", "obs_vel", "obs_active", "step_count",
-              "episode_id", "_prev_goal_dist", "_collided", "_acc_f", "_acc_derr", "_acc_path", "_min_sep")
-
     def _restart_args(self) -> tuple[torch.Tensor, ...] | None:
         """The pool rows a fused step may hand out (enough for every world to finish), or None if it can't."""
         if self.dynamics is not None or self.cfg.action_delay or self._pool_size < 2 * self.num_envs:
