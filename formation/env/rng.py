@@ -7,20 +7,15 @@ instead gives every world its own reproducible stream with batched tensor ops on
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
 _M32 = 0xFFFFFFFF
 
 
-def _mix32(x: torch.Tensor) -> torch.Tensor:
-    """lowbias32 integer hash (C. Wellons), on int64 tensors holding uint32 values."""
-    x = x & _M32
-    x = x ^ (x >> 16)
-    x = (x * 0x7FEB352D) & _M32
-    x = x ^ (x >> 15)
-    x = (x * 0x846CA68B) & _M32  # product < 2^64; int64 wraps, the low 32 bits stay exact
-    x = x ^ (x >> 16)
-    return x
+def _mul_wrap(x: torch.Tensor, c: int) -> torch.Tensor:
+    return (x * c) & _M32  # product < 2^64; eager int64 wraps, the low 32 bits stay exact
 
 
 def _mul_low32(x: torch.Tensor, c: int) -> torch.Tensor:
@@ -29,15 +24,20 @@ def _mul_low32(x: torch.Tensor, c: int) -> torch.Tensor:
     return ((x & 0xFFFF) * c + (((x >> 16) * c) & 0xFFFF) * 65536) & _M32
 
 
-def _mix32_no_overflow(x: torch.Tensor) -> torch.Tensor:
-    """_mix32 with overflow-free products: the same bits (tested), for the compiled twin."""
+def _mix32(x: torch.Tensor, mul: Callable[[torch.Tensor, int], torch.Tensor] = _mul_wrap) -> torch.Tensor:
+    """lowbias32 integer hash (C. Wellons), on int64 tensors holding uint32 values."""
     x = x & _M32
     x = x ^ (x >> 16)
-    x = _mul_low32(x, 0x7FEB352D)
+    x = mul(x, 0x7FEB352D)
     x = x ^ (x >> 15)
-    x = _mul_low32(x, 0x846CA68B)
+    x = mul(x, 0x846CA68B)
     x = x ^ (x >> 16)
     return x
+
+
+def _mix32_no_overflow(x: torch.Tensor) -> torch.Tensor:
+    """_mix32 with overflow-free products, for the compiled twin: the same bits (tested)."""
+    return _mix32(x, _mul_low32)
 
 
 _hash = _mix32  # compile_hash() swaps in the compiled twin: integer ops, the same bits
