@@ -1,16 +1,13 @@
-"""env.compile=true: the compiled step (its sorting network, its fused auto-reset, the compiled hash) plays the
-same episodes as the eager step; observations agree up to float rounding."""
+"""env.compile=true: the compiled step (its sorting network, its fused auto-reset) plays the same episodes as
+the eager step; observations agree up to float rounding."""
 
-import dataclasses
 import random
 
 import pytest
 import torch
 
 from formation import ConfigError, make_env
-from formation.env import rng
 from formation.env.observation import nearest, sorting_network
-from formation.env.spawn import Episode, spawn
 from formation.env.world import _cxx_compiler
 
 needs_compiler = pytest.mark.skipif(_cxx_compiler() is None, reason="torch.compile needs a C++ compiler")
@@ -46,27 +43,8 @@ def test_compiled_nearest_matches_topk():
 
 
 @needs_compiler
-def test_overflow_free_hash_gives_the_same_bits():
-    x = torch.cat([torch.arange(0, 1 << 16), torch.randint(0, 1 << 32, (100_000,)), torch.tensor([(1 << 32) - 1])])
-    assert torch.equal(rng._mix32_no_overflow(x), rng._mix32(x))
-
-
-def test_compiled_spawning_gives_the_same_episodes(monkeypatch):
-    monkeypatch.setattr(rng, "_hash", rng._hash)  # the compiled hash is process-wide: undone after the test
-    cfg = make_env("dense", num_envs=1).cfg
-    ep = torch.arange(300) * 7919
-    counts = torch.full((300,), 15), torch.full((300,), 4)
-    draws, before = rng.uniform(3, ep, 11, 40), spawn(cfg, 3, ep, *counts)
-    rng.compile_hash()
-    assert torch.equal(rng.uniform(3, ep, 11, 40), draws)
-    after = spawn(cfg, 3, ep, *counts)
-    for field in dataclasses.fields(Episode):
-        assert torch.equal(getattr(after, field.name), getattr(before, field.name)), field.name
-
-
 @needs_compiler
-def test_compiled_env_plays_the_same_episodes_as_eager(monkeypatch):
-    monkeypatch.setattr(rng, "_hash", rng._hash)
+def test_compiled_env_plays_the_same_episodes_as_eager():
     B, T = 48, 160
     eager, comp = (make_env("dense", num_envs=B, seed=5, compile=c) for c in (False, True))
     obs_e, _ = eager.reset()

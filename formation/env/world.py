@@ -172,8 +172,6 @@ class FormationEnv(VectorEnv):
         self._fused = None
         self._pool_f32: tuple[torch.Tensor, ...] | None = None
         if cfg.compile:
-            from formation.env.rng import compile_hash
-
             if not _cxx_compiler():
                 raise ConfigError("env.compile=true: torch.compile needs a C++ compiler on this machine "
                                   "(g++, clang++ or $CXX) and none was found")
@@ -181,7 +179,6 @@ class FormationEnv(VectorEnv):
             # Dynamo traces the lru_cache'd constant builders instead of caching them: right here (pure
             # functions of shapes), so its warning about them is noise.
             warnings.filterwarnings("ignore", message="Dynamo detected a call to a `functools.lru_cache`")
-            compile_hash()
             self._advance = torch.compile(self._step_worlds, dynamic=False)
             self._observe_state = torch.compile(self._observe, dynamic=True)
             self._fused = torch.compile(self._step_and_restart, dynamic=False)
