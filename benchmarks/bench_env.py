@@ -4,20 +4,24 @@ dense scenario, and VMAS's navigation scenario (3 agents) side by side when vmas
     python benchmarks/bench_env.py [--threads 1] [--steps 200] [--scenario dense] [--compile]
 
 One environment step = every agent of every world acts once; agent-steps = steps x 3. Auto-resets (and their
-spawning) are included, as in training. Each figure is the best of 3 timed windows, for both simulators.
+spawning) are included, as in training. Each figure is the best of 5 timed windows; the
+windows of all columns take turns, so every column samples the same spells of machine load.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import torch
 
 from formation import make_env
 
+Window = Callable[[int], float]  # window r -> steps per second
 
-def bench_formation(scenario: str, B: int, steps: int, resets: bool = True, compile: bool = False) -> float:
+
+def formation_windows(scenario: str, B: int, steps: int, resets: bool = True, compile: bool = False) -> Window:
     # Without resets (collisions do not end episodes, no time limit) the step alone is measured; with
     # random actions in dense most episodes end within a few dozen steps, so spawning weighs heavily.
     extra = {} if resets else {"terminate_on_collision": False, "max_steps": 10**9}
@@ -27,10 +31,13 @@ def bench_formation(scenario: str, B: int, steps: int, resets: bool = True, comp
     acts = torch.randint(0, 40, (warmup + REPEATS * steps, B, env.num_agents))
     for t in range(warmup):
         env.step(acts[t])
-    return max(_timed(B, steps, lambda t, r=r: env.step(acts[warmup + r * steps + t])) for r in range(REPEATS))
+    return lambda r: _timed(B, steps, lambda t: env.step(acts[warmup + r * steps + t]))
 
 
-REPEATS = 3  # the best of 3 windows, as timeit does: this shared machine's load only ever slows a window down
+# Windows of every simulator alternate (formation, compiled, VMAS, formation, ...) and each keeps its best, as
+# timeit does: this shared machine's load only ever slows a window down, and alternating lets every column
+# sample the same spells of load, so the ratio does not hinge on which simulator ran during a slow minute.
+REPEATS = 5
 
 
 def _timed(B: int, steps: int, step) -> float:  # noqa: ANN001
@@ -40,7 +47,7 @@ def _timed(B: int, steps: int, step) -> float:  # noqa: ANN001
     return steps * B / (time.perf_counter() - t0)
 
 
-def bench_vmas(B: int, steps: int) -> float | None:
+def vmas_windows(B: int, steps: int) -> Window | None:
     try:
         import vmas
     except ImportError:
@@ -57,7 +64,15 @@ def bench_vmas(B: int, steps: int) -> float | None:
             for i in dones.nonzero().flatten().tolist():
                 env.reset_at(i)
 
-    return max(_timed(B, steps, lambda t, r=r: step(10 + r * steps + t)) for r in range(REPEATS))
+    return lambda r: _timed(B, steps, lambda t: step(10 + r * steps + t))
+
+
+def best_of_interleaved(windows: dict[str, Window]) -> dict[str, float]:
+    best = dict.fromkeys(windows, 0.0)
+    for r in range(REPEATS):
+        for name, window in windows.items():
+            best[name] = max(best[name], window(r))
+    return best
 
 
 def main() -> None:
@@ -76,16 +91,20 @@ def main() -> None:
     print("| --- " * (6 + 3 * args.compile) + "|")
     for B in (int(x) for x in args.sizes.split(",")):
         steps = max(20, args.steps if B > 1 else args.steps * 5)
-        ours = bench_formation(args.scenario, B, steps)
-        bare = bench_formation(args.scenario, B, steps, resets=False)
-        row = [f"{ours:,.0f}", f"{3 * ours:,.0f}", f"{bare:,.0f}"]
-        best = ours
+        windows = {"eager": formation_windows(args.scenario, B, steps),
+                   "eager_bare": formation_windows(args.scenario, B, steps, resets=False)}
         if args.compile:
-            fast = bench_formation(args.scenario, B, steps, compile=True)
-            fast_bare = bench_formation(args.scenario, B, steps, resets=False, compile=True)
-            row += [f"{fast:,.0f}", f"{3 * fast:,.0f}", f"{fast_bare:,.0f}"]
-            best = max(ours, fast)
-        vm = bench_vmas(B, steps)
+            windows["compiled"] = formation_windows(args.scenario, B, steps, compile=True)
+            windows["compiled_bare"] = formation_windows(args.scenario, B, steps, resets=False, compile=True)
+        vm = vmas_windows(B, steps)
+        if vm is not None:
+            windows["vmas"] = vm
+        got = best_of_interleaved(windows)
+        row = [f"{got['eager']:,.0f}", f"{3 * got['eager']:,.0f}", f"{got['eager_bare']:,.0f}"]
+        if args.compile:
+            row += [f"{got['compiled']:,.0f}", f"{3 * got['compiled']:,.0f}", f"{got['compiled_bare']:,.0f}"]
+        best = max(got["eager"], got.get("compiled", 0.0))
+        vm = got.get("vmas")
         row += ["-" if vm is None else f"{vm:,.0f}", "-" if vm is None else f"{best / vm:.2f}x"]
         print(f"| {B} | " + " | ".join(row) + " |", flush=True)
 
