@@ -115,6 +115,47 @@ def test_nearest_encoder() -> None:
     assert torch.allclose(enc(torch.cat([ent, torch.zeros(20, 3, 4)], 1), count), out)
 
 
+def test_approach_features_known_answers() -> None:
+    enc = NearestEncoder(position_scale=1.0, velocity_scale=1.0, relative_velocity=True, approach_features=True)
+    own_v = torch.tensor([[0.5, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    ent = torch.tensor([
+        [[2.0, 0.0, -0.5, 0.0]],   # head-on: closing at 1 m/s from 2 m -> meets in 2 s, miss 0
+        [[3.0, 4.0, 0.0, 0.0]],    # at rest: no approach, miss = current distance 5
+        [[2.0, 1.0, -1.0, 0.0]],   # passes 1 m to the side after 2 s
+        [[2.0, 0.0, 1.0, 0.0]],    # receding: t* = 0, miss = 2
+    ])
+    out = enc(ent, torch.ones(4, dtype=torch.long), own_v)
+    from formation.policies.encoder import APPROACH_HORIZON as H
+    assert torch.allclose(out[:, 4] * H, torch.tensor([2.0, 0.0, 2.0, 0.0]), atol=1e-6)
+    assert torch.allclose(out[:, 5], torch.tensor([0.0, 5.0, 1.0, 2.0]), atol=1e-6)
+    assert torch.allclose(out[0, :4], torch.tensor([2.0, 0.0, -1.0, 0.0]))  # relative velocity as before
+    far = enc(torch.tensor([[[100.0, 0.0, -1.0, 0.0]]]), torch.ones(1, dtype=torch.long), own_v[1:2])
+    assert far[0, 4] == 1.0  # clipped at the horizon
+    # rotation-invariant: the same scene turned by any angle gives the same two features
+    gen = torch.Generator().manual_seed(5)
+    ent, count = _entities(30, 5, gen)
+    v = torch.randn(30, 2, generator=gen)
+    c, s = torch.cos(torch.tensor(0.7)), torch.sin(torch.tensor(0.7))
+    rot = torch.tensor([[c, -s], [s, c]])
+    turned = torch.cat([ent[..., :2] @ rot.T, ent[..., 2:] @ rot.T], -1)
+    feats = enc.features
+    assert torch.allclose(feats(ent, v)[..., 4:], feats(turned, v @ rot.T)[..., 4:], atol=1e-4)
+
+
+def test_lstm_with_approach_features_is_padding_invariant() -> None:
+    gen = torch.Generator().manual_seed(6)
+    torch.manual_seed(6)
+    enc = LSTMEncoder(hidden_size=8, relative_velocity=True, approach_features=True)
+    assert enc.lstm.input_size == 6
+    ent, count = _entities(40, 5, gen)
+    v = torch.randn(40, 2, generator=gen)
+    base = enc(ent, count, v)
+    junk = ent + torch.randn(40, 5, 4, generator=gen) * (torch.arange(5).view(1, 5, 1) >= count.view(40, 1, 1))
+    assert torch.allclose(enc(junk, count, v), base, atol=1e-6)
+    actor = build_actor({**SPEC, "approach_features": True})
+    assert actor.encoder.lstm.input_size == 6
+
+
 def test_actor_shapes_and_export(tmp_path) -> None:  # type: ignore[no-untyped-def]
     gen = torch.Generator().manual_seed(3)
     torch.manual_seed(3)

@@ -115,6 +115,8 @@ def test_network_mismatch_is_one_clear_line(tmp_path: Path) -> None:
         train(_cfg(tmp_path, "train.iterations=2", "network.encoder_hidden=64", f"train.resume={path}"))
     msg = str(err.value)
     assert "\n" not in msg and "encoder_hidden=32" in msg and "64" in msg
+    with pytest.raises(CheckpointMismatchError, match="approach_features=False"):
+        train(_cfg(tmp_path, "train.iterations=2", "network.approach_features=true", f"train.resume={path}"))
     with pytest.raises(CheckpointMismatchError):  # an ours checkpoint is not a mappo policy
         with initialize_config_dir(config_dir=CONF, version_base="1.3"):
             cfg = compose("config", overrides=["method=mappo", f"eval.checkpoint={path}"])

@@ -7,6 +7,7 @@ hidden_dims: [128, 128, 128]
 critic_hidden_dims: [128, 128]
 activation: relu
 relative_velocity: false  # entity velocity as observed (absolute); true: minus own velocity
+approach_features: false  # + time of closest approach and miss distance per entity (docs/training.md)
 frame: world              # world axes as observed; goal: goal-aligned 45-degree frame
 max_entities: null        # K; null = env.max_entities (16)
 bf16: false

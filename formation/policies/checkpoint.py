@@ -18,7 +18,10 @@ SIZE_KEYS = (
     "max_entities",
     "frame",
     "relative_velocity",
+    "approach_features",
 )
+# Keys added after checkpoints were shipped: a checkpoint without one was trained with this value.
+SIZE_DEFAULTS = {"approach_features": False}
 
 
 class CheckpointMismatchError(ValueError):
@@ -51,6 +54,8 @@ def check_network(
 ) -> None:
     """Raise :class:`CheckpointMismatchError` with one line naming every differing size."""
     saved = ckpt.get("network", {})
+    saved = {**SIZE_DEFAULTS, **saved}
+    spec = {**SIZE_DEFAULTS, **spec}
     diff = [f"{k}={saved.get(k)!r} (config {spec.get(k)!r})" for k in keys if saved.get(k) != spec.get(k)]
     if diff:
         raise CheckpointMismatchError(

@@ -8,7 +8,7 @@ Entities arrive right-padded and sorted FAR TO NEAR (docs/CONTRACTS.md): row ``m
   change it (padding-invariant by construction); rows with no entity give zeros. This is 1.5-2.5x
   faster than ``pack_padded_sequence`` on this CPU (PERF-NOTES.md). Columns beyond the batch's
   largest count are dropped before the LSTM (exact, and cheap in sparse stages).
-* :class:`NearestEncoder` (method=mappo ablation): the nearest entity's 4 features, zeros if none.
+* :class:`NearestEncoder` (method=mappo ablation): the nearest entity's 4 (6) features, zeros if none.
 """
 
 from __future__ import annotations
@@ -16,23 +16,39 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
+APPROACH_HORIZON = 5.0  # s: times of closest approach are clipped here (an entity's approach beyond is not urgent)
+
 
 class _EntityFeatures(nn.Module):
-    """Fixed scaling (and optional relative velocity) of raw entity features ``[M, K, 4]``."""
+    """Fixed scaling (and optional relative velocity and closest-approach features) of raw entities ``[M, K, 4]``.
 
-    def __init__(self, position_scale: float, velocity_scale: float, relative_velocity: bool) -> None:
+    ``approach``: two more features per entity from its position p relative to the agent and its
+    velocity v relative to the agent's: the time of closest approach ``t* = clip(-p.v / |v|^2, 0, H)``
+    (divided by H) and the distance then, ``|p + v t*|`` (divided by the position scale). They are what
+    CADRL-style avoidance reasons with, rotation-invariant, and cost the LSTM nothing to learn."""
+
+    def __init__(self, position_scale: float, velocity_scale: float, relative_velocity: bool,
+                 approach: bool = False) -> None:
         super().__init__()
         self.relative_velocity = relative_velocity
-        scale = torch.tensor([1.0 / position_scale] * 2 + [1.0 / velocity_scale] * 2)
-        self.register_buffer("scale", scale)
+        self.approach = approach
+        self.dim = 6 if approach else 4
+        scale = [1.0 / position_scale] * 2 + [1.0 / velocity_scale] * 2
+        scale += [1.0 / APPROACH_HORIZON, 1.0 / position_scale] if approach else []
+        self.register_buffer("scale", torch.tensor(scale))
 
     def forward(self, entities: torch.Tensor, own_velocity: torch.Tensor | None) -> torch.Tensor:
         x = entities
+        # (padding rows become non-zero below, which is harmless: nothing after a row's last valid entry
+        # reaches the output)
+        rel = x[..., 2:4] - own_velocity.unsqueeze(1) if own_velocity is not None else x[..., 2:4]
         if self.relative_velocity and own_velocity is not None:
-            # entity velocity minus own velocity (padding rows become non-zero, which is harmless:
-            # nothing after a row's last valid entry reaches the output)
-            rel = x[..., 2:4] - own_velocity.unsqueeze(1)
             x = torch.cat([x[..., :2], rel], dim=-1)
+        if self.approach:
+            p = entities[..., :2]
+            t = (-(p * rel).sum(-1) / (rel.square().sum(-1) + 1e-9)).clamp(0.0, APPROACH_HORIZON)
+            miss = (p + rel * t.unsqueeze(-1)).norm(dim=-1)
+            x = torch.cat([x, t.unsqueeze(-1), miss.unsqueeze(-1)], dim=-1)
         return x * self.scale
 
 
@@ -47,11 +63,12 @@ class LSTMEncoder(nn.Module):
         relative_velocity: bool = False,
         bf16: bool = False,
         trim_padding: bool = True,
+        approach_features: bool = False,
     ) -> None:
         super().__init__()
         self.out_dim = hidden_size
-        self.features = _EntityFeatures(position_scale, velocity_scale, relative_velocity)
-        self.lstm = nn.LSTM(4, hidden_size, batch_first=True)
+        self.features = _EntityFeatures(position_scale, velocity_scale, relative_velocity, approach_features)
+        self.lstm = nn.LSTM(self.features.dim, hidden_size, batch_first=True)
         self.bf16 = bf16
         self.trim_padding = trim_padding
 
@@ -75,18 +92,19 @@ class LSTMEncoder(nn.Module):
 
 
 class NearestEncoder(nn.Module):
-    """The single nearest entity's (scaled) 4 features; zeros when nothing is sensed."""
+    """The single nearest entity's (scaled) features; zeros when nothing is sensed."""
 
     def __init__(
         self,
         position_scale: float = 6.0,
         velocity_scale: float = 1.0,
         relative_velocity: bool = False,
+        approach_features: bool = False,
         **_: object,
     ) -> None:
         super().__init__()
-        self.out_dim = 4
-        self.features = _EntityFeatures(position_scale, velocity_scale, relative_velocity)
+        self.features = _EntityFeatures(position_scale, velocity_scale, relative_velocity, approach_features)
+        self.out_dim = self.features.dim
 
     def forward(
         self, entities: torch.Tensor, count: torch.Tensor, own_velocity: torch.Tensor | None = None

@@ -201,13 +201,14 @@ class EntityActor(MLPModel):
         relative_velocity: bool = False,
         bf16: bool = False,
         frame: str = "world",
+        approach_features: bool = False,
     ) -> None:
         if frame not in ("world", "goal"):
             raise ValueError(f"network.frame={frame!r}: expected 'world' or 'goal'")
         self.frame = frame
         # plain attributes may be set before nn.Module.__init__; the encoder's width is needed
         # by MLPModel.__init__ (through _get_latent_dim) before the encoder module exists
-        self._encoder_dim = encoder_hidden if encoder == "lstm" else 4
+        self._encoder_dim = encoder_hidden if encoder == "lstm" else (6 if approach_features else 4)
         super().__init__(
             obs, obs_groups, obs_set, output_dim, hidden_dims, activation, obs_normalization, distribution_cfg
         )
@@ -219,6 +220,7 @@ class EntityActor(MLPModel):
             velocity_scale=velocity_scale,
             relative_velocity=relative_velocity,
             bf16=bf16,
+            approach_features=approach_features,
         )
         self.bf16 = bf16
 
@@ -369,6 +371,7 @@ def network_spec(network: dict, num_agents: int, max_entities: int) -> dict:
         "critic_hidden_dims": [int(h) for h in network["critic_hidden_dims"]],
         "activation": str(network.get("activation", "relu")),
         "relative_velocity": bool(network.get("relative_velocity", False)),
+        "approach_features": bool(network.get("approach_features", False)),
         "frame": str(network.get("frame", "world")),
         "num_agents": int(num_agents),
         "max_entities": int(max_entities),
@@ -404,6 +407,7 @@ def actor_cfg(network: dict, bf16: bool | None = None) -> dict:
         "encoder": network["encoder"],
         "encoder_hidden": int(network["encoder_hidden"]),
         "relative_velocity": bool(network.get("relative_velocity", False)),
+        "approach_features": bool(network.get("approach_features", False)),
         "frame": str(network.get("frame", "world")),
         "bf16": bool(network.get("bf16", False)) if bf16 is None else bf16,
         "distribution_cfg": {
