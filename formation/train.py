@@ -35,6 +35,18 @@ from formation.policies.curriculum import DensityCurriculum
 from formation.policies.models import ACTOR_GROUPS, CRITIC_GROUPS, actor_cfg, critic_cfg, network_spec
 from formation.policies.rsl_env import RslFormationEnv
 
+# Training episodes come from seeds 2^31 + train.seed. Episode k of seed s is a pure function of (s, k) and
+# evaluation uses episodes 0..E-1 of eval.seed (0, and 1000+ for validation), so without the offset a run
+# trained with seed 0 would replay evaluation episodes (with its stage's obstacle counts) at every start
+# and resume. Seeds enter the episode hash modulo 2^32, so the two ranges never meet below 2^31.
+TRAIN_EPISODE_SEEDS = 2**31
+
+
+def training_episode_seed(seed: int) -> int:
+    """The environment seed of training (and demonstration) episodes for ``train.seed``."""
+    return TRAIN_EPISODE_SEEDS + int(seed)
+
+
 ALLOCATOR_ENV = {
     "MALLOC_MMAP_MAX_": "0",
     "MALLOC_TRIM_THRESHOLD_": "100000000000",
@@ -327,7 +339,8 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
 
     out_dir = _out_dir(cfg, tc, resume)
     out_dir.mkdir(parents=True, exist_ok=True)
-    env = FormationEnv(env_cfg, num_envs=int(tc["num_envs"]), seed=tc["seed"], device=tc["device"])
+    episode_seed = training_episode_seed(tc["seed"])
+    env = FormationEnv(env_cfg, num_envs=int(tc["num_envs"]), seed=episode_seed, device=tc["device"])
     cur_cfg = tc.get("curriculum", {}) or {}
     curriculum = DensityCurriculum(
         stages,
@@ -342,7 +355,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         curriculum.load_state_dict(ckpt["curriculum"])
     curriculum.start(env)
     vec = RslFormationEnv(
-        env, reward_scale=float(tc["reward_scale"]), seed=tc["seed"], frame=str(net.get("frame", "world"))
+        env, reward_scale=float(tc["reward_scale"]), seed=episode_seed, frame=str(net.get("frame", "world"))
     )
 
     ppo = dict(tc["ppo"])
@@ -508,7 +521,8 @@ def _warm_start(st: dict[str, Any], bc: dict[str, Any], writer: Any, save: Calla
     tc, net, alg = st["tc"], st["net"], st["runner"].alg
     name = str(_get(bc, "expert", "orca_f"))
     expert = make_baseline(name, _plain(OmegaConf.load(CONF_DIR / "method" / f"{name}.yaml")), st["env_cfg"])
-    demo_env = FormationEnv(st["env_cfg"], num_envs=int(_get(bc, "num_envs", 300)), seed=tc["seed"] + 1)
+    demo_env = FormationEnv(st["env_cfg"], num_envs=int(_get(bc, "num_envs", 300)),
+                            seed=training_episode_seed(tc["seed"] + 1))
     t0 = time.time()
     data = collect_demonstrations(
         demo_env, expert, int(_get(bc, "steps", 200)), st["stages"], str(net.get("frame", "world")), tc["seed"]

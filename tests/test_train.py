@@ -167,3 +167,17 @@ def test_training_with_live_view_and_no_browser(tmp_path):
         port = s.getsockname()[1]
     path = train(_cfg(tmp_path, "train.iterations=2", "viewer.live=true", f"viewer.port={port}"))
     assert load_checkpoint(path)["iteration"] == 2
+
+
+def test_training_never_plays_evaluation_episodes(tmp_path: Path) -> None:
+    from formation.env import FormationEnv
+    from formation.train import TRAIN_EPISODE_SEEDS, setup
+
+    cfg = _cfg(tmp_path, "train.iterations=1")
+    st = setup(cfg)
+    env = st["vec"].env
+    assert env.seed == TRAIN_EPISODE_SEEDS + cfg.seed
+    # the first training worlds are not evaluation episodes 0..B-1 of the same seed
+    ev = FormationEnv(st["env_cfg"], num_envs=env.num_envs, seed=int(cfg.seed))
+    ev.reset(seed=int(cfg.seed))
+    assert not torch.isclose(env.agent_pos, ev.agent_pos, atol=1e-3).all(-1).all(-1).any()

@@ -43,7 +43,7 @@ def collect_demonstrations(
     table = torch.tensor(stages, dtype=torch.long)
     pick = torch.randint(0, len(stages), (env.num_envs,), generator=gen)
     env.set_obstacle_counts(table[pick, 0], table[pick, 1])
-    obs, _ = env.reset(seed=seed + 7919)
+    obs, _ = env.reset(seed=env.seed + 7919)  # the env's own (training) episode seeds, never evaluation's
     own_l, ent_l, cnt_l, lab_l = [], [], [], []
     successes = episodes = 0
     for _ in range(steps):
