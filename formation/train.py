@@ -30,9 +30,16 @@ from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
 from formation.env import ConfigError, FormationEnv, build_env_config
-from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
+from formation.policies.checkpoint import SIZE_KEYS, check_network, load_checkpoint, save_checkpoint
 from formation.policies.curriculum import DensityCurriculum
-from formation.policies.models import ACTOR_GROUPS, CRITIC_GROUPS, actor_cfg, critic_cfg, network_spec
+from formation.policies.models import (
+    ACTOR_GROUPS,
+    CRITIC_GROUPS,
+    actor_cfg,
+    critic_cfg,
+    network_spec,
+    widen_actor_state,
+)
 from formation.policies.rsl_env import RslFormationEnv
 
 # Training episodes come from seeds 2^31 + train.seed. Episode k of seed s is a pure function of (s, k) and
@@ -334,8 +341,13 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     spec = network_spec(net, env_cfg.num_agents, env_cfg.max_entities)
     if ckpt is not None:
         check_network(ckpt, spec, resume)  # one-line error before any work
+    widen = False
     if init is not None:
-        check_network(init, spec, init_from)
+        # A policy trained without the closest-approach features may start one that has them (zero columns)
+        saved = init.get("network", {})
+        widen = spec.get("approach_features") and not saved.get("approach_features", False)
+        keys = tuple(k for k in SIZE_KEYS if not (widen and k == "approach_features"))
+        check_network(init, spec, init_from, keys=keys)
 
     out_dir = _out_dir(cfg, tc, resume)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -382,6 +394,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         "resume": resume,
         "stages": stages,
         "env_cfg": env_cfg,
+        "widen": widen,
         "spec": spec,
         "out_dir": out_dir,
         "env": env,
@@ -422,7 +435,10 @@ def train(cfg: DictConfig) -> Path:
     elif st["init"] is not None:
         # Fine-tuning (e.g. the field policy for the arena): the weights, value normalisation included, carry
         # over; optimiser, iteration count, curriculum and wall clock start fresh.
-        alg._raw_actor.load_state_dict(st["init"]["actor_state_dict"])
+        actor_state = st["init"]["actor_state_dict"]
+        if st["widen"]:
+            actor_state = widen_actor_state(actor_state, alg._raw_actor)
+        alg._raw_actor.load_state_dict(actor_state)
         alg._raw_critic.load_state_dict(st["init"]["critic_state_dict"])
         print(f"initialised from {tc['init_from']} (its iteration {int(st['init']['iteration'])})")
 

@@ -156,6 +156,20 @@ def test_lstm_with_approach_features_is_padding_invariant() -> None:
     assert actor.encoder.lstm.input_size == 6
 
 
+def test_widened_actor_computes_the_old_policy() -> None:
+    from formation.policies.models import widen_actor_state
+
+    gen = torch.Generator().manual_seed(7)
+    for encoder in ("lstm", "nearest"):
+        torch.manual_seed(7)
+        old = build_actor({**SPEC, "encoder": encoder, "relative_velocity": True})
+        new = build_actor({**SPEC, "encoder": encoder, "relative_velocity": True, "approach_features": True})
+        new.load_state_dict(widen_actor_state(old.state_dict(), new))
+        ent, count = _entities(25, 6, gen)
+        own = torch.randn(25, 6, generator=gen)
+        assert torch.allclose(new.logits(own, ent, count), old.logits(own, ent, count), atol=1e-5), encoder
+
+
 def test_actor_shapes_and_export(tmp_path) -> None:  # type: ignore[no-untyped-def]
     gen = torch.Generator().manual_seed(3)
     torch.manual_seed(3)

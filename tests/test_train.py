@@ -117,6 +117,12 @@ def test_network_mismatch_is_one_clear_line(tmp_path: Path) -> None:
     assert "\n" not in msg and "encoder_hidden=32" in msg and "64" in msg
     with pytest.raises(CheckpointMismatchError, match="approach_features=False"):
         train(_cfg(tmp_path, "train.iterations=2", "network.approach_features=true", f"train.resume={path}"))
+    # but a policy without the features may start one with them (their input columns at zero)
+    widened = load_checkpoint(train(_cfg(tmp_path / "wide", "train.iterations=0", "network.approach_features=true",
+                                         f"train.init_from={path}")))
+    assert widened["network"]["approach_features"] is True
+    w = widened["actor_state_dict"]["encoder.lstm.weight_ih_l0"]
+    assert w.shape[1] == 6 and torch.equal(w[:, 4:], torch.zeros_like(w[:, 4:]))
     with pytest.raises(CheckpointMismatchError):  # an ours checkpoint is not a mappo policy
         with initialize_config_dir(config_dir=CONF, version_base="1.3"):
             cfg = compose("config", overrides=["method=mappo", f"eval.checkpoint={path}"])

@@ -433,3 +433,29 @@ def build_actor(spec: dict, bf16: bool = False) -> EntityActor:
     cfg = actor_cfg(spec, bf16=bf16)
     cfg.pop("class_name")
     return EntityActor(obs, {"actor": ACTOR_GROUPS}, "actor", 1, **cfg)
+
+
+# Weights whose input grows by the two closest-approach features (appended last, so zero columns there
+# leave the network's function unchanged): the LSTM's input projection (ours), the MLP's first layer (mappo,
+# whose latent ends with the nearest entity's features).
+_WIDENED_INPUTS = ("encoder.lstm.weight_ih_l0", "mlp.0.weight")
+
+
+def widen_actor_state(state: dict[str, torch.Tensor], actor: EntityActor) -> dict[str, torch.Tensor]:
+    """An actor state dict trained without ``approach_features``, fitted to ``actor`` (which has them).
+
+    The new input columns start at zero and the feature scale is the new actor's, so the widened actor
+    computes exactly the old policy until fine-tuning teaches it to use the new features."""
+    target = actor.state_dict()
+    out = {}
+    for key, want in target.items():
+        have = state[key]
+        if have.shape == want.shape:
+            out[key] = have
+        elif key.endswith("features.scale"):
+            out[key] = want
+        elif key in _WIDENED_INPUTS and have.dim() == 2 and have.shape[0] == want.shape[0]:
+            out[key] = torch.cat([have, have.new_zeros(have.shape[0], want.shape[1] - have.shape[1])], 1)
+        else:
+            raise ValueError(f"cannot widen {key}: {tuple(have.shape)} -> {tuple(want.shape)}")
+    return out
