@@ -30,7 +30,7 @@ from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
 from formation.env import ConfigError, FormationEnv, build_env_config
-from formation.policies.checkpoint import SIZE_KEYS, check_network, load_checkpoint, save_checkpoint
+from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
 from formation.policies.curriculum import DensityCurriculum
 from formation.policies.models import (
     ACTOR_GROUPS,
@@ -344,10 +344,8 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     widen = False
     if init is not None:
         # A policy trained without the closest-approach features may start one that has them (zero columns)
-        saved = init.get("network", {})
-        widen = spec.get("approach_features") and not saved.get("approach_features", False)
-        keys = tuple(k for k in SIZE_KEYS if not (widen and k == "approach_features"))
-        check_network(init, spec, init_from, keys=keys)
+        widen = spec["approach_features"] and not init.get("network", {}).get("approach_features", False)
+        check_network(init, {**spec, "approach_features": False} if widen else spec, init_from)
 
     out_dir = _out_dir(cfg, tc, resume)
     out_dir.mkdir(parents=True, exist_ok=True)

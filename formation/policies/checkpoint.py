@@ -53,8 +53,7 @@ def check_network(
     ckpt: dict[str, Any], spec: dict[str, Any], path: str | Path = "checkpoint", keys=SIZE_KEYS
 ) -> None:
     """Raise :class:`CheckpointMismatchError` with one line naming every differing size."""
-    saved = ckpt.get("network", {})
-    saved = {**SIZE_DEFAULTS, **saved}
+    saved = {**SIZE_DEFAULTS, **ckpt.get("network", {})}
     spec = {**SIZE_DEFAULTS, **spec}
     diff = [f"{k}={saved.get(k)!r} (config {spec.get(k)!r})" for k in keys if saved.get(k) != spec.get(k)]
     if diff:

@@ -19,6 +19,11 @@ import torch.nn as nn
 APPROACH_HORIZON = 5.0  # s: times of closest approach are clipped here (an entity's approach beyond is not urgent)
 
 
+def entity_feature_dim(approach: bool) -> int:
+    """Features per entity the encoders see: position and velocity, plus t* and the miss distance."""
+    return 6 if approach else 4
+
+
 class _EntityFeatures(nn.Module):
     """Fixed scaling (and optional relative velocity and closest-approach features) of raw entities ``[M, K, 4]``.
 
@@ -32,13 +37,15 @@ class _EntityFeatures(nn.Module):
         super().__init__()
         self.relative_velocity = relative_velocity
         self.approach = approach
-        self.dim = 6 if approach else 4
+        self.dim = entity_feature_dim(approach)
         scale = [1.0 / position_scale] * 2 + [1.0 / velocity_scale] * 2
         scale += [1.0 / APPROACH_HORIZON, 1.0 / position_scale] if approach else []
         self.register_buffer("scale", torch.tensor(scale))
 
     def forward(self, entities: torch.Tensor, own_velocity: torch.Tensor | None) -> torch.Tensor:
         x = entities
+        if not (self.relative_velocity or self.approach):
+            return x * self.scale
         # (padding rows become non-zero below, which is harmless: nothing after a row's last valid entry
         # reaches the output)
         rel = x[..., 2:4] - own_velocity.unsqueeze(1) if own_velocity is not None else x[..., 2:4]

@@ -20,7 +20,7 @@ from rsl_rl.modules import HiddenState
 from rsl_rl.modules.distribution import Distribution
 from tensordict import TensorDict
 
-from formation.policies.encoder import make_encoder
+from formation.policies.encoder import entity_feature_dim, make_encoder
 
 NUM_ACTIONS = 40
 
@@ -208,7 +208,7 @@ class EntityActor(MLPModel):
         self.frame = frame
         # plain attributes may be set before nn.Module.__init__; the encoder's width is needed
         # by MLPModel.__init__ (through _get_latent_dim) before the encoder module exists
-        self._encoder_dim = encoder_hidden if encoder == "lstm" else (6 if approach_features else 4)
+        self._encoder_dim = encoder_hidden if encoder == "lstm" else entity_feature_dim(approach_features)
         super().__init__(
             obs, obs_groups, obs_set, output_dim, hidden_dims, activation, obs_normalization, distribution_cfg
         )
