@@ -147,6 +147,8 @@ def load_actor(cfg: DictConfig, env_cfg: EnvConfig) -> tuple[EntityActor, dict[s
     """
     if str(OmegaConf.select(cfg, "method.kind", default="")) != "learned":
         raise ConfigError(f"mode=export applies to learned methods (ours, mappo), not method={cfg.method.name}")
+    if bool(OmegaConf.select(cfg, "method.edge_mask", default=False)):
+        raise ConfigError(f"method={cfg.method.name}: the exported runtime has no edge mask; export method=ours")
     if bool(OmegaConf.select(cfg, "export.random_init", default=False)):
         spec = spec_from_config(cfg, env_cfg)
         seed = int(OmegaConf.select(cfg, "seed", default=0))

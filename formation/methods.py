@@ -11,7 +11,7 @@ from omegaconf import DictConfig, OmegaConf
 from formation.env import ConfigError, EnvConfig
 from formation.policies.base import Policy
 
-LEARNED = ("ours", "mappo")
+LEARNED = ("ours", "mappo", "ours_edge")
 
 
 def scenario_params(cfg: Mapping[str, Any], scenario: str) -> dict[str, Any]:

@@ -30,8 +30,9 @@ from typing import Any
 import pandas as pd
 
 SCENARIO_ORDER = ("empty", "sparse", "medium", "dense", "extreme", "arena")
-METHOD_ORDER = ("ours", "mappo", "orca_f", "apf_f", "straight")
-METHOD_LABELS = {"ours": "ours (LSTM)", "mappo": "MAPPO (no LSTM)", "orca_f": "ORCA-F", "apf_f": "APF-F",
+METHOD_ORDER = ("ours", "ours_edge", "mappo", "orca_f", "apf_f", "straight")
+METHOD_LABELS = {"ours": "ours (LSTM)", "ours_edge": "ours + edge mask",
+                 "mappo": "MAPPO (no LSTM)", "orca_f": "ORCA-F", "apf_f": "APF-F",
                  "straight": "straight"}
 
 # SPEC section 10 (the paper's Tables II and III, 100 episodes per cell): (scenario, method) ->

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from formation.env.config import action_table
 from formation.env.observation import Sensing, observe
 from formation.robot import DEFAULT_CONFIG, wheel_speeds
 
@@ -192,11 +193,8 @@ class FormationRuntime:
             raise ValueError(f"index={index} outside 0..{self.num_agents - 1}")
         self.index = int(index)
         # Action table exactly as FormationEnv builds it (float64, then float32).
-        speeds = torch.tensor(levels, dtype=torch.float64)
-        ang = torch.arange(self.num_directions, dtype=torch.float64) * (2 * math.pi / self.num_directions)
-        dirs = torch.stack([ang.cos(), ang.sin()], -1)
-        self.action_table = (speeds[:, None, None] * dirs[None]).reshape(-1, 2).to(torch.float32)
-        if float(speeds.max()) > self.max_speed + 1e-9:
+        self.action_table = action_table(levels, self.num_directions).to(torch.float32)
+        if max(levels) > self.max_speed + 1e-9:
             raise ValueError(f"speed_levels {levels} exceed max_speed={self.max_speed}")
         self.action_table_list = [(float(x), float(y)) for x, y in self.action_table.tolist()]
         self.policy = _Backend(self.model_path, backend, threads)

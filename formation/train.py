@@ -313,6 +313,9 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     """Build env, curriculum, adapter and runner from the config (shared by train and the benchmark)."""
     s = resolve_settings(cfg)
     tc, net, method = s["train"], s["network"], s["method"]
+    if method.get("edge_mask"):
+        raise ConfigError(f"method={method.get('name')} masks moves at evaluation only and trains nothing of its "
+                          "own: train method=ours (its policy is the one the mask is applied to)")
     torch.set_num_threads(tc["threads"])
     torch.manual_seed(tc["seed"])
     if any(os.environ.get(k) != v for k, v in ALLOCATOR_ENV.items()):

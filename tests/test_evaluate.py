@@ -126,6 +126,34 @@ def test_driving_east_leaves_the_field():
     assert s["failure_causes"]["out_of_bounds"] == 4
 
 
+def test_edge_mask_keeps_an_eastbound_learned_policy_on_the_field():
+    """method=ours_edge end to end: a learned actor that always wants full speed east leaves the field
+    without the mask and never with it (its agents stop at the wall, where those behind run into them)."""
+    from hydra import compose, initialize_config_dir
+
+    from formation.methods import make_method
+    from formation.policies.learned import LearnedPolicy
+
+    conf = str(Path(__file__).resolve().parents[1] / "conf")
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        cfg = compose("config", overrides=["method=ours_edge", "scenario=empty"])
+    policy = make_method(cfg, EMPTY)
+    assert policy.name == "ours_edge" and policy.edge_mask is not None
+    actor = policy.actor
+    actor.frame = "world"  # world-frame logits: action 32 is 1 m/s along +x
+    last = actor.mlp[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(-10.0)
+        last.bias[32] = 10.0
+    plain = summarize(evaluate(LearnedPolicy(actor), EMPTY, episodes=4, seed=0, progress=False).episodes,
+                      "east", "empty", 0)
+    assert plain["out_of_bounds_rate"] == 1.0
+    masked = summarize(evaluate(policy, EMPTY, episodes=4, seed=0, progress=False).episodes, "east", "empty", 0)
+    assert masked["out_of_bounds_rate"] == 0.0 and masked["success_rate"] == 0.0
+    assert masked["failure_causes"]["collision_agent"] + masked["failure_causes"]["timeout"] == 4
+
+
 def _laplacian(p: np.ndarray) -> np.ndarray:
     """SPEC 2's normalised Laplacian with weights |p_i - p_j|^2, written out in numpy."""
     w = ((p[:, None] - p[None]) ** 2).sum(-1)

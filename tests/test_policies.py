@@ -280,3 +280,60 @@ def test_per_scenario_checkpoint_is_used_only_in_its_scenario(tmp_path) -> None:
         raise AssertionError("the per-scenario checkpoint was not used")
     shutil.copy(Path(conf).parent / "formation/policies/shipped/ours.pt", missing)
     assert load_learned_policy(cfg, make_env("extreme", num_envs=1).cfg).checkpoint == str(missing)
+
+
+def test_edge_mask_known_answers() -> None:
+    """A wall 0.05 m east: a move is unavailable exactly when its eastward step (v_x dt) exceeds 0.04 m."""
+    from formation.env.config import action_table
+    from formation.policies.learned import EdgeMask
+
+    table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8)
+    mask = EdgeMask(table, dt=0.1, num_directions=8, margin=0.01)
+    ent = torch.tensor([[[0.05, 0.0, 0.0, 0.0], [0.0, 3.0, 0.0, 0.0]]])  # wall east, an obstacle north
+    bad = mask.unavailable(ent, torch.tensor([[4, 2]]), None)[0]
+    want = (table[:, 0] * 0.1 > 0.04) & (table.norm(dim=-1) > 0)
+    assert torch.equal(bad, want)
+    assert not bad[8 + 0] and bad[16 + 0] and not bad[16 + 1] and bad[32 + 1]  # 0.25 / 0.5 east, 0.5 / 1.0 NE
+    assert not bad[0:8].any() and not bad[[8 * s + d for s in range(5) for d in (2, 3, 4, 5, 6)]].any()
+    # the same point as an obstacle masks nothing; a rotated frame masks the same world moves
+    assert not mask.unavailable(ent, torch.tensor([[2, 2]]), None).any()
+    from formation.policies.models import to_world_actions
+
+    for q in range(8):
+        local_bad = mask.unavailable(ent, torch.tensor([[4, 2]]), torch.tensor([q]))[0]
+        world = to_world_actions(torch.arange(40), torch.full((40,), q))
+        assert torch.equal(local_bad, want[world])
+
+
+def test_edge_mask_policy_never_steps_out_and_changes_nothing_inside() -> None:
+    """ours_edge's policy: rows next to a wall never pick a move across it; rows without one act as before."""
+    from formation.env.config import action_table
+    from formation.policies.learned import EdgeMask
+
+    gen = torch.Generator().manual_seed(7)
+    torch.manual_seed(7)
+    actor = build_actor({**SPEC, "frame": "goal", "relative_velocity": True})
+    plain = LearnedPolicy(actor)
+    table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8).float()
+    masked = LearnedPolicy(actor, edge_mask=EdgeMask(table, 0.1, 8))
+    b, n, k = 64, 3, 6
+    ent, count = _entities(b * n, k, gen)
+    own = torch.randn(b, n, 6, generator=gen) * 3
+    kind = torch.full((b * n, k), 2) * (torch.arange(k) < count.view(-1, 1))
+    obs = {"own": own, "entities": ent.view(b, n, k, 4), "entity_count": count.view(b, n),
+           "entity_kind": kind.view(b, n, k)}
+    assert torch.equal(masked.act(obs), plain.act(obs))  # no wall sensed: identical
+    # the nearest entity of every row becomes a wall 0 to 0.1 m away in a random direction
+    last = (count - 1).clamp(min=0)
+    rows = torch.arange(b * n)[count > 0]
+    ang = torch.rand(len(rows), generator=gen) * 6.2832
+    gap = torch.rand(len(rows), generator=gen) * 0.1
+    ent2, kind2 = ent.clone(), kind.clone()
+    ent2[rows, last[rows]] = torch.stack([gap * ang.cos(), gap * ang.sin(), 0 * gap, 0 * gap], -1)
+    kind2[rows, last[rows]] = 4
+    obs2 = {**obs, "entities": ent2.view(b, n, k, 4), "entity_kind": kind2.view(b, n, k)}
+    step = table[masked.act(obs2).view(-1)[rows]] * 0.1
+    wall = ent2[rows, last[rows], :2]
+    outward = (step * wall).sum(-1) / wall.norm(dim=-1)
+    assert (outward <= (gap - 0.01).clamp_min(0) + 1e-6).all()
+    assert not torch.equal(plain.act(obs2).view(-1)[rows], masked.act(obs2).view(-1)[rows])  # it did bite

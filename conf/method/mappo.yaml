@@ -3,3 +3,4 @@ name: mappo
 kind: learned
 encoder: nearest
 checkpoint: formation/policies/shipped/mappo.pt   # shipped policy (docs/training.md); eval.checkpoint overrides
+edge_mask: false   # true: moves that would leave the field are unavailable at evaluation (docs/evaluation.md)

@@ -6,3 +6,4 @@ checkpoint: formation/policies/shipped/ours.pt   # shipped policy (docs/training
 per_scenario:   # the field policy does not transfer to the 0.3-scale arena (0 %): a policy trained there
   arena:        # (python run.py mode=train method=ours scenario=arena, docs/training.md)
     checkpoint: formation/policies/shipped/ours_arena.pt
+edge_mask: false   # true: moves that would leave the field are unavailable at evaluation (method=ours_edge)

@@ -24,6 +24,13 @@ class ConfigError(ValueError):
     """A configuration value that cannot work; the message names it in one line."""
 
 
+def action_table(speed_levels: Any, num_directions: int) -> torch.Tensor:
+    """World velocity [levels x directions, 2] (float64) of each discrete action, index = speed * dirs + direction."""
+    speeds = torch.tensor([float(v) for v in speed_levels], dtype=torch.float64)
+    ang = torch.arange(num_directions, dtype=torch.float64) * (2 * math.pi / num_directions)
+    return (speeds[:, None, None] * torch.stack([ang.cos(), ang.sin()], -1)[None]).reshape(-1, 2)
+
+
 @dataclass(frozen=True)
 class RewardConfig:
     avoid_weight: float
@@ -96,6 +103,9 @@ class EnvConfig:
 
     def offsets_tensor(self) -> torch.Tensor:
         return torch.tensor(self.offsets, dtype=torch.float64)
+
+    def action_table(self) -> torch.Tensor:
+        return action_table(self.speed_levels, self.num_directions)
 
 
 def _as_dict(node: Any) -> dict:

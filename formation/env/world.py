@@ -93,10 +93,7 @@ class FormationEnv(VectorEnv):
         f32 = torch.float32
 
         # Action table: index = speed_idx * num_directions + direction_idx.
-        speeds = torch.tensor(cfg.speed_levels, dtype=torch.float64)
-        ang = torch.arange(cfg.num_directions, dtype=torch.float64) * (2 * math.pi / cfg.num_directions)
-        dirs = torch.stack([ang.cos(), ang.sin()], -1)
-        self.action_table = (speeds[:, None, None] * dirs[None]).reshape(-1, 2).to(dev, f32)
+        self.action_table = cfg.action_table().to(dev, f32)
         self.desired_laplacian = normalized_laplacian(cfg.offsets_tensor()).to(dev, f32)
         self.obs_static = torch.zeros(B, M, dtype=torch.bool, device=dev)
         self.obs_static[:, cfg.max_dynamic:] = True

@@ -10,16 +10,53 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from formation.env.world import ENTITY_WALL
 from formation.policies.base import Policy
 from formation.policies.checkpoint import check_network, load_checkpoint
 from formation.policies.models import EntityActor, ExportedActor, build_actor, canonical_own, to_world_actions
+
+
+class EdgeMask:
+    """Available-action mask at the field edge (beyond the paper; ``method=ours_edge``).
+
+    A move is unavailable when one step of it would carry the agent's centre across an out-of-bounds
+    line. The lines come from the agent's own observation (the sensed wall entities: the nearest point
+    of each line within range), so the mask is as decentralised as the policy. Standing still is always
+    available. The step is the commanded velocity times dt, exact for the ideal kinematics; under the
+    Mecanum wheel model the executed step lags the command and the mask is approximate.
+    """
+
+    def __init__(self, action_table: torch.Tensor, dt: float, num_directions: int, margin: float = 0.01) -> None:
+        self.action_table = action_table.float()  # [A, 2] world velocity of each world action index
+        self.dt = float(dt)
+        self.num_directions = int(num_directions)
+        self.margin = float(margin)
+
+    @classmethod
+    def for_env(cls, env_cfg: Any) -> EdgeMask:
+        """The mask for an environment config's action table and decision step."""
+        return cls(env_cfg.action_table(), env_cfg.dt, env_cfg.num_directions)
+
+    def unavailable(self, entities: torch.Tensor, kind: torch.Tensor, q: torch.Tensor | None) -> torch.Tensor:
+        """Bool ``[M, A]`` over the policy's (local) action indices; entities ``[M, K, 4]`` in world axes."""
+        m, a = entities.shape[0], self.action_table.shape[0]
+        local = torch.arange(a, device=entities.device).expand(m, a)
+        world = to_world_actions(local, None if q is None else q.reshape(m, 1).expand(m, a), self.num_directions)
+        v = self.action_table.to(entities.device)[world]  # [M, A, 2]
+        w = entities[..., :2]
+        d = w.norm(dim=-1)
+        u = w / d.clamp_min(1e-9).unsqueeze(-1)
+        outward = torch.einsum("mad,mkd->mak", v, u) * self.dt  # [M, A, K]: step towards each entity
+        crosses = (outward > (d - self.margin).unsqueeze(1)) & (kind == ENTITY_WALL).unsqueeze(1)
+        return crosses.any(-1) & (v.norm(dim=-1) > 0)
 
 
 class LearnedPolicy(Policy):
     """Decentralised learned policy: every agent runs the shared actor on its own observation.
 
     ``act`` returns a LongTensor ``[B, N]`` of action indices: the argmax of the logits by default
-    (``greedy=True``), or a sample from the categorical distribution.
+    (``greedy=True``), or a sample from the categorical distribution. With ``edge_mask`` the moves that
+    would leave the field are removed first (:class:`EdgeMask`).
     """
 
     def __init__(
@@ -28,24 +65,30 @@ class LearnedPolicy(Policy):
         greedy: bool = True,
         name: str = "learned",
         generator: torch.Generator | None = None,
+        edge_mask: EdgeMask | None = None,
     ) -> None:
         self.actor = actor.eval()
         self.greedy = greedy
         self.name = name
         self.generator = generator
+        self.edge_mask = edge_mask
 
     @torch.inference_mode()
     def act(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         own, ent, count = obs["own"], obs["entities"], obs["entity_count"]
         b, n = own.shape[:2]
-        logits = self.actor.logits(
-            own.reshape(b * n, -1).float(), ent.reshape(b * n, ent.shape[-2], 4).float(), count.reshape(b * n)
-        )
+        own_rows, ent_rows = own.reshape(b * n, -1).float(), ent.reshape(b * n, ent.shape[-2], 4).float()
+        logits = self.actor.logits(own_rows, ent_rows, count.reshape(b * n))
+        _, q = canonical_own(own_rows, self.actor.frame)
+        if self.edge_mask is not None:
+            if "entity_kind" not in obs:
+                raise KeyError("edge_mask needs the observation's entity_kind (which sensed entities are walls)")
+            kind = obs["entity_kind"].reshape(b * n, -1)
+            logits = logits.masked_fill(self.edge_mask.unavailable(ent_rows, kind, q), -torch.inf)
         if self.greedy:
             a = logits.argmax(dim=-1)
         else:
             a = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.generator).squeeze(-1)
-        _, q = canonical_own(own.reshape(b * n, -1).float(), self.actor.frame)
         return to_world_actions(a, q).view(b, n)
 
     def reset(self, done_mask: torch.Tensor | None = None) -> None:
@@ -82,6 +125,7 @@ def load_learned_policy(
     """
     expect: dict[str, Any] = {}
     name = None
+    edge_mask = None
     if isinstance(source, DictConfig):
         cfg = source
         from formation.methods import scenario_params
@@ -98,6 +142,10 @@ def load_learned_policy(
             path = REPO_ROOT / path
         if greedy is None:
             greedy = bool(OmegaConf.select(cfg, "eval.greedy", default=True))
+        if method.get("edge_mask"):
+            if env_cfg is None:
+                raise ValueError("method.edge_mask=true needs the environment config (action table, dt)")
+            edge_mask = EdgeMask.for_env(env_cfg)
         enc = OmegaConf.select(cfg, "method.encoder")
         if enc is not None:
             expect["encoder"] = str(enc)
@@ -112,7 +160,7 @@ def load_learned_policy(
     actor.load_state_dict(ckpt["actor_state_dict"])
     actor.to(device)
     policy = LearnedPolicy(
-        actor, greedy=True if greedy is None else greedy, name=name or str(ckpt.get("method"))
+        actor, greedy=True if greedy is None else greedy, name=name or str(ckpt.get("method")), edge_mask=edge_mask
     )
     policy.max_entities = int(spec["max_entities"])  # evaluation gives the policy the K it was trained with
     try:  # provenance for results.json and the robustness tables

@@ -1,0 +1,9 @@
+# Beyond the paper: the shipped ours policy with an available-action mask at the field edge. Moves whose
+# next step would carry the agent's centre across the out-of-bounds line (seen as the sensed wall
+# entities) are removed before the argmax; the trained weights are ours'. Evaluation only
+# (docs/evaluation.md "Edge mask"); train method=ours.
+defaults:
+  - ours
+  - _self_
+name: ours_edge
+edge_mask: true
