@@ -36,9 +36,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from formation.env import ConfigError, EnvConfig, build_env_config
 from formation.env.config import CONF_DIR, validate
+from formation.report import METHOD_ORDER
 
 CELL_KEYS = ("scenario", "dynamics", "obs_noise_pos", "obs_noise_vel", "action_delay")
-METHOD_ORDER = ("ours", "mappo", "orca_f", "apf_f", "straight")
 
 
 @dataclass(frozen=True)
