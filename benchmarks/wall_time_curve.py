@@ -1,0 +1,103 @@
+"""Success against training wall time: evaluate a run's checkpoints on validation episodes and plot them.
+
+The answer to "how long must I train": each checkpoint carries its iteration, world steps and wall clock
+(accumulated over resumes), so evaluating the stage_*.pt / snap/*.pt files of one lineage on the same episodes
+gives the success a user would have had by stopping there. Never use the evaluation seed (0) for this.
+
+    python benchmarks/wall_time_curve.py CKPT [CKPT ...] --out docs/results/dense_vs_wall_time.png \\
+        [--scenario dense] [--seed 1000] [--episodes 300] [--edge] [--reference orca_f]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import pandas as pd  # noqa: E402
+import torch  # noqa: E402
+from hydra import compose, initialize_config_dir  # noqa: E402
+
+from formation import load_env_config  # noqa: E402
+from formation.evaluate import evaluate, wilson_interval  # noqa: E402
+from formation.methods import env_for_method, make_method  # noqa: E402
+from formation.policies.checkpoint import load_checkpoint  # noqa: E402
+from formation.policies.learned import EdgeMask, load_learned_policy  # noqa: E402
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+def score(policy, env_cfg, episodes: int, seed: int) -> dict:
+    df = evaluate(policy, env_for_method(policy, env_cfg), episodes=episodes, seed=seed, progress=False).episodes
+    k = int(df["success"].sum())
+    lo, hi = wilson_interval(k, len(df))
+    return {"success": k / len(df), "ci_low": lo, "ci_high": hi, "out_of_bounds": float(df["out_of_bounds"].mean()),
+            "collision": float(df["collision"].mean())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoints", type=Path, nargs="+")
+    ap.add_argument("--out", type=Path, required=True, help="PNG; a CSV of the same name is written beside it")
+    ap.add_argument("--scenario", default="dense")
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--episodes", type=int, default=300)
+    ap.add_argument("--edge", action="store_true", help="also evaluate each checkpoint with the edge mask")
+    ap.add_argument("--reference", default=None, help="a baseline (e.g. orca_f) drawn as a line")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    if args.seed == 0:
+        ap.error("--seed 0 is the evaluation seed: choose checkpoints on validation seeds (>= 1000)")
+    torch.set_num_threads(args.threads)
+    env_cfg = load_env_config(args.scenario)
+
+    rows = []
+    for path in args.checkpoints:
+        ckpt = load_checkpoint(path)
+        meta = {"checkpoint": str(path), "iteration": int(ckpt["iteration"]),
+                "world_steps": int(ckpt.get("world_steps", 0)), "minutes": float(ckpt.get("wall_time_s", 0)) / 60}
+        policy = load_learned_policy(path)
+        rows.append(meta | {"mask": False} | score(policy, env_cfg, args.episodes, args.seed))
+        if args.edge:
+            policy.edge_mask = EdgeMask.for_env(env_cfg)
+            rows.append(meta | {"mask": True} | score(policy, env_cfg, args.episodes, args.seed))
+        r = rows[-1]
+        print(f"{path}: iteration {meta['iteration']}, {meta['minutes']:.1f} min: "
+              + ", ".join(f"{'edge' if x['mask'] else 'plain'} {100 * x['success']:.1f} %"
+                          for x in rows if x["checkpoint"] == r["checkpoint"]), flush=True)
+    table = pd.DataFrame(rows).sort_values(["minutes", "mask"])
+    ref = None
+    if args.reference:
+        with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+            cfg = compose("config", overrides=[f"method={args.reference}", f"scenario={args.scenario}"])
+        ref = score(make_method(cfg, env_cfg), env_cfg, args.episodes, args.seed)
+        print(f"{args.reference}: {100 * ref['success']:.1f} %")
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    table.to_csv(args.out.with_suffix(".csv"), index=False)
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    for mask, label, color in ((False, "ours", "C0"), (True, "ours + edge mask", "C1")):
+        t = table[table["mask"] == mask]
+        if len(t):
+            y = 100 * t["success"]
+            err = [y - 100 * t["ci_low"], 100 * t["ci_high"] - y]
+            ax.errorbar(t["minutes"], y, yerr=err, marker="o", capsize=3, color=color, label=label)
+    if ref is not None:
+        ax.axhline(100 * ref["success"], color="C2", ls="--", label=f"{args.reference} (not trained)")
+    ax.axvline(60, color="grey", ls=":", lw=1)
+    ax.set_xlabel("training wall time on this 2-core CPU (min)")
+    ax.set_ylabel(f"{args.scenario} success (%)")
+    ax.set_title(f"{args.scenario}, validation seed {args.seed}, {args.episodes} episodes, greedy (95 % Wilson)")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(args.out)
+    print(f"wrote {args.out} and {args.out.with_suffix('.csv')}")
+
+
+if __name__ == "__main__":
+    main()
