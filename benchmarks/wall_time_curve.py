@@ -22,10 +22,11 @@ import torch  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
 
 from formation import load_env_config  # noqa: E402
+from formation.env.edge import EdgeMask  # noqa: E402
 from formation.evaluate import evaluate, wilson_interval  # noqa: E402
 from formation.methods import env_for_method, make_method  # noqa: E402
 from formation.policies.checkpoint import load_checkpoint  # noqa: E402
-from formation.policies.learned import EdgeMask, load_learned_policy  # noqa: E402
+from formation.policies.learned import load_learned_policy  # noqa: E402
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 

@@ -147,8 +147,6 @@ def load_actor(cfg: DictConfig, env_cfg: EnvConfig) -> tuple[EntityActor, dict[s
     """
     if str(OmegaConf.select(cfg, "method.kind", default="")) != "learned":
         raise ConfigError(f"mode=export applies to learned methods (ours, mappo), not method={cfg.method.name}")
-    if bool(OmegaConf.select(cfg, "method.edge_mask", default=False)):
-        raise ConfigError(f"method={cfg.method.name}: the exported runtime has no edge mask; export method=ours")
     if bool(OmegaConf.select(cfg, "export.random_init", default=False)):
         spec = spec_from_config(cfg, env_cfg)
         seed = int(OmegaConf.select(cfg, "seed", default=0))
@@ -375,7 +373,8 @@ def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
     """``mode=export``: the method's actor to ONNX + TorchScript + JSON in ``out_dir``, checked."""
     actor, info = load_actor(cfg, env_cfg)
     k = int(info["network"]["max_entities"])
-    meta = {"method": str(cfg.method.name), **info, "env": env_meta(env_cfg)}
+    meta = {"method": str(cfg.method.name), **info, "env": env_meta(env_cfg),
+            "edge_mask": bool(OmegaConf.select(cfg, "method.edge_mask", default=False))}  # FormationRuntime applies it
     paths = export_actor(actor, out_dir, k, meta)
     chk = json.loads(paths.meta.read_text())["check"]
     src = "random initialisation" if info["random_init"] else info["checkpoint"]

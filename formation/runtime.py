@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from formation.env.config import action_table
+from formation.env.edge import EdgeMask
 from formation.env.observation import Sensing, observe
 from formation.robot import DEFAULT_CONFIG, wheel_speeds
 
@@ -54,6 +55,7 @@ DEFAULTS: dict[str, Any] = {
     "max_speed": 1.0,
     "speed_levels": [0.0, 0.25, 0.5, 0.75, 1.0],
     "num_directions": 8,
+    "dt": 0.1,
 }
 
 
@@ -163,6 +165,7 @@ class FormationRuntime:
         backend: str | None = None,
         threads: int = 1,
         meta_path: str | Path | None = None,
+        edge_mask: bool | None = None,
     ) -> None:
         self.model_path = Path(model_path)
         meta_file = Path(meta_path) if meta_path else self.model_path.with_suffix(".json")
@@ -198,6 +201,9 @@ class FormationRuntime:
             raise ValueError(f"speed_levels {levels} exceed max_speed={self.max_speed}")
         self.action_table_list = [(float(x), float(y)) for x, y in self.action_table.tolist()]
         self.policy = _Backend(self.model_path, backend, threads)
+        # method=ours_edge exports say so in policy.json; the mask needs only this robot's observation
+        self.edge_mask = bool(self.meta.get("edge_mask", False) if edge_mask is None else edge_mask)
+        self._edge = EdgeMask(self.action_table, float(pick("dt", None))) if self.edge_mask else None
 
     def set_offsets(self, offsets: ArrayLike) -> None:
         """New formation offsets ``[N, 2]`` (world axes), e.g. for a new mission with another heading."""
@@ -271,6 +277,10 @@ class FormationRuntime:
     def decide(self, obs: Observation, headings: ArrayLike | float = 0.0) -> list[Command]:
         """Run the policy on ``obs`` and turn each row's action into velocities and wheel speeds."""
         logits, action = self.policy(obs.own.contiguous(), obs.entities.contiguous(), obs.entity_count)
+        if self._edge is not None:  # the exported logits are in world action order
+            bad = self._edge.unavailable(obs.entities, obs.entity_kind).numpy()
+            logits = np.where(bad, -np.inf, logits).astype(np.float32)
+            action = logits.argmax(-1)
         rows = len(action)
         yaws = np.broadcast_to(np.asarray(headings, dtype=np.float64), (rows,))
         table = self.action_table_list

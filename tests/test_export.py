@@ -112,3 +112,19 @@ def test_export_refuses_baselines_and_missing_checkpoint() -> None:
         cfg = compose("config", overrides=["method=ours", "mode=export", "eval.checkpoint=/nonexistent/x.pt"])
     with pytest.raises(FileNotFoundError, match="random_init"):
         load_actor(cfg, env_cfg)
+
+
+def test_ours_edge_export_carries_the_mask_to_the_runtime(tmp_path: Path) -> None:
+    """mode=export method=ours_edge: ours' network, and policy.json tells FormationRuntime to mask the edge."""
+    import json
+
+    from formation.runtime import FormationRuntime
+
+    cfg = _cfg("ours_edge")
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
+    paths = export(cfg, env_cfg, tmp_path)
+    meta = json.loads(paths.meta.read_text())
+    assert meta["method"] == "ours_edge" and meta["edge_mask"] is True
+    offsets = torch.tensor(env_cfg.offsets, dtype=torch.float32)
+    assert FormationRuntime(paths.onnx, offsets).edge_mask
+    assert not FormationRuntime(paths.onnx, offsets, edge_mask=False).edge_mask

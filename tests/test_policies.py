@@ -285,37 +285,30 @@ def test_per_scenario_checkpoint_is_used_only_in_its_scenario(tmp_path) -> None:
 def test_edge_mask_known_answers() -> None:
     """A wall 0.05 m east: a move is unavailable exactly when its eastward step (v_x dt) exceeds 0.04 m."""
     from formation.env.config import action_table
-    from formation.policies.learned import EdgeMask
+    from formation.env.edge import EdgeMask
 
     table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8)
-    mask = EdgeMask(table, dt=0.1, num_directions=8, margin=0.01)
+    mask = EdgeMask(table, dt=0.1, margin=0.01)
     ent = torch.tensor([[[0.05, 0.0, 0.0, 0.0], [0.0, 3.0, 0.0, 0.0]]])  # wall east, an obstacle north
-    bad = mask.unavailable(ent, torch.tensor([[4, 2]]), None)[0]
+    bad = mask.unavailable(ent, torch.tensor([[4, 2]]))[0]
     want = (table[:, 0] * 0.1 > 0.04) & (table.norm(dim=-1) > 0)
     assert torch.equal(bad, want)
     assert not bad[8 + 0] and bad[16 + 0] and not bad[16 + 1] and bad[32 + 1]  # 0.25 / 0.5 east, 0.5 / 1.0 NE
     assert not bad[0:8].any() and not bad[[8 * s + d for s in range(5) for d in (2, 3, 4, 5, 6)]].any()
-    # the same point as an obstacle masks nothing; a rotated frame masks the same world moves
-    assert not mask.unavailable(ent, torch.tensor([[2, 2]]), None).any()
-    from formation.policies.models import to_world_actions
-
-    for q in range(8):
-        local_bad = mask.unavailable(ent, torch.tensor([[4, 2]]), torch.tensor([q]))[0]
-        world = to_world_actions(torch.arange(40), torch.full((40,), q))
-        assert torch.equal(local_bad, want[world])
+    assert not mask.unavailable(ent, torch.tensor([[2, 2]])).any()  # the same point as an obstacle: nothing
 
 
 def test_edge_mask_policy_never_steps_out_and_changes_nothing_inside() -> None:
     """ours_edge's policy: rows next to a wall never pick a move across it; rows without one act as before."""
     from formation.env.config import action_table
-    from formation.policies.learned import EdgeMask
+    from formation.env.edge import EdgeMask
 
     gen = torch.Generator().manual_seed(7)
     torch.manual_seed(7)
     actor = build_actor({**SPEC, "frame": "goal", "relative_velocity": True})
     plain = LearnedPolicy(actor)
     table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8).float()
-    masked = LearnedPolicy(actor, edge_mask=EdgeMask(table, 0.1, 8))
+    masked = LearnedPolicy(actor, edge_mask=EdgeMask(table, 0.1))
     b, n, k = 64, 3, 6
     ent, count = _entities(b * n, k, gen)
     own = torch.randn(b, n, 6, generator=gen) * 3

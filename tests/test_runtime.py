@@ -122,3 +122,27 @@ def test_wheel_speeds_follow_heading(exported: tuple[Path, LearnedPolicy]) -> No
     assert cmd.body_velocity[0] == pytest.approx(vy, abs=1e-6)
     assert cmd.body_velocity[1] == pytest.approx(-vx, abs=1e-6)
     assert sum(cmd.wheel_speeds) / 4 == pytest.approx(cmd.body_velocity[0], abs=1e-6)
+
+
+def test_edge_mask_runtime_equals_masked_policy(exported: tuple[Path, LearnedPolicy]) -> None:
+    """An ours_edge export (policy.json says edge_mask) decides as LearnedPolicy with the mask, robot by robot,
+    and never steps across the field edge; the same export without the mask sometimes would."""
+    from formation.env.edge import EdgeMask
+
+    model, policy = exported
+    env = _stepped_env("dense", num_envs=24, seed=5, steps=10, max_entities=K)
+    env.agent_pos[:, 0, 0] = 9.45  # agent 0 of every world 5 cm inside the east edge
+    obs = env._observe()
+    masked = LearnedPolicy(policy.actor, edge_mask=EdgeMask.for_env(env.cfg))
+    want, plain = masked.act(obs), policy.act(obs)
+    table = env.action_table
+    assert (table[want[:, 0]][:, 0] * env.cfg.dt <= 0.05 - 0.01 + 1e-6).all()
+    assert (table[plain[:, 0]][:, 0] * env.cfg.dt > 0.05).any()  # the mask had something to do
+    rt = FormationRuntime(model, env.offsets[0], index=0, edge_mask=True)
+    off = FormationRuntime(model, env.offsets[0], index=0)
+    assert rt.edge_mask and not off.edge_mask  # this export's policy.json does not ask for it
+    for b in range(env.num_envs):
+        rt.set_offsets(env.offsets[b])
+        off.set_offsets(env.offsets[b])
+        assert [c.action for c in rt.act_team(**_world(env, b))] == want[b].tolist()
+        assert [c.action for c in off.act_team(**_world(env, b))] == plain[b].tolist()

@@ -10,45 +10,10 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from formation.env.world import ENTITY_WALL
+from formation.env.edge import EdgeMask
 from formation.policies.base import Policy
 from formation.policies.checkpoint import check_network, load_checkpoint
 from formation.policies.models import EntityActor, ExportedActor, build_actor, canonical_own, to_world_actions
-
-
-class EdgeMask:
-    """Available-action mask at the field edge (beyond the paper; ``method=ours_edge``).
-
-    A move is unavailable when one step of it would carry the agent's centre across an out-of-bounds
-    line. The lines come from the agent's own observation (the sensed wall entities: the nearest point
-    of each line within range), so the mask is as decentralised as the policy. Standing still is always
-    available. The step is the commanded velocity times dt, exact for the ideal kinematics; under the
-    Mecanum wheel model the executed step lags the command and the mask is approximate.
-    """
-
-    def __init__(self, action_table: torch.Tensor, dt: float, num_directions: int, margin: float = 0.01) -> None:
-        self.action_table = action_table.float()  # [A, 2] world velocity of each world action index
-        self.dt = float(dt)
-        self.num_directions = int(num_directions)
-        self.margin = float(margin)
-
-    @classmethod
-    def for_env(cls, env_cfg: Any) -> EdgeMask:
-        """The mask for an environment config's action table and decision step."""
-        return cls(env_cfg.action_table(), env_cfg.dt, env_cfg.num_directions)
-
-    def unavailable(self, entities: torch.Tensor, kind: torch.Tensor, q: torch.Tensor | None) -> torch.Tensor:
-        """Bool ``[M, A]`` over the policy's (local) action indices; entities ``[M, K, 4]`` in world axes."""
-        m, a = entities.shape[0], self.action_table.shape[0]
-        local = torch.arange(a, device=entities.device).expand(m, a)
-        world = to_world_actions(local, None if q is None else q.reshape(m, 1).expand(m, a), self.num_directions)
-        v = self.action_table.to(entities.device)[world]  # [M, A, 2]
-        w = entities[..., :2]
-        d = w.norm(dim=-1)
-        u = w / d.clamp_min(1e-9).unsqueeze(-1)
-        outward = torch.einsum("mad,mkd->mak", v, u) * self.dt  # [M, A, K]: step towards each entity
-        crosses = (outward > (d - self.margin).unsqueeze(1)) & (kind == ENTITY_WALL).unsqueeze(1)
-        return crosses.any(-1) & (v.norm(dim=-1) > 0)
 
 
 class LearnedPolicy(Policy):
@@ -83,8 +48,10 @@ class LearnedPolicy(Policy):
         if self.edge_mask is not None:
             if "entity_kind" not in obs:
                 raise KeyError("edge_mask needs the observation's entity_kind (which sensed entities are walls)")
-            kind = obs["entity_kind"].reshape(b * n, -1)
-            logits = logits.masked_fill(self.edge_mask.unavailable(ent_rows, kind, q), -torch.inf)
+            world_bad = self.edge_mask.unavailable(ent_rows, obs["entity_kind"].reshape(b * n, -1))
+            local = torch.arange(logits.shape[-1], device=logits.device).expand_as(logits)
+            ids = local if q is None else to_world_actions(local, q.reshape(-1, 1).expand_as(logits))
+            logits = logits.masked_fill(world_bad.gather(1, ids), -torch.inf)
         if self.greedy:
             a = logits.argmax(dim=-1)
         else:
