@@ -5,7 +5,7 @@ The answer to "how long must I train": each checkpoint carries its iteration, wo
 gives the success a user would have had by stopping there. Never use the evaluation seed (0) for this.
 
     python benchmarks/wall_time_curve.py CKPT [CKPT ...] --out docs/results/dense_vs_wall_time.png \\
-        [--scenario dense] [--seed 1000] [--episodes 300] [--edge] [--reference orca_f]
+        [--scenario dense] [--seed 1000] [--episodes 300] [--edge [--edge-margin 0.2]] [--reference orca_f]
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--edge", action="store_true", help="also evaluate each checkpoint with the edge mask")
+    ap.add_argument("--edge-margin", type=float, default=0.2, help="the mask's margin, m (method.edge_margin)")
     ap.add_argument("--reference", default=None, help="a baseline (e.g. orca_f) drawn as a line")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
@@ -63,7 +64,7 @@ def main() -> None:
         policy = load_learned_policy(path)
         rows.append(meta | {"mask": False} | score(policy, env_cfg, args.episodes, args.seed))
         if args.edge:
-            policy.edge_mask = EdgeMask.for_env(env_cfg)
+            policy.edge_mask = EdgeMask.for_env(env_cfg, args.edge_margin)
             rows.append(meta | {"mask": True} | score(policy, env_cfg, args.episodes, args.seed))
         r = rows[-1]
         print(f"{path}: iteration {meta['iteration']}, {meta['minutes']:.1f} min: "

@@ -374,7 +374,8 @@ def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
     actor, info = load_actor(cfg, env_cfg)
     k = int(info["network"]["max_entities"])
     meta = {"method": str(cfg.method.name), **info, "env": env_meta(env_cfg),
-            "edge_mask": bool(OmegaConf.select(cfg, "method.edge_mask", default=False))}  # FormationRuntime applies it
+            "edge_mask": bool(OmegaConf.select(cfg, "method.edge_mask", default=False)),  # FormationRuntime applies it
+            "edge_margin": float(OmegaConf.select(cfg, "method.edge_margin", default=0.2))}
     paths = export_actor(actor, out_dir, k, meta)
     chk = json.loads(paths.meta.read_text())["check"]
     src = "random initialisation" if info["random_init"] else info["checkpoint"]

@@ -166,6 +166,7 @@ class FormationRuntime:
         threads: int = 1,
         meta_path: str | Path | None = None,
         edge_mask: bool | None = None,
+        edge_margin: float | None = None,
     ) -> None:
         self.model_path = Path(model_path)
         meta_file = Path(meta_path) if meta_path else self.model_path.with_suffix(".json")
@@ -203,7 +204,8 @@ class FormationRuntime:
         self.policy = _Backend(self.model_path, backend, threads)
         # method=ours_edge exports say so in policy.json; the mask needs only this robot's observation
         self.edge_mask = bool(self.meta.get("edge_mask", False) if edge_mask is None else edge_mask)
-        self._edge = EdgeMask(self.action_table, float(pick("dt", None))) if self.edge_mask else None
+        margin = float(self.meta.get("edge_margin", 0.2) if edge_margin is None else edge_margin)
+        self._edge = EdgeMask(self.action_table, float(pick("dt", None)), margin) if self.edge_mask else None
 
     def set_offsets(self, offsets: ArrayLike) -> None:
         """New formation offsets ``[N, 2]`` (world axes), e.g. for a new mission with another heading."""

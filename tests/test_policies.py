@@ -296,6 +296,13 @@ def test_edge_mask_known_answers() -> None:
     assert not bad[8 + 0] and bad[16 + 0] and not bad[16 + 1] and bad[32 + 1]  # 0.25 / 0.5 east, 0.5 / 1.0 NE
     assert not bad[0:8].any() and not bad[[8 * s + d for s in range(5) for d in (2, 3, 4, 5, 6)]].any()
     assert not mask.unavailable(ent, torch.tensor([[2, 2]])).any()  # the same point as an obstacle: nothing
+    # inside the margin (0.05 m < 0.2 m) every move with an eastward part is out, every other one stays in
+    wide = EdgeMask(table, dt=0.1, margin=0.2).unavailable(ent, torch.tensor([[4, 2]]))[0]
+    assert torch.equal(wide, table[:, 0] > 1e-9)
+    # 1 m from the wall, a margin of 0.2 m still allows every move (the longest step is 0.1 m)
+    far = ent.clone()
+    far[0, 0, 0] = 1.0
+    assert not EdgeMask(table, dt=0.1, margin=0.2).unavailable(far, torch.tensor([[4, 2]])).any()
 
 
 def test_edge_mask_policy_never_steps_out_and_changes_nothing_inside() -> None:
@@ -308,7 +315,7 @@ def test_edge_mask_policy_never_steps_out_and_changes_nothing_inside() -> None:
     actor = build_actor({**SPEC, "frame": "goal", "relative_velocity": True})
     plain = LearnedPolicy(actor)
     table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8).float()
-    masked = LearnedPolicy(actor, edge_mask=EdgeMask(table, 0.1))
+    masked = LearnedPolicy(actor, edge_mask=EdgeMask(table, 0.1, margin=0.01))
     b, n, k = 64, 3, 6
     ent, count = _entities(b * n, k, gen)
     own = torch.randn(b, n, 6, generator=gen) * 3

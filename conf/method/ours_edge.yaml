@@ -7,3 +7,4 @@ defaults:
   - _self_
 name: ours_edge
 edge_mask: true
+edge_margin: 0.2   # m kept between the stepped centre and the line (sensing noise, a late command; docs/evaluation.md)

@@ -112,7 +112,7 @@ def load_learned_policy(
         if method.get("edge_mask"):
             if env_cfg is None:
                 raise ValueError("method.edge_mask=true needs the environment config (action table, dt)")
-            edge_mask = EdgeMask.for_env(env_cfg)
+            edge_mask = EdgeMask.for_env(env_cfg, float(method.get("edge_margin", 0.2)))
         enc = OmegaConf.select(cfg, "method.encoder")
         if enc is not None:
             expect["encoder"] = str(enc)
