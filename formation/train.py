@@ -344,6 +344,12 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     spec = network_spec(net, env_cfg.num_agents, env_cfg.max_entities)
     if ckpt is not None:
         check_network(ckpt, spec, resume)  # one-line error before any work
+        saved_stages = ckpt.get("stages")
+        if saved_stages is not None and [list(x) for x in stages] != [list(x) for x in saved_stages]:
+            # the checkpoint keeps the stage index only: another list would resume at another density
+            raise ConfigError(f"checkpoint {resume} was trained with curriculum stages {saved_stages}, the config "
+                              f"gives {[list(x) for x in stages]}: pass its train.curriculum.stages (and scenario) "
+                              "to resume, or train.init_from to start a new run from its weights")
     widen = False
     if init is not None:
         # A policy trained without the closest-approach features may start one that has them (zero columns)

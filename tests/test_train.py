@@ -11,6 +11,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
+from formation.env import ConfigError
 from formation.policies.checkpoint import CheckpointMismatchError, load_checkpoint
 from formation.policies.learned import load_learned_policy
 from formation.policies.ppo import NonFiniteLossError
@@ -123,6 +124,10 @@ def test_network_mismatch_is_one_clear_line(tmp_path: Path) -> None:
     assert widened["network"]["approach_features"] is True
     w = widened["actor_state_dict"]["encoder.lstm.weight_ih_l0"]
     assert w.shape[1] == 6 and torch.equal(w[:, 4:], torch.zeros_like(w[:, 4:]))
+    # a resume with another curriculum would pick up the saved stage index in another list: refused
+    with pytest.raises(ConfigError, match=r"curriculum stages \[\[0, 0\]\]"):
+        train(_cfg(tmp_path, "train.iterations=2", "train.curriculum.stages=[[1,0]]", "scenario=sparse",
+                   f"train.resume={path}"))
     with pytest.raises(CheckpointMismatchError):  # an ours checkpoint is not a mappo policy
         with initialize_config_dir(config_dir=CONF, version_base="1.3"):
             cfg = compose("config", overrides=["method=mappo", f"eval.checkpoint={path}"])
