@@ -47,7 +47,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--edge", action="store_true", help="also evaluate each checkpoint with the edge mask")
-    ap.add_argument("--edge-margin", type=float, default=0.2, help="the mask's margin, m (method.edge_margin)")
+    ap.add_argument("--edge-margin", type=float, default=EdgeMask.DEFAULT_MARGIN,
+                    help="the mask's margin, m (method.edge_margin)")
     ap.add_argument("--reference", default=None, help="a baseline (e.g. orca_f) drawn as a line")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
@@ -59,9 +60,13 @@ def main() -> None:
     rows = []
     for path in args.checkpoints:
         ckpt = load_checkpoint(path)
+        if "wall_time_s" not in ckpt:
+            print(f"{path}: no wall clock in this checkpoint (written before it was recorded): skipped")
+            continue
         meta = {"checkpoint": str(path), "iteration": int(ckpt["iteration"]),
                 "world_steps": int(ckpt.get("world_steps", 0)), "minutes": float(ckpt.get("wall_time_s", 0)) / 60}
         policy = load_learned_policy(path)
+        meta["method"] = policy.name
         rows.append(meta | {"mask": False} | score(policy, env_cfg, args.episodes, args.seed))
         if args.edge:
             policy.edge_mask = EdgeMask.for_env(env_cfg, args.edge_margin)
@@ -81,7 +86,8 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out.with_suffix(".csv"), index=False)
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
-    for mask, label, color in ((False, "ours", "C0"), (True, "ours + edge mask", "C1")):
+    name = " / ".join(dict.fromkeys(table["method"]))
+    for mask, label, color in ((False, name, "C0"), (True, f"{name} + edge mask", "C1")):
         t = table[table["mask"] == mask]
         if len(t):
             y = 100 * t["success"]
@@ -90,7 +96,7 @@ def main() -> None:
     if ref is not None:
         ax.axhline(100 * ref["success"], color="C2", ls="--", label=f"{args.reference} (not trained)")
     ax.axvline(60, color="grey", ls=":", lw=1)
-    ax.set_xlabel("training wall time on this 2-core CPU (min)")
+    ax.set_xlabel("training wall time (min, the checkpoints' own clock)")
     ax.set_ylabel(f"{args.scenario} success (%)")
     ax.set_title(f"{args.scenario}, validation seed {args.seed}, {args.episodes} episodes, greedy (95 % Wilson)")
     ax.set_ylim(0, 100)

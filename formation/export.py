@@ -40,6 +40,7 @@ import torch.nn as nn
 from omegaconf import DictConfig, OmegaConf
 
 from formation.env import ConfigError, EnvConfig
+from formation.env.edge import EdgeMask
 from formation.policies.models import (
     NUM_ACTIONS,
     EntityActor,
@@ -375,7 +376,7 @@ def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
     k = int(info["network"]["max_entities"])
     meta = {"method": str(cfg.method.name), **info, "env": env_meta(env_cfg),
             "edge_mask": bool(OmegaConf.select(cfg, "method.edge_mask", default=False)),  # FormationRuntime applies it
-            "edge_margin": float(OmegaConf.select(cfg, "method.edge_margin", default=0.2))}
+            "edge_margin": float(OmegaConf.select(cfg, "method.edge_margin", default=EdgeMask.DEFAULT_MARGIN))}
     paths = export_actor(actor, out_dir, k, meta)
     chk = json.loads(paths.meta.read_text())["check"]
     src = "random initialisation" if info["random_init"] else info["checkpoint"]

@@ -204,7 +204,9 @@ class FormationRuntime:
         self.policy = _Backend(self.model_path, backend, threads)
         # method=ours_edge exports say so in policy.json; the mask needs only this robot's observation
         self.edge_mask = bool(self.meta.get("edge_mask", False) if edge_mask is None else edge_mask)
-        margin = float(self.meta.get("edge_margin", 0.2) if edge_margin is None else edge_margin)
+        margin = float(self.meta.get("edge_margin", EdgeMask.DEFAULT_MARGIN) if edge_margin is None else edge_margin)
+        if self.edge_mask and not self.sense_walls:
+            raise ValueError("edge_mask needs sense_walls=True: the mask finds the edge through the sensed walls")
         self._edge = EdgeMask(self.action_table, float(pick("dt", None)), margin) if self.edge_mask else None
 
     def set_offsets(self, offsets: ArrayLike) -> None:

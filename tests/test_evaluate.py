@@ -3,6 +3,7 @@ determinism (same seed, any num_envs)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Mapping
@@ -138,7 +139,13 @@ def test_edge_mask_keeps_an_eastbound_learned_policy_on_the_field():
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
         cfg = compose("config", overrides=["method=ours_edge", "scenario=empty"])
     policy = make_method(cfg, EMPTY)
-    assert policy.name == "ours_edge" and policy.edge_mask is not None
+    assert policy.name == "ours_edge" and policy.edge_mask is not None and policy.edge_mask.margin == 0.2
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        for name in ("ours", "mappo"):  # the paper's methods are untouched
+            assert make_method(compose("config", overrides=[f"method={name}"]), EMPTY).edge_mask is None
+        blind = compose("config", overrides=["method=ours_edge", "env.sense_walls=false"])
+    with pytest.raises(ValueError, match="sense_walls"):
+        make_method(blind, dataclasses.replace(EMPTY, sense_walls=False))
     actor = policy.actor
     actor.frame = "world"  # world-frame logits: action 32 is 1 m/s along +x
     last = actor.mlp[-1]

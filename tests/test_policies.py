@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from rsl_rl.storage import RolloutStorage
 from tensordict import TensorDict
@@ -299,6 +301,17 @@ def test_edge_mask_known_answers() -> None:
     # inside the margin (0.05 m < 0.2 m) every move with an eastward part is out, every other one stays in
     wide = EdgeMask(table, dt=0.1, margin=0.2).unavailable(ent, torch.tensor([[4, 2]]))[0]
     assert torch.equal(wide, table[:, 0] > 1e-9)
+    # noise on the coordinate along the wall does not turn moves along it into moves towards it
+    noisy = ent.clone()
+    noisy[0, 0, 1] = 0.004
+    assert torch.equal(EdgeMask(table, dt=0.1, margin=0.01).unavailable(noisy, torch.tensor([[4, 2]]))[0], want)
+    # a table without standing still is never masked empty; a negative margin is refused
+    moving = table[8:]
+    assert not EdgeMask(moving, dt=0.1, margin=0.2).unavailable(ent, torch.tensor([[4, 4]])).all(-1).any()
+    import pytest
+
+    with pytest.raises(ValueError, match="edge_margin=-0.1"):
+        EdgeMask(table, dt=0.1, margin=-0.1)
     # 1 m from the wall, a margin of 0.2 m still allows every move (the longest step is 0.1 m)
     far = ent.clone()
     far[0, 0, 0] = 1.0
@@ -323,10 +336,10 @@ def test_edge_mask_policy_never_steps_out_and_changes_nothing_inside() -> None:
     obs = {"own": own, "entities": ent.view(b, n, k, 4), "entity_count": count.view(b, n),
            "entity_kind": kind.view(b, n, k)}
     assert torch.equal(masked.act(obs), plain.act(obs))  # no wall sensed: identical
-    # the nearest entity of every row becomes a wall 0 to 0.1 m away in a random direction
+    # the nearest entity of every row becomes a wall 0 to 0.1 m away, east, north, west or south
     last = (count - 1).clamp(min=0)
     rows = torch.arange(b * n)[count > 0]
-    ang = torch.rand(len(rows), generator=gen) * 6.2832
+    ang = torch.randint(0, 4, (len(rows),), generator=gen) * (math.pi / 2)  # walls are axis-aligned
     gap = torch.rand(len(rows), generator=gen) * 0.1
     ent2, kind2 = ent.clone(), kind.clone()
     ent2[rows, last[rows]] = torch.stack([gap * ang.cos(), gap * ang.sin(), 0 * gap, 0 * gap], -1)
@@ -337,3 +350,9 @@ def test_edge_mask_policy_never_steps_out_and_changes_nothing_inside() -> None:
     outward = (step * wall).sum(-1) / wall.norm(dim=-1)
     assert (outward <= (gap - 0.01).clamp_min(0) + 1e-6).all()
     assert not torch.equal(plain.act(obs2).view(-1)[rows], masked.act(obs2).view(-1)[rows])  # it did bite
+    # sampling draws only available moves too
+    sampler = LearnedPolicy(actor, greedy=False, generator=torch.Generator().manual_seed(1),
+                            edge_mask=EdgeMask(table, 0.1, margin=0.01))
+    for _ in range(5):
+        step = table[sampler.act(obs2).view(-1)[rows]] * 0.1
+        assert ((step * wall).sum(-1) / wall.norm(dim=-1) <= (gap - 0.01).clamp_min(0) + 1e-6).all()

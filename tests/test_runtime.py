@@ -136,7 +136,7 @@ def test_edge_mask_runtime_equals_masked_policy(exported: tuple[Path, LearnedPol
     masked = LearnedPolicy(policy.actor, edge_mask=EdgeMask.for_env(env.cfg))
     want, plain = masked.act(obs), policy.act(obs)
     table = env.action_table
-    assert (table[want[:, 0]][:, 0] * env.cfg.dt <= 0.05 - 0.01 + 1e-6).all()
+    assert (table[want[:, 0]][:, 0] <= 1e-6).all()  # 5 cm < the 0.2 m margin: nothing eastward is left
     assert (table[plain[:, 0]][:, 0] * env.cfg.dt > 0.05).any()  # the mask had something to do
     rt = FormationRuntime(model, env.offsets[0], index=0, edge_mask=True)
     off = FormationRuntime(model, env.offsets[0], index=0)

@@ -18,16 +18,22 @@ class EdgeMask:
     from every line, are always available.
     The step is the commanded velocity times dt; ``margin`` (m) is kept free between the stepped centre and
     the line, for what the observation does not tell: noise on the sensed wall position, a command executed a
-    decision late, the Mecanum wheels' lag behind the command.
+    decision late, the Mecanum wheels' lag behind the command. It assumes the agent is inside the field:
+    past a line, the sensed nearest point lies behind the agent and the mask cannot tell (the episode has
+    ended by then in the env; on a robot, keep the margin larger than the overshoot).
     """
 
-    def __init__(self, action_table: torch.Tensor, dt: float, margin: float = 0.2) -> None:
+    DEFAULT_MARGIN = 0.2  # m: covers 0.05 m of position noise and one late decision (docs/evaluation.md)
+
+    def __init__(self, action_table: torch.Tensor, dt: float, margin: float = DEFAULT_MARGIN) -> None:
+        if not margin >= 0:
+            raise ValueError(f"edge_margin={margin}: must be >= 0 (metres kept free before the field edge)")
         self.action_table = action_table.float()  # [A, 2] world velocity of each world action index
         self.dt = float(dt)
         self.margin = float(margin)
 
     @classmethod
-    def for_env(cls, env_cfg: Any, margin: float = 0.2) -> EdgeMask:
+    def for_env(cls, env_cfg: Any, margin: float = DEFAULT_MARGIN) -> EdgeMask:
         """The mask for an environment config's action table and decision step."""
         return cls(env_cfg.action_table(), env_cfg.dt, margin)
 
@@ -35,9 +41,13 @@ class EdgeMask:
         """Bool ``[M, A]`` over world action indices; entities ``[M, K, 4]`` (world axes), kind ``[M, K]``."""
         v = self.action_table.to(entities.device)  # [A, 2]
         w = entities[..., :2].float()
-        d = w.norm(dim=-1)
-        u = w / d.clamp_min(1e-9).unsqueeze(-1)
+        # The lines are axis-aligned: take the wall's normal as the dominant axis of its sensed point, so that
+        # noise on the other coordinate cannot turn a move along the wall into one towards it.
+        axis = w.abs().argmax(dim=-1, keepdim=True)
+        u = torch.zeros_like(w).scatter(-1, axis, w.gather(-1, axis).sign())
+        d = (w * u).sum(-1)  # distance to the line along its normal
         outward = torch.einsum("ad,mkd->mak", v, u) * self.dt  # [M, A, K]: step towards each entity
         # a move towards a line may not end within margin of it; moves along (up to float error) or away may
         closer = (outward > 1e-6) & (outward > (d - self.margin).unsqueeze(1)) & (kind == ENTITY_WALL).unsqueeze(1)
-        return closer.any(-1)
+        bad = closer.any(-1)
+        return bad & ~bad.all(-1, keepdim=True)  # an action table without standing still: never mask a row empty

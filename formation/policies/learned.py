@@ -112,7 +112,10 @@ def load_learned_policy(
         if method.get("edge_mask"):
             if env_cfg is None:
                 raise ValueError("method.edge_mask=true needs the environment config (action table, dt)")
-            edge_mask = EdgeMask.for_env(env_cfg, float(method.get("edge_margin", 0.2)))
+            if not env_cfg.sense_walls:
+                raise ValueError("method.edge_mask=true needs env.sense_walls=true: the mask finds the edge "
+                                 "through the sensed wall entities")
+            edge_mask = EdgeMask.for_env(env_cfg, float(method.get("edge_margin", EdgeMask.DEFAULT_MARGIN)))
         enc = OmegaConf.select(cfg, "method.encoder")
         if enc is not None:
             expect["encoder"] = str(enc)
