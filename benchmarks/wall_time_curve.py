@@ -64,7 +64,7 @@ def main() -> None:
             print(f"{path}: no wall clock in this checkpoint (written before it was recorded): skipped")
             continue
         meta = {"checkpoint": str(path), "iteration": int(ckpt["iteration"]),
-                "world_steps": int(ckpt.get("world_steps", 0)), "minutes": float(ckpt.get("wall_time_s", 0)) / 60}
+                "world_steps": int(ckpt.get("world_steps", 0)), "minutes": float(ckpt["wall_time_s"]) / 60}
         policy = load_learned_policy(path)
         meta["method"] = policy.name
         rows.append(meta | {"mask": False} | score(policy, env_cfg, args.episodes, args.seed))

@@ -11,8 +11,6 @@ from omegaconf import DictConfig, OmegaConf
 from formation.env import ConfigError, EnvConfig
 from formation.policies.base import Policy
 
-LEARNED = ("ours", "mappo", "ours_edge")
-
 
 def scenario_params(cfg: Mapping[str, Any], scenario: str) -> dict[str, Any]:
     """A method's parameters (a conf/method dict) with its `per_scenario[scenario]` entries applied: values
@@ -44,7 +42,7 @@ def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:
         from formation.baselines.straight import StraightPolicy
 
         return StraightPolicy(env_cfg.max_speed, params["goal_gain"], params["formation_gain"])
-    if name in LEARNED:
+    if params.get("kind") == "learned":  # ours, mappo, ours_edge, or any config of that kind
         from formation.policies.learned import load_learned_policy
 
         return load_learned_policy(cfg, env_cfg)
