@@ -22,7 +22,7 @@ import torch  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
 
 from formation import load_env_config  # noqa: E402
-from formation.env.edge import EdgeMask  # noqa: E402
+from formation.env.masks import EdgeMask  # noqa: E402
 from formation.evaluate import evaluate, wilson_interval  # noqa: E402
 from formation.methods import env_for_method, make_method  # noqa: E402
 from formation.policies.checkpoint import load_checkpoint  # noqa: E402

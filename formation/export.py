@@ -40,7 +40,7 @@ import torch.nn as nn
 from omegaconf import DictConfig, OmegaConf
 
 from formation.env import ConfigError, EnvConfig
-from formation.env.edge import EdgeMask
+from formation.env.masks import CollisionShield, EdgeMask
 from formation.policies.models import (
     NUM_ACTIONS,
     EntityActor,
@@ -376,7 +376,12 @@ def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
     k = int(info["network"]["max_entities"])
     meta = {"method": str(cfg.method.name), **info, "env": env_meta(env_cfg),
             "edge_mask": bool(OmegaConf.select(cfg, "method.edge_mask", default=False)),  # FormationRuntime applies it
-            "edge_margin": float(OmegaConf.select(cfg, "method.edge_margin", default=EdgeMask.DEFAULT_MARGIN))}
+            "edge_margin": float(OmegaConf.select(cfg, "method.edge_margin", default=EdgeMask.DEFAULT_MARGIN)),
+            "shield": bool(OmegaConf.select(cfg, "method.shield", default=False)),
+            "shield_horizon": float(OmegaConf.select(cfg, "method.shield_horizon",
+                                                     default=CollisionShield.DEFAULT_HORIZON)),
+            "shield_margin": float(OmegaConf.select(cfg, "method.shield_margin",
+                                                    default=CollisionShield.DEFAULT_MARGIN))}
     paths = export_actor(actor, out_dir, k, meta)
     chk = json.loads(paths.meta.read_text())["check"]
     src = "random initialisation" if info["random_init"] else info["checkpoint"]

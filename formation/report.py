@@ -30,9 +30,10 @@ from typing import Any
 import pandas as pd
 
 SCENARIO_ORDER = ("empty", "sparse", "medium", "dense", "extreme", "arena")
-METHOD_ORDER = ("ours", "ours_edge", "mappo", "orca_f", "apf_f", "straight")
-METHOD_LABELS = {"ours": "ours (LSTM)", "ours_edge": "ours + edge mask",
-                 "mappo": "MAPPO (no LSTM)", "orca_f": "ORCA-F", "apf_f": "APF-F",
+METHOD_ORDER = ("ours", "ours_edge", "ours_shield", "mappo", "mappo_shield", "orca_f", "apf_f", "straight")
+METHOD_LABELS = {"ours": "ours (LSTM)", "ours_edge": "ours + edge mask", "ours_shield": "ours + edge mask + shield",
+                 "mappo": "MAPPO (no LSTM)", "mappo_shield": "MAPPO + edge mask + shield",
+                 "orca_f": "ORCA-F", "apf_f": "APF-F",
                  "straight": "straight"}
 
 # SPEC section 10 (the paper's Tables II and III, 100 episodes per cell): (scenario, method) ->

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from formation.env.config import action_table
-from formation.env.edge import EdgeMask
+from formation.env.masks import CollisionShield, EdgeMask
 from formation.env.observation import Sensing, observe
 from formation.robot import DEFAULT_CONFIG, wheel_speeds
 
@@ -56,6 +56,8 @@ DEFAULTS: dict[str, Any] = {
     "speed_levels": [0.0, 0.25, 0.5, 0.75, 1.0],
     "num_directions": 8,
     "dt": 0.1,
+    "agent_radius": 0.5,
+    "obstacle_radius": 0.5,
 }
 
 
@@ -167,6 +169,9 @@ class FormationRuntime:
         meta_path: str | Path | None = None,
         edge_mask: bool | None = None,
         edge_margin: float | None = None,
+        shield: bool | None = None,
+        shield_horizon: float | None = None,
+        shield_margin: float | None = None,
     ) -> None:
         self.model_path = Path(model_path)
         meta_file = Path(meta_path) if meta_path else self.model_path.with_suffix(".json")
@@ -208,6 +213,17 @@ class FormationRuntime:
         if self.edge_mask and not self.sense_walls:
             raise ValueError("edge_mask needs sense_walls=True: the mask finds the edge through the sensed walls")
         self._edge = EdgeMask(self.action_table, float(pick("dt", None)), margin) if self.edge_mask else None
+        # method=ours_shield exports add the collision shield (the body radii come from policy.json's env)
+        self.shield = bool(self.meta.get("shield", False) if shield is None else shield)
+        self._shield = None
+        if self.shield:
+            horizon = self.meta.get("shield_horizon", CollisionShield.DEFAULT_HORIZON) if shield_horizon is None \
+                else shield_horizon
+            gap = self.meta.get("shield_margin", CollisionShield.DEFAULT_MARGIN) if shield_margin is None \
+                else shield_margin
+            agent_r, obstacle_r = float(pick("agent_radius", None)), float(pick("obstacle_radius", None))
+            self._shield = CollisionShield(self.action_table, 2 * agent_r, agent_r + obstacle_r, float(horizon),
+                                           float(gap))
 
     def set_offsets(self, offsets: ArrayLike) -> None:
         """New formation offsets ``[N, 2]`` (world axes), e.g. for a new mission with another heading."""
@@ -281,9 +297,11 @@ class FormationRuntime:
     def decide(self, obs: Observation, headings: ArrayLike | float = 0.0) -> list[Command]:
         """Run the policy on ``obs`` and turn each row's action into velocities and wheel speeds."""
         logits, action = self.policy(obs.own.contiguous(), obs.entities.contiguous(), obs.entity_count)
-        if self._edge is not None:  # the exported logits are in world action order
-            bad = self._edge.unavailable(obs.entities, obs.entity_kind).numpy()
-            logits = np.where(bad, -np.inf, logits).astype(np.float32)
+        if self._edge is not None or self._shield is not None:  # the exported logits are in world action order
+            bad = None if self._edge is None else self._edge.unavailable(obs.entities, obs.entity_kind)
+            if self._shield is not None:
+                bad = self._shield.unavailable(obs.entities, obs.entity_kind, also=bad)
+            logits = np.where(bad.numpy(), -np.inf, logits).astype(np.float32)
             action = logits.argmax(-1)
         rows = len(action)
         yaws = np.broadcast_to(np.asarray(headings, dtype=np.float64), (rows,))

@@ -313,7 +313,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     """Build env, curriculum, adapter and runner from the config (shared by train and the benchmark)."""
     s = resolve_settings(cfg)
     tc, net, method = s["train"], s["network"], s["method"]
-    if method.get("edge_mask"):
+    if method.get("edge_mask") or method.get("shield"):
         raise ConfigError(f"method={method.get('name')} masks moves at evaluation only and trains nothing of its "
                           "own: train method=ours (its policy is the one the mask is applied to)")
     torch.set_num_threads(tc["threads"])

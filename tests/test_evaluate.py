@@ -304,3 +304,35 @@ def test_results_do_not_depend_on_num_envs(tmp_path: Path):
 def test_bad_episode_count():
     with pytest.raises(ValueError, match="eval.episodes=0"):
         evaluate(Still(), EMPTY, episodes=0, progress=False)
+
+
+def test_shield_keeps_a_goal_seeking_learned_policy_off_the_obstacles():
+    """method=ours_shield end to end: a learned actor that always wants full speed towards its goal runs into
+    an obstacle in every sparse episode without the shield; with it, never into a static one (it stops behind
+    them instead) and at most once into a moving one."""
+    from hydra import compose, initialize_config_dir
+
+    from formation.methods import env_for_method, make_method
+    from formation.policies.learned import LearnedPolicy
+
+    conf = str(Path(__file__).resolve().parents[1] / "conf")
+    sparse = make_env("sparse", num_envs=1).cfg
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        policy = make_method(compose("config", overrides=["method=ours_shield", "scenario=sparse"]), sparse)
+        for name in ("ours", "ours_edge", "mappo"):
+            assert make_method(compose("config", overrides=[f"method={name}"]), sparse).shield is None
+        ablation = make_method(compose("config", overrides=["method=mappo_shield"]), sparse)
+    assert policy.name == "ours_shield" and policy.edge_mask is not None
+    assert (policy.shield.horizon, policy.shield.margin) == (0.5, 0.1)
+    assert ablation.shield is not None and ablation.edge_mask is not None and ablation.actor.encoder_kind == "nearest"
+    last = policy.actor.mlp[-1]
+    with torch.no_grad():  # goal-frame action 32: 1 m/s towards the goal's octant
+        last.weight.zero_()
+        last.bias.fill_(-10.0)
+        last.bias[32] = 10.0
+    env_cfg = env_for_method(policy, sparse)
+    plain = summarize(evaluate(LearnedPolicy(policy.actor), env_cfg, episodes=20, seed=0, progress=False).episodes,
+                      "goal", "sparse", 0)
+    assert plain["collision_rate"] == 1.0
+    shielded = summarize(evaluate(policy, env_cfg, episodes=20, seed=0, progress=False).episodes, "goal", "sparse", 0)
+    assert shielded["failure_causes"]["collision_static"] == 0 and shielded["failure_causes"]["collision_dynamic"] <= 1

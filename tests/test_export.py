@@ -114,17 +114,25 @@ def test_export_refuses_baselines_and_missing_checkpoint() -> None:
         load_actor(cfg, env_cfg)
 
 
-def test_ours_edge_export_carries_the_mask_to_the_runtime(tmp_path: Path) -> None:
-    """mode=export method=ours_edge: ours' network, and policy.json tells FormationRuntime to mask the edge."""
+@pytest.mark.parametrize("method", ["ours_edge", "ours_shield"])
+def test_masked_export_carries_the_masks_to_the_runtime(tmp_path: Path, method: str) -> None:
+    """mode=export method=ours_edge|ours_shield: ours' network, and policy.json tells FormationRuntime which
+    masks to apply (the edge mask for both, the collision shield with its horizon and margin for ours_shield)."""
     import json
 
     from formation.runtime import FormationRuntime
 
-    cfg = _cfg("ours_edge")
+    cfg = _cfg(method)
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
     paths = export(cfg, env_cfg, tmp_path)
     meta = json.loads(paths.meta.read_text())
-    assert meta["method"] == "ours_edge" and meta["edge_mask"] is True
+    shielded = method == "ours_shield"
+    assert meta["method"] == method and meta["edge_mask"] is True and meta["shield"] is shielded
     offsets = torch.tensor(env_cfg.offsets, dtype=torch.float32)
-    assert FormationRuntime(paths.onnx, offsets).edge_mask
+    rt = FormationRuntime(paths.onnx, offsets)
+    assert rt.edge_mask and rt.shield is shielded
+    if shielded:
+        assert (rt._shield.horizon, rt._shield.margin) == (cfg.method.shield_horizon, cfg.method.shield_margin)
+        assert rt._shield.obstacle_contact == env_cfg.agent_radius + env_cfg.obstacle_radius
     assert not FormationRuntime(paths.onnx, offsets, edge_mask=False).edge_mask
+    assert not FormationRuntime(paths.onnx, offsets, shield=False).shield

@@ -287,7 +287,7 @@ def test_per_scenario_checkpoint_is_used_only_in_its_scenario(tmp_path) -> None:
 def test_edge_mask_known_answers() -> None:
     """A wall 0.05 m east: a move is unavailable exactly when its eastward step (v_x dt) exceeds 0.04 m."""
     from formation.env.config import action_table
-    from formation.env.edge import EdgeMask
+    from formation.env.masks import EdgeMask
 
     table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8)
     mask = EdgeMask(table, dt=0.1, margin=0.01)
@@ -321,7 +321,7 @@ def test_edge_mask_known_answers() -> None:
 def test_edge_mask_policy_never_steps_out_and_changes_nothing_inside() -> None:
     """ours_edge's policy: rows next to a wall never pick a move across it; rows without one act as before."""
     from formation.env.config import action_table
-    from formation.env.edge import EdgeMask
+    from formation.env.masks import EdgeMask
 
     gen = torch.Generator().manual_seed(7)
     torch.manual_seed(7)
@@ -356,3 +356,97 @@ def test_edge_mask_policy_never_steps_out_and_changes_nothing_inside() -> None:
     for _ in range(5):
         step = table[sampler.act(obs2).view(-1)[rows]] * 0.1
         assert ((step * wall).sum(-1) / wall.norm(dim=-1) <= (gap - 0.01).clamp_min(0) + 1e-6).all()
+
+
+def test_collision_shield_known_answers() -> None:
+    """Hand-computed cases, then the closed-form closest approach against a brute-force time grid."""
+    import pytest
+
+    from formation.env.config import action_table
+    from formation.env.masks import CollisionShield
+
+    table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8)
+    shield = CollisionShield(table, agent_contact=1.0, obstacle_contact=1.0, horizon=0.5, margin=0.1)
+    # an obstacle 1.8 m east coming west at 1 m/s: moving east at v, the gap after 0.5 s is
+    # (1.8 - 0.5 (1 + v)) - 1.0 = 0.3 - 0.5 v, unsafe (< 0.1) for v > 0.4: east at 0.5, 0.75 and 1.0 m/s
+    ent = torch.tensor([[[1.8, 0.0, -1.0, 0.0]]])
+    bad = shield.unavailable(ent, torch.tensor([[2]]))[0]
+    assert bad[[0, 8, 16, 24, 32]].tolist() == [False, False, True, True, True]  # standing, then east
+    assert not bad[[8 * s + d for s in range(5) for d in (2, 3, 4, 5, 6)]].any()  # north, west, south: safe
+    # north-east at 0.75 m/s: (1.8 - 0.5 (1 + 0.53), -0.5 * 0.53) is 1.068 m away, gap 0.068 < 0.1
+    assert bad[24 + 1] and bad[24 + 7]
+    assert shield.clearance(ent, torch.tensor([[2]]))[0, 0].item() == pytest.approx(0.3)  # standing still
+    # the same point as a wall or as padding is not a body: nothing masked
+    for kind in (0, 4):
+        assert not shield.unavailable(ent, torch.tensor([[kind]])).any()
+    # agents use their own contact distance (2 agent radii)
+    wide = CollisionShield(table, agent_contact=1.5, obstacle_contact=1.0, horizon=0.5, margin=0.1)
+    assert wide.unavailable(ent, torch.tensor([[1]]))[0].sum() > bad.sum()
+    # surrounded by obstacles closing in from all sides: every move is unsafe, the least bad ones stay
+    ring = torch.stack([torch.tensor([1.3 * math.cos(a), 1.3 * math.sin(a), -math.cos(a), -math.sin(a)])
+                        for a in torch.arange(8) * math.pi / 4 + 0.1]).unsqueeze(0)
+    kinds = torch.full((1, 8), 2)
+    clear = shield.clearance(ring, kinds)[0]
+    assert (clear < 0.1).all()
+    left = ~shield.unavailable(ring, kinds)[0]
+    assert left.any() and torch.equal(left, clear == clear.max())
+    # with another mask's moves excluded, the fallback picks among the rest
+    also = torch.zeros(1, 40, dtype=torch.bool)
+    also[0, left.nonzero().view(-1)] = True
+    left2 = ~shield.unavailable(ring, kinds, also=also)[0]
+    assert left2.any() and not (left2 & left).any()
+    # brute force: min over a fine grid of t in [0, horizon] of |p + (u - v) t| - contact
+    gen = torch.Generator().manual_seed(3)
+    ent = torch.cat([torch.rand(200, 6, 2, generator=gen) * 6 - 3, torch.rand(200, 6, 2, generator=gen) * 2 - 1], -1)
+    kind = torch.randint(0, 5, (200, 6), generator=gen)
+    t = torch.linspace(0, 0.5, 2001).view(-1, 1, 1, 1, 1)
+    rel = ent[None, :, None, :, :2] + (ent[None, :, None, :, 2:] - table.float()[None, None, :, None]) * t
+    gap = rel.norm(dim=-1).amin(0) - 1.0  # [200, 40, 6]
+    body = ((kind >= 1) & (kind <= 3)).unsqueeze(1)
+    want = torch.where(body, gap, torch.inf).amin(-1)
+    got = shield.clearance(ent, kind)
+    assert torch.allclose(torch.where(want.isinf(), 0, got - want), torch.zeros(()), atol=1e-4)
+    assert torch.equal(got.isinf(), want.isinf())
+    with pytest.raises(ValueError, match="shield_horizon=0"):
+        CollisionShield(table, 1.0, 1.0, horizon=0.0)
+    with pytest.raises(ValueError, match="shield_margin=-0.5"):
+        CollisionShield(table, 1.0, 1.0, margin=-0.5)
+
+
+def test_shielded_policy_picks_a_safe_move_whenever_there_is_one() -> None:
+    """ours_shield's policy: every row keeps the actor's choice unless it is unsafe, and then takes its best
+    safe move (greedy) or samples among the safe ones; rows with nothing near act exactly as before."""
+    from formation.env.config import action_table
+    from formation.env.masks import CollisionShield
+
+    gen = torch.Generator().manual_seed(11)
+    torch.manual_seed(11)
+    actor = build_actor({**SPEC, "frame": "goal", "relative_velocity": True})
+    table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8).float()
+    shield = CollisionShield(table, 1.0, 1.0)
+    plain, shielded = LearnedPolicy(actor), LearnedPolicy(actor, shield=shield)
+    b, n, k = 64, 3, 6
+    ent, count = _entities(b * n, k, gen)
+    own = torch.randn(b, n, 6, generator=gen) * 3
+    kind = torch.full((b * n, k), 2) * (torch.arange(k) < count.view(-1, 1))
+    far = ent.clone()
+    far[..., :2] = far[..., :2] / far[..., :2].norm(dim=-1, keepdim=True).clamp_min(1e-6) * 5.5
+    far[..., 2:] = 0
+    obs = {"own": own, "entities": far.view(b, n, k, 4), "entity_count": count.view(b, n),
+           "entity_kind": kind.view(b, n, k)}
+    assert torch.equal(shielded.act(obs), plain.act(obs))  # everything 5.5 m away and still: identical
+    near = ent.clone()
+    near[..., :2] = near[..., :2].clamp(-2.0, 2.0)
+    obs = {**obs, "entities": near.view(b, n, k, 4)}
+    clear = shield.clearance(near, kind)
+    safe_exists = (clear >= 0.1).any(-1)
+    for policy in (shielded, LearnedPolicy(actor, greedy=False, generator=torch.Generator().manual_seed(2),
+                                           shield=shield)):
+        a = policy.act(obs).view(-1)
+        chosen = clear.gather(1, a.view(-1, 1)).view(-1)
+        assert (chosen[safe_exists] >= 0.1).all()
+        assert torch.equal(chosen[~safe_exists], clear[~safe_exists].amax(-1))
+    a_plain = plain.act(obs).view(-1)
+    assert (clear.gather(1, a_plain.view(-1, 1)).view(-1)[safe_exists] < 0.1).any()  # it did bite
+    keep = clear.gather(1, a_plain.view(-1, 1)).view(-1) >= 0.1
+    assert torch.equal(shielded.act(obs).view(-1)[keep], a_plain[keep])  # safe choices are left alone

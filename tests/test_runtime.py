@@ -127,7 +127,7 @@ def test_wheel_speeds_follow_heading(exported: tuple[Path, LearnedPolicy]) -> No
 def test_edge_mask_runtime_equals_masked_policy(exported: tuple[Path, LearnedPolicy]) -> None:
     """An ours_edge export (policy.json says edge_mask) decides as LearnedPolicy with the mask, robot by robot,
     and never steps across the field edge; the same export without the mask sometimes would."""
-    from formation.env.edge import EdgeMask
+    from formation.env.masks import EdgeMask
 
     model, policy = exported
     env = _stepped_env("dense", num_envs=24, seed=5, steps=10, max_entities=K)
@@ -146,3 +146,21 @@ def test_edge_mask_runtime_equals_masked_policy(exported: tuple[Path, LearnedPol
         off.set_offsets(env.offsets[b])
         assert [c.action for c in rt.act_team(**_world(env, b))] == want[b].tolist()
         assert [c.action for c in off.act_team(**_world(env, b))] == plain[b].tolist()
+
+
+def test_shield_runtime_equals_shielded_policy(exported: tuple[Path, LearnedPolicy]) -> None:
+    """FormationRuntime with the edge mask and the collision shield (an ours_shield export) decides as
+    LearnedPolicy with both, robot by robot, in dense worlds where the shield changes some decisions."""
+    from formation.env.masks import CollisionShield, EdgeMask
+
+    model, policy = exported
+    env = _stepped_env("dense", num_envs=32, seed=9, steps=25, max_entities=K)
+    obs = env._observe()
+    shielded = LearnedPolicy(policy.actor, edge_mask=EdgeMask.for_env(env.cfg), shield=CollisionShield.for_env(env.cfg))
+    want, plain = shielded.act(obs), policy.act(obs)
+    assert not torch.equal(want, plain)  # the shield had something to do
+    rt = FormationRuntime(model, env.offsets[0], index=0, edge_mask=True, shield=True)
+    assert rt.shield and not FormationRuntime(model, env.offsets[0], index=0).shield
+    for b in range(env.num_envs):
+        rt.set_offsets(env.offsets[b])
+        assert [c.action for c in rt.act_team(**_world(env, b))] == want[b].tolist()

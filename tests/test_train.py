@@ -192,3 +192,12 @@ def test_training_never_plays_evaluation_episodes(tmp_path: Path) -> None:
     ev = FormationEnv(st["env_cfg"], num_envs=env.num_envs, seed=int(cfg.seed))
     ev.reset(seed=int(cfg.seed))
     assert not torch.isclose(env.agent_pos, ev.agent_pos, atol=1e-3).all(-1).all(-1).any()
+
+
+@pytest.mark.parametrize("method", ["ours_edge", "ours_shield", "mappo_shield"])
+def test_masked_methods_refuse_to_train(tmp_path: Path, method: str) -> None:
+    """The masked methods apply a mask to ours' or mappo's weights at evaluation: training one is refused
+    in one line that names the method to train instead."""
+    with pytest.raises(ConfigError, match=f"method={method} masks moves at evaluation only") as err:
+        train(_cfg(tmp_path, "train.iterations=1", method=method))
+    assert "\n" not in str(err.value)

@@ -7,3 +7,4 @@ per_scenario:   # the field policy does not transfer to the 0.3-scale arena (0 %
   arena:        # (python run.py mode=train method=ours scenario=arena, docs/training.md)
     checkpoint: formation/policies/shipped/ours_arena.pt
 edge_mask: false   # true: moves that would leave the field are unavailable at evaluation (method=ours_edge)
+shield: false      # true: moves that would run into a sensed agent or obstacle are unavailable (method=ours_shield)

@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from formation.env.edge import EdgeMask
+from formation.env.masks import CollisionShield, EdgeMask
 from formation.policies.base import Policy
 from formation.policies.checkpoint import check_network, load_checkpoint
 from formation.policies.models import EntityActor, ExportedActor, build_actor, canonical_own, to_world_actions
@@ -21,7 +21,8 @@ class LearnedPolicy(Policy):
 
     ``act`` returns a LongTensor ``[B, N]`` of action indices: the argmax of the logits by default
     (``greedy=True``), or a sample from the categorical distribution. With ``edge_mask`` the moves that
-    would leave the field are removed first (:class:`EdgeMask`).
+    would leave the field are removed first (:class:`EdgeMask`), with ``shield`` those that would run into a
+    sensed agent or obstacle within its horizon (:class:`CollisionShield`).
     """
 
     def __init__(
@@ -31,12 +32,14 @@ class LearnedPolicy(Policy):
         name: str = "learned",
         generator: torch.Generator | None = None,
         edge_mask: EdgeMask | None = None,
+        shield: CollisionShield | None = None,
     ) -> None:
         self.actor = actor.eval()
         self.greedy = greedy
         self.name = name
         self.generator = generator
         self.edge_mask = edge_mask
+        self.shield = shield
 
     @torch.inference_mode()
     def act(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
@@ -45,10 +48,13 @@ class LearnedPolicy(Policy):
         own_rows, ent_rows = own.reshape(b * n, -1).float(), ent.reshape(b * n, ent.shape[-2], 4).float()
         logits = self.actor.logits(own_rows, ent_rows, count.reshape(b * n))
         _, q = canonical_own(own_rows, self.actor.frame)
-        if self.edge_mask is not None:
+        if self.edge_mask is not None or self.shield is not None:
             if "entity_kind" not in obs:
-                raise KeyError("edge_mask needs the observation's entity_kind (which sensed entities are walls)")
-            world_bad = self.edge_mask.unavailable(ent_rows, obs["entity_kind"].reshape(b * n, -1))
+                raise KeyError("the action masks need the observation's entity_kind (which sensed entities are what)")
+            kind = obs["entity_kind"].reshape(b * n, -1)
+            world_bad = None if self.edge_mask is None else self.edge_mask.unavailable(ent_rows, kind)
+            if self.shield is not None:
+                world_bad = self.shield.unavailable(ent_rows, kind, also=world_bad)
             local = torch.arange(logits.shape[-1], device=logits.device).expand_as(logits)
             ids = local if q is None else to_world_actions(local, q.reshape(-1, 1).expand_as(logits))
             logits = logits.masked_fill(world_bad.gather(1, ids), -torch.inf)
@@ -77,6 +83,25 @@ class LearnedPolicy(Policy):
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
+def masks_for_method(method: Mapping[str, Any], env_cfg: Any) -> tuple[EdgeMask | None, CollisionShield | None]:
+    """The action masks a learned method's config asks for (``edge_mask``, ``shield`` and their settings)."""
+    edge = shield = None
+    if not (method.get("edge_mask") or method.get("shield")):
+        return None, None
+    if env_cfg is None:
+        raise ValueError(f"method {method.get('name')}: the action masks need the environment config (action table, "
+                         "dt, radii)")
+    if method.get("edge_mask"):
+        if not env_cfg.sense_walls:
+            raise ValueError("method.edge_mask=true needs env.sense_walls=true: the mask finds the edge "
+                             "through the sensed wall entities")
+        edge = EdgeMask.for_env(env_cfg, float(method.get("edge_margin", EdgeMask.DEFAULT_MARGIN)))
+    if method.get("shield"):
+        shield = CollisionShield.for_env(env_cfg, float(method.get("shield_horizon", CollisionShield.DEFAULT_HORIZON)),
+                                         float(method.get("shield_margin", CollisionShield.DEFAULT_MARGIN)))
+    return edge, shield
+
+
 def load_learned_policy(
     source: str | Path | DictConfig,
     env_cfg: Any = None,
@@ -92,7 +117,7 @@ def load_learned_policy(
     """
     expect: dict[str, Any] = {}
     name = None
-    edge_mask = None
+    edge_mask = shield = None
     if isinstance(source, DictConfig):
         cfg = source
         from formation.methods import scenario_params
@@ -109,13 +134,7 @@ def load_learned_policy(
             path = REPO_ROOT / path
         if greedy is None:
             greedy = bool(OmegaConf.select(cfg, "eval.greedy", default=True))
-        if method.get("edge_mask"):
-            if env_cfg is None:
-                raise ValueError("method.edge_mask=true needs the environment config (action table, dt)")
-            if not env_cfg.sense_walls:
-                raise ValueError("method.edge_mask=true needs env.sense_walls=true: the mask finds the edge "
-                                 "through the sensed wall entities")
-            edge_mask = EdgeMask.for_env(env_cfg, float(method.get("edge_margin", EdgeMask.DEFAULT_MARGIN)))
+        edge_mask, shield = masks_for_method(method, env_cfg)
         enc = OmegaConf.select(cfg, "method.encoder")
         if enc is not None:
             expect["encoder"] = str(enc)
@@ -130,7 +149,8 @@ def load_learned_policy(
     actor.load_state_dict(ckpt["actor_state_dict"])
     actor.to(device)
     policy = LearnedPolicy(
-        actor, greedy=True if greedy is None else greedy, name=name or str(ckpt.get("method")), edge_mask=edge_mask
+        actor, greedy=True if greedy is None else greedy, name=name or str(ckpt.get("method")),
+        edge_mask=edge_mask, shield=shield,
     )
     policy.max_entities = int(spec["max_entities"])  # evaluation gives the policy the K it was trained with
     try:  # provenance for results.json and the robustness tables

@@ -1,0 +1,116 @@
+"""Available-action masks applied to a policy's logits (beyond the paper; ``method=ours_edge``,
+``method=ours_shield`` and the exported runtime): moves that would leave the field (:class:`EdgeMask`) and
+moves that would run into a sensed agent or obstacle within a short horizon (:class:`CollisionShield`).
+
+Both read only the agent's own observation (world axes), so a masked policy stays decentralised, and both
+return a bool ``[M, A]`` over world action indices (``True`` = unavailable) that never fills a row.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from formation.env.world import ENTITY_AGENT, ENTITY_DYNAMIC, ENTITY_STATIC, ENTITY_WALL
+
+
+class EdgeMask:
+    """A move is unavailable when one step of it would carry the agent's centre towards an out-of-bounds line
+    and to within ``margin`` of it (or across it).
+
+    The lines come from the agent's own observation (the sensed wall entities: the nearest point of each
+    line within range), so the mask is as decentralised as the policy. Standing still, and moving along or away
+    from every line, are always available.
+    The step is the commanded velocity times dt; ``margin`` (m) is kept free between the stepped centre and
+    the line, for what the observation does not tell: noise on the sensed wall position, a command executed a
+    decision late, the Mecanum wheels' lag behind the command. It assumes the agent is inside the field:
+    past a line, the sensed nearest point lies behind the agent and the mask cannot tell (the episode has
+    ended by then in the env; on a robot, keep the margin larger than the overshoot).
+    """
+
+    DEFAULT_MARGIN = 0.2  # m: covers 0.05 m of position noise and one late decision (docs/evaluation.md)
+
+    def __init__(self, action_table: torch.Tensor, dt: float, margin: float = DEFAULT_MARGIN) -> None:
+        if not margin >= 0:
+            raise ValueError(f"edge_margin={margin}: must be >= 0 (metres kept free before the field edge)")
+        self.action_table = action_table.float()  # [A, 2] world velocity of each world action index
+        self.dt = float(dt)
+        self.margin = float(margin)
+
+    @classmethod
+    def for_env(cls, env_cfg: Any, margin: float = DEFAULT_MARGIN) -> EdgeMask:
+        """The mask for an environment config's action table and decision step."""
+        return cls(env_cfg.action_table(), env_cfg.dt, margin)
+
+    def unavailable(self, entities: torch.Tensor, kind: torch.Tensor) -> torch.Tensor:
+        """Bool ``[M, A]`` over world action indices; entities ``[M, K, 4]`` (world axes), kind ``[M, K]``."""
+        v = self.action_table.to(entities.device)  # [A, 2]
+        w = entities[..., :2].float()
+        # The lines are axis-aligned: take the wall's normal as the dominant axis of its sensed point, so that
+        # noise on the other coordinate cannot turn a move along the wall into one towards it.
+        axis = w.abs().argmax(dim=-1, keepdim=True)
+        u = torch.zeros_like(w).scatter(-1, axis, w.gather(-1, axis).sign())
+        d = (w * u).sum(-1)  # distance to the line along its normal
+        outward = torch.einsum("ad,mkd->mak", v, u) * self.dt  # [M, A, K]: step towards each entity
+        # a move towards a line may not end within margin of it; moves along (up to float error) or away may
+        closer = (outward > 1e-6) & (outward > (d - self.margin).unsqueeze(1)) & (kind == ENTITY_WALL).unsqueeze(1)
+        bad = closer.any(-1)
+        return bad & ~bad.all(-1, keepdim=True)  # an action table without standing still: never mask a row empty
+
+
+class CollisionShield:
+    """A move is unavailable when, with every sensed agent and obstacle keeping its observed velocity, the
+    agent moving at it would come within ``margin`` of contact during the next ``horizon`` seconds.
+
+    A velocity-obstacle test over the discrete action table (the shielding of safe RL, as in Alshiekh et al.
+    2018; ORCA and CADRL reason with the same truncated cones): for an entity at relative position p with
+    velocity u, the move v gives the relative motion p + (u - v) t, whose closest approach over
+    t in [0, horizon] must stay ``contact + margin`` away, contact being the sum of the two radii. The policy
+    keeps its choice among the remaining moves, so it still decides where to go; the shield only vetoes. When
+    every move is unsafe (an obstacle aimed at a cornered agent), the moves with the largest clearance stay
+    available rather than none. Walls are the :class:`EdgeMask`'s job: pass its mask as ``also``.
+    """
+
+    DEFAULT_HORIZON = 0.5  # s: chosen on validation episodes (docs/evaluation.md "Collision shield")
+    DEFAULT_MARGIN = 0.1  # m
+
+    def __init__(self, action_table: torch.Tensor, agent_contact: float, obstacle_contact: float,
+                 horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN) -> None:
+        if not horizon > 0:
+            raise ValueError(f"shield_horizon={horizon}: must be > 0 (seconds looked ahead)")
+        if not margin >= 0:
+            raise ValueError(f"shield_margin={margin}: must be >= 0 (metres kept free before contact)")
+        self.action_table = action_table.float()
+        self.agent_contact, self.obstacle_contact = float(agent_contact), float(obstacle_contact)
+        self.horizon, self.margin = float(horizon), float(margin)
+
+    @classmethod
+    def for_env(cls, env_cfg: Any, horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN) -> CollisionShield:
+        """The shield for an environment config's action table and body radii."""
+        return cls(env_cfg.action_table(), 2 * env_cfg.agent_radius, env_cfg.agent_radius + env_cfg.obstacle_radius,
+                   horizon, margin)
+
+    def clearance(self, entities: torch.Tensor, kind: torch.Tensor) -> torch.Tensor:
+        """``[M, A]``: the smallest gap to contact (m) over the horizon and the sensed agents and obstacles
+        (+inf where there is none); entities ``[M, K, 4]`` (relative position, velocity; world axes)."""
+        v = self.action_table.to(entities.device)
+        p = entities[..., :2].float().unsqueeze(1)  # [M, 1, K, 2]
+        w = entities[..., 2:4].float().unsqueeze(1) - v.view(1, -1, 1, 2)  # [M, A, K, 2] motion relative to the move
+        t = (-(p * w).sum(-1) / (w * w).sum(-1).clamp_min(1e-12)).clamp(0.0, self.horizon)
+        gap = (p + w * t.unsqueeze(-1)).norm(dim=-1)
+        contact = torch.where(kind == ENTITY_AGENT, self.agent_contact, self.obstacle_contact).unsqueeze(1)
+        body = ((kind == ENTITY_AGENT) | (kind == ENTITY_DYNAMIC) | (kind == ENTITY_STATIC)).unsqueeze(1)
+        return torch.where(body, gap - contact, torch.inf).amin(-1)
+
+    def unavailable(self, entities: torch.Tensor, kind: torch.Tensor, also: torch.Tensor | None = None) -> torch.Tensor:
+        """Bool ``[M, A]`` over world action indices: the unsafe moves, together with ``also`` (e.g. the edge
+        mask's). A row where nothing would be left keeps the moves of ``also``'s complement with the largest
+        clearance."""
+        clear = self.clearance(entities, kind)
+        bad = clear < self.margin
+        if also is not None:
+            bad = bad | also
+            clear = clear.masked_fill(also, -torch.inf)
+        best = clear >= clear.amax(-1, keepdim=True)
+        return torch.where(bad.all(-1, keepdim=True), ~best, bad)
