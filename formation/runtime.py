@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from formation.env.config import action_table
-from formation.env.masks import CollisionShield, EdgeMask
+from formation.env.masks import CollisionShield, EdgeMask, unavailable_moves
 from formation.env.observation import Sensing, observe
 from formation.robot import DEFAULT_CONFIG, wheel_speeds
 
@@ -298,9 +298,7 @@ class FormationRuntime:
         """Run the policy on ``obs`` and turn each row's action into velocities and wheel speeds."""
         logits, action = self.policy(obs.own.contiguous(), obs.entities.contiguous(), obs.entity_count)
         if self._edge is not None or self._shield is not None:  # the exported logits are in world action order
-            bad = None if self._edge is None else self._edge.unavailable(obs.entities, obs.entity_kind)
-            if self._shield is not None:
-                bad = self._shield.unavailable(obs.entities, obs.entity_kind, also=bad)
+            bad = unavailable_moves(obs.entities, obs.entity_kind, self._edge, self._shield)
             logits = np.where(bad.numpy(), -np.inf, logits).astype(np.float32)
             action = logits.argmax(-1)
         rows = len(action)

@@ -32,6 +32,7 @@ from tqdm import tqdm
 from formation.env import ConfigError, FormationEnv, build_env_config
 from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
 from formation.policies.curriculum import DensityCurriculum
+from formation.policies.learned import masks_for_method
 from formation.policies.models import (
     ACTOR_GROUPS,
     CRITIC_GROUPS,
@@ -313,9 +314,6 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     """Build env, curriculum, adapter and runner from the config (shared by train and the benchmark)."""
     s = resolve_settings(cfg)
     tc, net, method = s["train"], s["network"], s["method"]
-    if method.get("edge_mask") or method.get("shield"):
-        raise ConfigError(f"method={method.get('name')} masks moves at evaluation only and trains nothing of its "
-                          "own: train method=ours (its policy is the one the mask is applied to)")
     torch.set_num_threads(tc["threads"])
     torch.manual_seed(tc["seed"])
     if any(os.environ.get(k) != v for k, v in ALLOCATOR_ENV.items()):
@@ -373,8 +371,10 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     if ckpt is not None:
         curriculum.load_state_dict(ckpt["curriculum"])
     curriculum.start(env)
+    edge, shield = masks_for_method(method, env_cfg)  # ours_shield: trained with its masks (available actions)
     vec = RslFormationEnv(
-        env, reward_scale=float(tc["reward_scale"]), seed=episode_seed, frame=str(net.get("frame", "world"))
+        env, reward_scale=float(tc["reward_scale"]), seed=episode_seed, frame=str(net.get("frame", "world")),
+        edge=edge, shield=shield,
     )
 
     ppo = dict(tc["ppo"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -194,10 +195,34 @@ def test_training_never_plays_evaluation_episodes(tmp_path: Path) -> None:
     assert not torch.isclose(env.agent_pos, ev.agent_pos, atol=1e-3).all(-1).all(-1).any()
 
 
-@pytest.mark.parametrize("method", ["ours_edge", "ours_shield", "mappo_shield"])
-def test_masked_methods_refuse_to_train(tmp_path: Path, method: str) -> None:
-    """The masked methods apply a mask to ours' or mappo's weights at evaluation: training one is refused
-    in one line that names the method to train instead."""
-    with pytest.raises(ConfigError, match=f"method={method} masks moves at evaluation only") as err:
-        train(_cfg(tmp_path, "train.iterations=1", method=method))
-    assert "\n" not in str(err.value)
+def test_masked_method_trains_with_its_masks_as_available_actions(tmp_path: Path) -> None:
+    """method=ours_shield trains ours' network with MAPPO's available actions: the adapter's observations carry
+    the masks (in the policy's local action order), the actor never samples a masked move, log-probabilities
+    and entropy stay finite, and evaluating the result with the same method applies the same masks."""
+    from formation.env.masks import unavailable_moves
+    from formation.policies.models import goal_octant, to_local_mask
+    from formation.train import setup
+
+    cfg = _cfg(tmp_path, "train.iterations=2", "scenario=sparse", "train.curriculum.stages=[[3,0]]",
+               method="ours_shield")
+    st = setup(cfg)
+    vec, runner = st["vec"], st["runner"]
+    assert vec.edge is not None and vec.shield is not None
+    obs = vec.get_observations()
+    bad = obs["unavailable"]
+    assert bad.dtype == torch.bool and bad.shape == (vec.num_envs, 40) and bad.any()
+    raw = vec.env._observe()
+    b, n = vec.num_worlds, vec.num_agents
+    world = unavailable_moves(raw["entities"].reshape(b * n, -1, 4), raw["entity_kind"].reshape(b * n, -1),
+                              vec.edge, vec.shield)
+    assert torch.equal(bad, to_local_mask(world, goal_octant(obs["own"])))
+    actor = runner.alg._raw_actor
+    for _ in range(20):
+        a = actor(obs, stochastic_output=True).long().view(-1)
+        assert not bad.gather(1, a.view(-1, 1)).any()
+    assert torch.isfinite(actor.distribution.entropy).all() and torch.isfinite(actor.distribution.log_prob(a)).all()
+    path = train(cfg)
+    ckpt = load_checkpoint(path)
+    assert ckpt["iteration"] == 2 and ckpt["method"] == "ours_shield"
+    losses = [v for r in _metrics(tmp_path) for k, v in r.items() if k.startswith("Loss/")]
+    assert losses and all(math.isfinite(v) for v in losses)

@@ -114,3 +114,10 @@ class CollisionShield:
             clear = clear.masked_fill(also, -torch.inf)
         best = clear >= clear.amax(-1, keepdim=True)
         return torch.where(bad.all(-1, keepdim=True), ~best, bad)
+
+
+def unavailable_moves(entities: torch.Tensor, kind: torch.Tensor, edge: EdgeMask | None = None,
+                      shield: CollisionShield | None = None) -> torch.Tensor | None:
+    """Bool ``[M, A]`` over world action indices of the moves the given masks remove (None: no mask)."""
+    bad = None if edge is None else edge.unavailable(entities, kind)
+    return bad if shield is None else shield.unavailable(entities, kind, also=bad)

@@ -10,10 +10,17 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from formation.env.masks import CollisionShield, EdgeMask
+from formation.env.masks import CollisionShield, EdgeMask, unavailable_moves
 from formation.policies.base import Policy
 from formation.policies.checkpoint import check_network, load_checkpoint
-from formation.policies.models import EntityActor, ExportedActor, build_actor, canonical_own, to_world_actions
+from formation.policies.models import (
+    EntityActor,
+    ExportedActor,
+    build_actor,
+    canonical_own,
+    to_local_mask,
+    to_world_actions,
+)
 
 
 class LearnedPolicy(Policy):
@@ -51,13 +58,8 @@ class LearnedPolicy(Policy):
         if self.edge_mask is not None or self.shield is not None:
             if "entity_kind" not in obs:
                 raise KeyError("the action masks need the observation's entity_kind (which sensed entities are what)")
-            kind = obs["entity_kind"].reshape(b * n, -1)
-            world_bad = None if self.edge_mask is None else self.edge_mask.unavailable(ent_rows, kind)
-            if self.shield is not None:
-                world_bad = self.shield.unavailable(ent_rows, kind, also=world_bad)
-            local = torch.arange(logits.shape[-1], device=logits.device).expand_as(logits)
-            ids = local if q is None else to_world_actions(local, q.reshape(-1, 1).expand_as(logits))
-            logits = logits.masked_fill(world_bad.gather(1, ids), -torch.inf)
+            world_bad = unavailable_moves(ent_rows, obs["entity_kind"].reshape(b * n, -1), self.edge_mask, self.shield)
+            logits = logits.masked_fill(to_local_mask(world_bad, q), -torch.inf)
         if self.greedy:
             a = logits.argmax(dim=-1)
         else:

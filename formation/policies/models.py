@@ -18,6 +18,7 @@ import torch.nn as nn
 from rsl_rl.models import MLPModel
 from rsl_rl.modules import HiddenState
 from rsl_rl.modules.distribution import Distribution
+from rsl_rl.utils import unpad_trajectories
 from tensordict import TensorDict
 
 from formation.policies.encoder import entity_feature_dim, make_encoder
@@ -173,6 +174,17 @@ def to_world_actions(local: torch.Tensor, q: torch.Tensor | None, num_directions
     return (local // num_directions) * num_directions + (local % num_directions + q) % num_directions
 
 
+def to_local_mask(world_bad: torch.Tensor, q: torch.Tensor | None) -> torch.Tensor:
+    """A mask ``[M, A]`` over world action indices, reordered into the policy's local action indices."""
+    if q is None:
+        return world_bad
+    local = torch.arange(world_bad.shape[-1], device=world_bad.device).expand_as(world_bad)
+    return world_bad.gather(1, to_world_actions(local, q.reshape(-1, 1).expand_as(world_bad)))
+
+
+MASKED_LOGIT = -1e9  # finite, so that log-probabilities, entropy and KL of masked rows stay free of NaN
+
+
 class EntityActor(MLPModel):
     """Decentralised actor: own features + obstacle-encoder latent -> MLP -> 40 logits.
 
@@ -253,6 +265,26 @@ class EntityActor(MLPModel):
     ) -> torch.Tensor:
         g = self.obs_groups
         return self.latent_from_tensors(obs[g[0]], obs[g[1]], obs[g[2]])
+
+    def forward(
+        self,
+        obs: TensorDict,
+        masks: torch.Tensor | None = None,
+        hidden_state: HiddenState = None,
+        stochastic_output: bool = False,
+    ) -> torch.Tensor:
+        """rsl-rl's MLPModel.forward, plus MAPPO's available actions: where the observation carries
+        ``unavailable`` (bool ``[B, 40]``, local action order; the env adapter adds it for a method with
+        action masks), those logits are pushed to MASKED_LOGIT before sampling, log-probabilities and entropy."""
+        if masks is not None:  # as MLPModel.forward: padded trajectories, but this actor is not recurrent
+            obs = unpad_trajectories(obs, masks)
+        logits = self.mlp(self.get_latent(obs, masks, hidden_state))
+        if "unavailable" in obs.keys():
+            logits = logits.masked_fill(obs["unavailable"], MASKED_LOGIT)
+        if stochastic_output:
+            self.distribution.update(logits)
+            return self.distribution.sample()
+        return self.distribution.deterministic_output(logits)
 
     def logits(self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
         """Raw 40 logits for rows of (own ``[M, 6]``, entities ``[M, K, 4]``, count ``[M]``)."""

@@ -4,7 +4,9 @@ Row ``b * N + i`` is agent ``i`` of world ``b``. Each row gets the team reward a
 done flag; the centralised critic sees the world's global ``state`` plus a one-hot agent identity
 (rows of one world share a state but are different agents). ``num_actions`` is 1: one stored
 index per row (see models.py on the action width). With ``frame="goal"`` the stored index is the
-policy's local one and is mapped to the world index here.
+policy's local one and is mapped to the world index here. With action masks (``edge``, ``shield``: a
+method such as ours_shield) every observation also carries ``unavailable`` (bool ``[B*N, 40]``, the
+policy's local action order), MAPPO's available actions, which the actor applies to its logits.
 """
 
 from __future__ import annotations
@@ -15,14 +17,16 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from formation.policies.models import goal_octant, to_world_actions
+from formation.env.masks import CollisionShield, EdgeMask, unavailable_moves
+from formation.policies.models import goal_octant, to_local_mask, to_world_actions
 
 
 class RslFormationEnv(VecEnv):
     """Wrap a ``FormationEnv`` (docs/CONTRACTS.md) for rsl-rl's OnPolicyRunner."""
 
     def __init__(
-        self, env: Any, reward_scale: float = 1.0, seed: int | None = None, frame: str = "world"
+        self, env: Any, reward_scale: float = 1.0, seed: int | None = None, frame: str = "world",
+        edge: EdgeMask | None = None, shield: CollisionShield | None = None,
     ) -> None:
         self.env = env
         self.num_worlds = int(env.num_envs)
@@ -35,6 +39,7 @@ class RslFormationEnv(VecEnv):
         self.cfg = env.cfg
         self.reward_scale = float(reward_scale)
         self.frame = frame
+        self.edge, self.shield = edge, shield
         self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
         self._agent_id = torch.eye(self.num_agents, device=self.device).repeat(self.num_worlds, 1)
         obs, _ = env.reset(seed=seed)
@@ -49,11 +54,11 @@ class RslFormationEnv(VecEnv):
         ent = obs["entities"].reshape(b * n, obs["entities"].shape[-2], 4).float().clone()
         count = obs["entity_count"].reshape(b * n).long().clone()
         state = obs["state"].float().repeat_interleave(n, dim=0)
-        return TensorDict(
-            {"own": own, "entities": ent, "entity_count": count, "state": state, "agent_id": self._agent_id},
-            batch_size=[b * n],
-            device=self.device,
-        )
+        groups = {"own": own, "entities": ent, "entity_count": count, "state": state, "agent_id": self._agent_id}
+        world_bad = unavailable_moves(ent, obs["entity_kind"].reshape(b * n, -1), self.edge, self.shield)
+        if world_bad is not None:
+            groups["unavailable"] = to_local_mask(world_bad, goal_octant(own) if self.frame == "goal" else None)
+        return TensorDict(groups, batch_size=[b * n], device=self.device)
 
     def get_observations(self) -> TensorDict:
         return self._obs
