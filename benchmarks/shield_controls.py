@@ -24,7 +24,7 @@ from hydra import compose, initialize_config_dir
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from formation import load_env_config  # noqa: E402
-from formation.env.masks import CollisionShield, EdgeMask  # noqa: E402
+from formation.env.masks import CollisionShield, EdgeMask, unavailable_moves  # noqa: E402
 from formation.evaluate import evaluate, wilson_interval  # noqa: E402
 from formation.methods import env_for_method, make_method  # noqa: E402
 from formation.policies.base import Policy  # noqa: E402
@@ -49,7 +49,7 @@ class SnappedShieldPolicy(Policy):
         v = self.inner.act(obs)
         b, n = v.shape[:2]
         ent, kind = obs["entities"].reshape(b * n, -1, 4).float(), obs["entity_kind"].reshape(b * n, -1)
-        bad = self.shield.unavailable(ent, kind, also=self.edge.unavailable(ent, kind))
+        bad = unavailable_moves(ent, kind, self.edge, self.shield)
         dist = (self.table.unsqueeze(0) - v.reshape(b * n, 1, 2).float()).square().sum(-1)
         return dist.masked_fill(bad, torch.inf).argmin(-1).view(b, n)  # action indices, as the learned policies
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -144,6 +145,8 @@ class FormationRuntime:
     to policy.json's ``env`` block, then to the env defaults. ``half_length``/``half_width`` are the
     chassis' H and W (formation.robot defaults). ``yaw_gain`` (1/s, default 0 as in the simulator)
     adds omega = -yaw_gain * (heading - yaw_ref) to hold the chassis' heading against drift.
+    ``edge_mask``/``shield`` (and their settings, ``agent_radius``/``obstacle_radius`` for the shield's contact
+    distances) override what policy.json says; with the shield, pass the obstacles' velocities.
     """
 
     def __init__(
@@ -172,6 +175,8 @@ class FormationRuntime:
         shield: bool | None = None,
         shield_horizon: float | None = None,
         shield_margin: float | None = None,
+        agent_radius: float | None = None,
+        obstacle_radius: float | None = None,
     ) -> None:
         self.model_path = Path(model_path)
         meta_file = Path(meta_path) if meta_path else self.model_path.with_suffix(".json")
@@ -216,14 +221,14 @@ class FormationRuntime:
         # method=ours_shield exports add the collision shield (the body radii come from policy.json's env)
         self.shield = bool(self.meta.get("shield", False) if shield is None else shield)
         self._shield = None
+        self._warned_still = False
         if self.shield:
             horizon = self.meta.get("shield_horizon", CollisionShield.DEFAULT_HORIZON) if shield_horizon is None \
                 else shield_horizon
             gap = self.meta.get("shield_margin", CollisionShield.DEFAULT_MARGIN) if shield_margin is None \
                 else shield_margin
-            agent_r, obstacle_r = float(pick("agent_radius", None)), float(pick("obstacle_radius", None))
-            self._shield = CollisionShield(self.action_table, 2 * agent_r, agent_r + obstacle_r, float(horizon),
-                                           float(gap))
+            radii = float(pick("agent_radius", agent_radius)), float(pick("obstacle_radius", obstacle_radius))
+            self._shield = CollisionShield.from_radii(self.action_table, *radii, float(horizon), float(gap))
 
     def set_offsets(self, offsets: ArrayLike) -> None:
         """New formation offsets ``[N, 2]`` (world axes), e.g. for a new mission with another heading."""
@@ -250,6 +255,10 @@ class FormationRuntime:
         av = _t(team_velocities, (n, 2)).unsqueeze(0)
         gp = _t(goals, (-1, 2))
         op = _t(obstacle_positions, (-1, 2)).unsqueeze(0)
+        if self._shield is not None and obstacle_velocities is None and op.shape[1] and not self._warned_still:
+            warnings.warn("FormationRuntime: the collision shield is on but no obstacle_velocities were given; it "
+                          "treats every obstacle as standing still", stacklevel=2)
+            self._warned_still = True
         ov = _t(obstacle_velocities, (op.shape[1], 2)).unsqueeze(0) if obstacle_velocities is not None \
             else torch.zeros_like(op)
         if ov.shape != op.shape:

@@ -134,5 +134,14 @@ def test_masked_export_carries_the_masks_to_the_runtime(tmp_path: Path, method: 
     if shielded:
         assert (rt._shield.horizon, rt._shield.margin) == (cfg.method.shield_horizon, cfg.method.shield_margin)
         assert rt._shield.obstacle_contact == env_cfg.agent_radius + env_cfg.obstacle_radius
+        assert rt._shield.agent_contact == 2 * env_cfg.agent_radius
+        # the arena's 0.15 m robots: the contact distances come from policy.json, not the field's defaults
+        arena = _cfg(method, "scenario=arena")
+        arena_env = build_env_config(arena.env, arena.scenario, arena.reward, arena.robot)
+        small = FormationRuntime(export(arena, arena_env, tmp_path / "arena").onnx,
+                                 torch.tensor(arena_env.offsets, dtype=torch.float32))
+        assert small._shield.agent_contact == pytest.approx(2 * arena_env.agent_radius)
+        assert small._shield.agent_contact < rt._shield.agent_contact
+        assert small._shield.obstacle_contact == pytest.approx(arena_env.agent_radius + arena_env.obstacle_radius)
     assert not FormationRuntime(paths.onnx, offsets, edge_mask=False).edge_mask
     assert not FormationRuntime(paths.onnx, offsets, shield=False).shield

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 
@@ -156,11 +157,17 @@ def test_shield_runtime_equals_shielded_policy(exported: tuple[Path, LearnedPoli
     model, policy = exported
     env = _stepped_env("dense", num_envs=32, seed=9, steps=25, max_entities=K)
     obs = env._observe()
-    shielded = LearnedPolicy(policy.actor, edge_mask=EdgeMask.for_env(env.cfg), shield=CollisionShield.for_env(env.cfg))
-    want, plain = shielded.act(obs), policy.act(obs)
-    assert not torch.equal(want, plain)  # the shield had something to do
+    edge = EdgeMask.for_env(env.cfg)
+    shielded = LearnedPolicy(policy.actor, edge_mask=edge, shield=CollisionShield.for_env(env.cfg))
+    want, edge_only = shielded.act(obs), LearnedPolicy(policy.actor, edge_mask=edge).act(obs)
+    assert (want != edge_only).sum() >= 5  # the shield itself had something to do
     rt = FormationRuntime(model, env.offsets[0], index=0, edge_mask=True, shield=True)
     assert rt.shield and not FormationRuntime(model, env.offsets[0], index=0).shield
+    blind = 0  # the same runtime without the obstacles' velocities (it warns, and treats them as standing)
     for b in range(env.num_envs):
         rt.set_offsets(env.offsets[b])
         assert [c.action for c in rt.act_team(**_world(env, b))] == want[b].tolist()
+        with pytest.warns(UserWarning, match="obstacle_velocities") if b == 0 else contextlib.nullcontext():
+            still = rt.act_team(**{k: v for k, v in _world(env, b).items() if k != "obstacle_velocities"})
+        blind += [c.action for c in still] != want[b].tolist()
+    assert blind >= 1

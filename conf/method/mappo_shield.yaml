@@ -1,5 +1,5 @@
 # The ablation (mappo: no LSTM) with ours_shield's two action masks: what the shield gives a policy that sees
-# only the nearest entity (docs/evaluation.md "Collision shield"). Weights: mappo's (train method=mappo).
+# only the nearest entity (docs/evaluation.md "Collision shield"). Weights: mappo's.
 defaults:
   - mappo
   - _self_

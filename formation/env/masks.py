@@ -69,7 +69,10 @@ class CollisionShield:
     t in [0, horizon] must stay ``contact + margin`` away, contact being the sum of the two radii. The policy
     keeps its choice among the remaining moves, so it still decides where to go; the shield only vetoes. When
     every move is unsafe (an obstacle aimed at a cornered agent), the moves with the largest clearance stay
-    available rather than none. Walls are the :class:`EdgeMask`'s job: pass its mask as ``also``.
+    available rather than none. Walls are the :class:`EdgeMask`'s job: pass its mask as ``also`` (which must
+    leave every row something, as the edge mask does). The closest approach includes t = 0, so an agent already
+    inside the margin of a body finds every move that does not close in tied at the present gap: the shield
+    then stops it from closing in further but does not tell it which way is out.
     """
 
     DEFAULT_HORIZON = 0.5  # s: chosen on validation episodes (docs/evaluation.md "Collision shield")
@@ -86,15 +89,23 @@ class CollisionShield:
         self.horizon, self.margin = float(horizon), float(margin)
 
     @classmethod
+    def from_radii(cls, action_table: torch.Tensor, agent_radius: float, obstacle_radius: float,
+                   horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN) -> CollisionShield:
+        """Contact distances from the body radii: two agents touch at 2 r_agent, an agent and an obstacle
+        at r_agent + r_obstacle (the env's collision rule)."""
+        return cls(action_table, 2 * agent_radius, agent_radius + obstacle_radius, horizon, margin)
+
+    @classmethod
     def for_env(cls, env_cfg: Any, horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN) -> CollisionShield:
         """The shield for an environment config's action table and body radii."""
-        return cls(env_cfg.action_table(), 2 * env_cfg.agent_radius, env_cfg.agent_radius + env_cfg.obstacle_radius,
-                   horizon, margin)
+        return cls.from_radii(env_cfg.action_table(), env_cfg.agent_radius, env_cfg.obstacle_radius, horizon, margin)
 
     def clearance(self, entities: torch.Tensor, kind: torch.Tensor) -> torch.Tensor:
         """``[M, A]``: the smallest gap to contact (m) over the horizon and the sensed agents and obstacles
         (+inf where there is none); entities ``[M, K, 4]`` (relative position, velocity; world axes)."""
         v = self.action_table.to(entities.device)
+        if entities.shape[1] == 0:  # nothing sensed (K = 0)
+            return torch.full((entities.shape[0], v.shape[0]), torch.inf, device=entities.device)
         p = entities[..., :2].float().unsqueeze(1)  # [M, 1, K, 2]
         w = entities[..., 2:4].float().unsqueeze(1) - v.view(1, -1, 1, 2)  # [M, A, K, 2] motion relative to the move
         t = (-(p * w).sum(-1) / (w * w).sum(-1).clamp_min(1e-12)).clamp(0.0, self.horizon)
