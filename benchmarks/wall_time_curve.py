@@ -5,7 +5,10 @@ The answer to "how long must I train": each checkpoint carries its iteration, wo
 gives the success a user would have had by stopping there. Never use the evaluation seed (0) for this.
 
     python benchmarks/wall_time_curve.py CKPT [CKPT ...] --out docs/results/dense_vs_wall_time.png \\
-        [--scenario dense] [--seed 1000] [--episodes 300] [--edge [--edge-margin 0.2]] [--reference orca_f]
+        [--scenario dense] [--seed 1000] [--episodes 300] [--edge] [--shield] [--reference orca_f]
+
+``--edge`` adds each checkpoint with ours_edge's mask, ``--shield`` with ours_shield's two masks (settings
+from conf/method/ours_edge.yaml and ours_shield.yaml, or --edge-margin).
 """
 
 from __future__ import annotations
@@ -20,13 +23,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
 import torch  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
 
 from formation import load_env_config  # noqa: E402
-from formation.env.masks import EdgeMask  # noqa: E402
 from formation.evaluate import evaluate, wilson_interval  # noqa: E402
 from formation.methods import env_for_method, make_method  # noqa: E402
 from formation.policies.checkpoint import load_checkpoint  # noqa: E402
-from formation.policies.learned import load_learned_policy  # noqa: E402
+from formation.policies.learned import LearnedPolicy, load_learned_policy, masks_for_method  # noqa: E402
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
@@ -47,8 +50,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--edge", action="store_true", help="also evaluate each checkpoint with the edge mask")
-    ap.add_argument("--edge-margin", type=float, default=EdgeMask.DEFAULT_MARGIN,
-                    help="the mask's margin, m (method.edge_margin)")
+    ap.add_argument("--shield", action="store_true", help="also evaluate each checkpoint with edge mask + shield")
+    ap.add_argument("--edge-margin", type=float, default=None,
+                    help="the edge mask's margin, m (default: conf/method/ours_edge.yaml's edge_margin)")
     ap.add_argument("--reference", default=None, help="a baseline (e.g. orca_f) drawn as a line")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
@@ -57,6 +61,15 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     env_cfg = load_env_config(args.scenario)
 
+    variants = {"plain": {}}
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        for flag, name in ((args.edge, "ours_edge"), (args.shield, "ours_shield")):
+            if flag:
+                method = OmegaConf.to_container(compose("config", overrides=[f"method={name}"]).method)
+                if args.edge_margin is not None:
+                    method["edge_margin"] = args.edge_margin
+                edge, shield = masks_for_method(method, env_cfg)
+                variants["edge" if name == "ours_edge" else "shield"] = {"edge_mask": edge, "shield": shield}
     rows = []
     for path in args.checkpoints:
         ckpt = load_checkpoint(path)
@@ -65,16 +78,15 @@ def main() -> None:
             continue
         meta = {"checkpoint": str(path), "iteration": int(ckpt["iteration"]),
                 "world_steps": int(ckpt.get("world_steps", 0)), "minutes": float(ckpt["wall_time_s"]) / 60}
-        policy = load_learned_policy(path)
-        meta["method"] = policy.name
-        rows.append(meta | {"mask": False} | score(policy, env_cfg, args.episodes, args.seed))
-        if args.edge:
-            policy.edge_mask = EdgeMask.for_env(env_cfg, args.edge_margin)
-            rows.append(meta | {"mask": True} | score(policy, env_cfg, args.episodes, args.seed))
-        r = rows[-1]
+        plain = load_learned_policy(path)
+        meta["method"] = plain.name
+        for mask, masks in variants.items():
+            policy = LearnedPolicy(plain.actor, name=plain.name, **masks)
+            policy.max_entities = plain.max_entities
+            rows.append(meta | {"mask": mask} | score(policy, env_cfg, args.episodes, args.seed))
         print(f"{path}: iteration {meta['iteration']}, {meta['minutes']:.1f} min: "
-              + ", ".join(f"{'edge' if x['mask'] else 'plain'} {100 * x['success']:.1f} %"
-                          for x in rows if x["checkpoint"] == r["checkpoint"]), flush=True)
+              + ", ".join(f"{x['mask']} {100 * x['success']:.1f} %" for x in rows if x["checkpoint"] == str(path)),
+              flush=True)
     table = pd.DataFrame(rows).sort_values(["minutes", "mask"])
     ref = None
     if args.reference:
@@ -87,7 +99,9 @@ def main() -> None:
     table.to_csv(args.out.with_suffix(".csv"), index=False)
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
     name = " / ".join(dict.fromkeys(table["method"]))
-    for mask, label, color in ((False, name, "C0"), (True, f"{name} + edge mask", "C1")):
+    labels = {"plain": (name, "C0"), "edge": (f"{name} + edge mask", "C1"),
+              "shield": (f"{name} + edge mask + shield", "C3")}
+    for mask, (label, color) in labels.items():
         t = table[table["mask"] == mask]
         if len(t):
             y = 100 * t["success"]
