@@ -25,8 +25,8 @@ from hydra import compose, initialize_config_dir
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from formation import load_env_config  # noqa: E402
 from formation.env.masks import CollisionShield, EdgeMask, unavailable_moves  # noqa: E402
-from formation.evaluate import evaluate, wilson_interval  # noqa: E402
-from formation.methods import env_for_method, make_method  # noqa: E402
+from formation.evaluate import validation_score  # noqa: E402
+from formation.methods import make_method  # noqa: E402
 from formation.policies.base import Policy  # noqa: E402
 from formation.policies.learned import LearnedPolicy  # noqa: E402
 
@@ -52,15 +52,6 @@ class SnappedShieldPolicy(Policy):
         bad = unavailable_moves(ent, kind, self.edge, self.shield)
         dist = (self.table.unsqueeze(0) - v.reshape(b * n, 1, 2).float()).square().sum(-1)
         return dist.masked_fill(bad, torch.inf).argmin(-1).view(b, n)  # action indices, as the learned policies
-
-
-def score(policy: Policy, env_cfg, episodes: int, seed: int) -> dict:
-    df = evaluate(policy, env_for_method(policy, env_cfg), episodes=episodes, seed=seed, progress=False).episodes
-    k = int(df["success"].sum())
-    lo, hi = wilson_interval(k, len(df))
-    return {"success": k / len(df), "ci_low": lo, "ci_high": hi, "collision": float(df["collision"].mean()),
-            "timeout": float(df["timeout"].mean()), "out_of_bounds": float(df["out_of_bounds"].mean()),
-            "time_s": float(df["time_s"].mean()), "formation_error": float(df["formation_error"].mean())}
 
 
 def main() -> None:
@@ -89,7 +80,7 @@ def main() -> None:
 
     def run(part: str, method: str, policy: Policy, h: float | None, m: float | None) -> None:
         r = {"part": part, "method": method, "shield_horizon": h, "shield_margin": m}
-        r |= score(policy, env_cfg, args.episodes, args.seed)
+        r |= validation_score(policy, env_cfg, args.episodes, args.seed)
         rows.append(r)
         print(f"{part:9s} {method:8s} horizon {h} margin {m}: success {100 * r['success']:.1f} % "
               f"[{100 * r['ci_low']:.1f}, {100 * r['ci_high']:.1f}], collisions {100 * r['collision']:.1f} %, "

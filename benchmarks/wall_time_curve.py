@@ -26,20 +26,12 @@ from hydra import compose, initialize_config_dir  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
 from formation import load_env_config  # noqa: E402
-from formation.evaluate import evaluate, wilson_interval  # noqa: E402
-from formation.methods import env_for_method, make_method  # noqa: E402
+from formation.evaluate import validation_score  # noqa: E402
+from formation.methods import make_method  # noqa: E402
 from formation.policies.checkpoint import load_checkpoint  # noqa: E402
 from formation.policies.learned import LearnedPolicy, load_learned_policy, masks_for_method  # noqa: E402
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
-
-
-def score(policy, env_cfg, episodes: int, seed: int) -> dict:
-    df = evaluate(policy, env_for_method(policy, env_cfg), episodes=episodes, seed=seed, progress=False).episodes
-    k = int(df["success"].sum())
-    lo, hi = wilson_interval(k, len(df))
-    return {"success": k / len(df), "ci_low": lo, "ci_high": hi, "out_of_bounds": float(df["out_of_bounds"].mean()),
-            "collision": float(df["collision"].mean())}
 
 
 def main() -> None:
@@ -83,7 +75,7 @@ def main() -> None:
         for mask, masks in variants.items():
             policy = LearnedPolicy(plain.actor, name=plain.name, **masks)
             policy.max_entities = plain.max_entities
-            rows.append(meta | {"mask": mask} | score(policy, env_cfg, args.episodes, args.seed))
+            rows.append(meta | {"mask": mask} | validation_score(policy, env_cfg, args.episodes, args.seed))
         print(f"{path}: iteration {meta['iteration']}, {meta['minutes']:.1f} min: "
               + ", ".join(f"{x['mask']} {100 * x['success']:.1f} %" for x in rows if x["checkpoint"] == str(path)),
               flush=True)
@@ -92,7 +84,7 @@ def main() -> None:
     if args.reference:
         with initialize_config_dir(config_dir=CONF, version_base="1.3"):
             cfg = compose("config", overrides=[f"method={args.reference}", f"scenario={args.scenario}"])
-        ref = score(make_method(cfg, env_cfg), env_cfg, args.episodes, args.seed)
+        ref = validation_score(make_method(cfg, env_cfg), env_cfg, args.episodes, args.seed)
         print(f"{args.reference}: {100 * ref['success']:.1f} %")
 
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -166,6 +166,19 @@ def summarize(df: pd.DataFrame, method: str, scenario: str, seed: int) -> dict[s
     }
 
 
+def validation_score(policy: Policy, env_cfg: EnvConfig, episodes: int, seed: int) -> dict[str, Any]:
+    """One flat row of :func:`summarize`'s main metrics for ``policy`` on ``episodes`` of ``seed`` (the
+    benchmarks' checkpoint and setting sweeps); the env gets the policy's own K (methods.env_for_method)."""
+    from formation.methods import env_for_method
+
+    df = evaluate(policy, env_for_method(policy, env_cfg), episodes=episodes, seed=seed, progress=False).episodes
+    s = summarize(df, getattr(policy, "name", "policy"), env_cfg.scenario, seed)
+    lo, hi = s["success_ci95"]
+    return {"success": s["success_rate"], "ci_low": lo, "ci_high": hi, "collision": s["collision_rate"],
+            "timeout": s["timeout_rate"], "out_of_bounds": s["out_of_bounds_rate"], "time_s": s["mean_time_s"],
+            "formation_error": s["formation_error"]}
+
+
 def write_results(result: EvalResult, out_dir: Path, method: str, scenario: str, seed: int, cfg: EnvConfig,
                   figure: bool = True, checkpoint: str | None = None) -> dict[str, Any]:
     """results.json, episodes.csv, episodes/*.npz and trajectory.png into out_dir; returns the summary."""

@@ -212,23 +212,24 @@ class FormationRuntime:
             raise ValueError(f"speed_levels {levels} exceed max_speed={self.max_speed}")
         self.action_table_list = [(float(x), float(y)) for x, y in self.action_table.tolist()]
         self.policy = _Backend(self.model_path, backend, threads)
-        # method=ours_edge exports say so in policy.json; the mask needs only this robot's observation
-        self.edge_mask = bool(self.meta.get("edge_mask", False) if edge_mask is None else edge_mask)
-        margin = float(self.meta.get("edge_margin", EdgeMask.DEFAULT_MARGIN) if edge_margin is None else edge_margin)
+        def setting(key: str, given: Any, default: Any) -> Any:  # the masks' keys sit at policy.json's top level
+            return self.meta.get(key, default) if given is None else given
+
+        # method=ours_edge / ours_shield exports say so in policy.json; the masks need only this robot's observation
+        self.edge_mask = bool(setting("edge_mask", edge_mask, False))
         if self.edge_mask and not self.sense_walls:
             raise ValueError("edge_mask needs sense_walls=True: the mask finds the edge through the sensed walls")
+        margin = float(setting("edge_margin", edge_margin, EdgeMask.DEFAULT_MARGIN))
         self._edge = EdgeMask(self.action_table, float(pick("dt", None)), margin) if self.edge_mask else None
-        # method=ours_shield exports add the collision shield (the body radii come from policy.json's env)
-        self.shield = bool(self.meta.get("shield", False) if shield is None else shield)
+        self.shield = bool(setting("shield", shield, False))
         self._shield = None
         self._warned_still = False
-        if self.shield:
-            horizon = self.meta.get("shield_horizon", CollisionShield.DEFAULT_HORIZON) if shield_horizon is None \
-                else shield_horizon
-            gap = self.meta.get("shield_margin", CollisionShield.DEFAULT_MARGIN) if shield_margin is None \
-                else shield_margin
+        if self.shield:  # contact distances from the body radii of policy.json's env
             radii = float(pick("agent_radius", agent_radius)), float(pick("obstacle_radius", obstacle_radius))
-            self._shield = CollisionShield.from_radii(self.action_table, *radii, float(horizon), float(gap))
+            self._shield = CollisionShield.from_radii(
+                self.action_table, *radii,
+                float(setting("shield_horizon", shield_horizon, CollisionShield.DEFAULT_HORIZON)),
+                float(setting("shield_margin", shield_margin, CollisionShield.DEFAULT_MARGIN)))
 
     def set_offsets(self, offsets: ArrayLike) -> None:
         """New formation offsets ``[N, 2]`` (world axes), e.g. for a new mission with another heading."""
