@@ -1,4 +1,4 @@
-"""Formation's command line: `python run.py method=ours scenario=dense [mode=eval|train|export|robustness]`.
+"""Formation's command line: `python run.py method=ours scenario=dense [mode=eval|train|distill|export|robustness]`.
 
 Hydra composes conf/ (see conf/config.yaml); outputs go to the Hydra run folder under outputs/.
 """
@@ -52,6 +52,10 @@ def _run(cfg: DictConfig) -> None:
         from formation.train import train
 
         train(cfg)
+    elif cfg.mode == "distill":
+        from formation.policies.distill import distill
+
+        distill(cfg, out_dir)
     elif cfg.mode == "export":
         from formation.export import export
 
@@ -61,7 +65,7 @@ def _run(cfg: DictConfig) -> None:
 
         robustness(cfg, out_dir)
     else:
-        raise ConfigError(f"mode={cfg.mode!r}: expected eval, train, export or robustness")
+        raise ConfigError(f"mode={cfg.mode!r}: expected eval, train, distill, export or robustness")
 
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")

@@ -9,9 +9,10 @@ defaults:
   - eval: default
   - robot: mecanum
   - robustness: default
+  - distill: default
   - _self_
 
-mode: eval          # eval | train | export | robustness
+mode: eval          # eval | train | distill | export | robustness
 seed: 0             # training seed (evaluation uses eval.seed)
 device: cpu
 viewer:

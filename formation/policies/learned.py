@@ -49,17 +49,27 @@ class LearnedPolicy(Policy):
         self.shield = shield
 
     @torch.inference_mode()
-    def act(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    def decide(self, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """Per agent row (``[B*N]``): the actor's logits in its local action order, the local mask of the
+        unavailable moves (None without masks), and the goal octant that maps local to world (or None)."""
         own, ent, count = obs["own"], obs["entities"], obs["entity_count"]
         b, n = own.shape[:2]
         own_rows, ent_rows = own.reshape(b * n, -1).float(), ent.reshape(b * n, ent.shape[-2], 4).float()
         logits = self.actor.logits(own_rows, ent_rows, count.reshape(b * n))
         _, q = canonical_own(own_rows, self.actor.frame)
-        if self.edge_mask is not None or self.shield is not None:
-            if "entity_kind" not in obs:
-                raise KeyError("the action masks need the observation's entity_kind (which sensed entities are what)")
-            world_bad = unavailable_moves(ent_rows, obs["entity_kind"].reshape(b * n, -1), self.edge_mask, self.shield)
-            logits = logits.masked_fill(to_local_mask(world_bad, q), -torch.inf)
+        if self.edge_mask is None and self.shield is None:
+            return logits, None, q
+        if "entity_kind" not in obs:
+            raise KeyError("the action masks need the observation's entity_kind (which sensed entities are what)")
+        world_bad = unavailable_moves(ent_rows, obs["entity_kind"].reshape(b * n, -1), self.edge_mask, self.shield)
+        return logits, to_local_mask(world_bad, q), q
+
+    @torch.inference_mode()
+    def act(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        b, n = obs["own"].shape[:2]
+        logits, bad, q = self.decide(obs)
+        if bad is not None:
+            logits = logits.masked_fill(bad, -torch.inf)
         if self.greedy:
             a = logits.argmax(dim=-1)
         else:

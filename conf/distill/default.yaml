@@ -1,0 +1,21 @@
+# Self-distillation (formation/policies/distill.py): `python run.py mode=distill method=ours` fits the
+# unmasked actor to what distill.teacher decides behind its action masks (DAgger rounds).
+teacher: ours_shield     # conf/method/<teacher>.yaml: a learned method with edge_mask and/or shield
+init_from: null          # the student's first weights; null = the teacher's checkpoint
+resume: null             # <run dir>/last.pt: continue after its round (the collected rows are not kept)
+seed: 7                  # episodes: 2^31 + seed + 1000 * round (never the evaluation seeds 0 and 1000+)
+rounds: 18
+steps: 300               # steps per world per round (most dense episodes end within 30 s)
+num_envs: 300
+stages: [[5, 2], [8, 3], [10, 3], [12, 4], [15, 4], [15, 4]]   # densities drawn per world (dense twice)
+keep: 1.0                # fraction of the rows the masks did not change that is kept (bind rows: all)
+bind_weight: 10.0        # extra weight of the bind rows in the loss
+window: 8                # rounds whose rows the student is fitted to (older ones are dropped)
+epochs: 2                # passes over the window's rows per round
+lr: 1.0e-3
+batch_size: 4096
+validate:                # validation score every `every` rounds and after the last (episodes 0 = off)
+  scenario: dense
+  seed: 1000
+  episodes: 300
+  every: 3

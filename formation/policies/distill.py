@@ -1,0 +1,238 @@
+"""Self-distillation: teach the plain actor what its masked version does (DAgger, Ross et al. 2011).
+
+``python run.py mode=distill method=ours`` (conf/distill/default.yaml). The teacher is a learned method with
+action masks (``distill.teacher``, by default ours_shield: the shipped ours weights behind the edge mask and
+the collision shield). Its decisions use only the agent's own observation, so an unmasked actor of the same
+network can in principle compute them; this module fits one to them, so that it no longer needs the masks.
+
+Each round runs ``num_envs`` worlds for ``steps`` steps at random curriculum densities. A world is driven
+by the teacher with probability ``0.5 ** round`` and by the student otherwise (round 0: teacher only), so
+later rounds visit the states the student's own mistakes lead to. Every visited agent row is labelled with
+the teacher's masked action distribution (softmax over the moves the masks leave). Rows where the masks
+changed the teacher's choice ("bind" rows, about 3 % in dense) carry the avoidance the student lacks: all
+of them are kept and weighted ``1 + bind_weight``, the other rows are subsampled to ``keep``. The student
+is then fitted by cross-entropy on the rows of the last ``window`` rounds (all of them in DAgger proper; the
+window bounds the cost of a round), and scored on validation episodes every few rounds. Checkpoints are
+training checkpoints (the critic carried over from the teacher's checkpoint), so
+``mode=train train.init_from=<distilled>`` can fine-tune the result with MAPPO.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+from formation.env import ConfigError, FormationEnv, build_env_config
+from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
+from formation.policies.learned import REPO_ROOT, LearnedPolicy, load_learned_policy
+from formation.policies.models import EntityActor, to_world_actions
+from formation.train import training_episode_seed
+
+ROW_KEYS = ("own", "entities", "entity_count", "target", "bind")
+
+
+@torch.no_grad()
+def teacher_targets(teacher: LearnedPolicy, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The teacher's labels for every agent row ``[B*N]`` of ``obs``.
+
+    ``target``: its masked action distribution over the local action order (zero on unavailable moves);
+    ``bind``: whether the masks removed the move its unmasked logits rank first; ``world``: its greedy world
+    action ``[B, N]`` (what it does when it drives).
+    """
+    b, n = obs["own"].shape[:2]
+    logits, bad, q = teacher.decide(obs)
+    if bad is None:
+        raise ConfigError(f"distill.teacher={teacher.name}: the teacher has no action masks, so there is nothing to "
+                          "distil (use a method with edge_mask or shield, e.g. ours_shield)")
+    bind = bad.gather(1, logits.argmax(-1, keepdim=True)).squeeze(1)
+    masked = logits.masked_fill(bad, -torch.inf)
+    return {
+        "own": obs["own"].reshape(b * n, -1).float(),
+        "entities": obs["entities"].reshape(b * n, obs["entities"].shape[-2], 4).float(),
+        "entity_count": obs["entity_count"].reshape(b * n).long(),
+        "target": torch.softmax(masked, -1),
+        "bind": bind,
+        "world": to_world_actions(masked.argmax(-1), q).view(b, n),
+    }
+
+
+@torch.no_grad()
+def collect_round(env: FormationEnv, teacher: LearnedPolicy, student: LearnedPolicy, steps: int, beta: float,
+                  keep: float, gen: torch.Generator) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
+    """One DAgger round of ``steps`` steps (the env already reset); returns the kept rows and rollout stats."""
+    teacher_drives = torch.rand(env.num_envs, generator=gen) < beta
+    rows: dict[str, list[torch.Tensor]] = {k: [] for k in ROW_KEYS}
+    episodes = successes = 0
+    seen = bound = 0
+    obs = env.observation
+    for _ in range(steps):
+        lab = teacher_targets(teacher, obs)
+        kept = lab["bind"] | (torch.rand(lab["bind"].shape, generator=gen) < keep)
+        for k in ROW_KEYS:
+            rows[k].append(lab[k][kept])
+        seen += kept.numel()
+        bound += int(lab["bind"].sum())
+        action = torch.where(teacher_drives[:, None], lab["world"], student.act(obs))
+        obs, _, _, _, info = env.step(action)
+        done = info["done"]
+        if bool(done.any()):
+            episodes += int(done.sum())
+            successes += int(info["episode"]["success"][done].sum())
+    stats = {"rollout_success": successes / max(episodes, 1), "rollout_episodes": float(episodes),
+             "bind_fraction": bound / max(seen, 1)}
+    return {k: torch.cat(v) for k, v in rows.items()}, stats
+
+
+def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: float, bind_weight: float,
+        batch_size: int = 4096, seed: int = 0) -> dict[str, float]:
+    """Cross-entropy of the actor's logits against the teacher's distributions, bind rows weighted up.
+
+    Returns the last epoch's loss, how often the actor's first choice is the teacher's (``agreement``) and
+    is a move the masks leave (``safe``), on all rows and on bind rows.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    n = data["bind"].shape[0]
+    opt = torch.optim.Adam(actor.parameters(), lr=lr)
+    actor.train()
+    t0 = time.time()
+    sums: dict[str, float] = {}
+    for _ in range(epochs):
+        sums = dict.fromkeys(("loss", "agree", "safe", "bind_agree", "bind_safe"), 0.0)
+        for idx in torch.randperm(n, generator=gen).split(batch_size):
+            logits = actor.logits(data["own"][idx], data["entities"][idx], data["entity_count"][idx])
+            target, bind = data["target"][idx], data["bind"][idx]
+            w = 1.0 + bind_weight * bind.float()
+            loss = (-(target * F.log_softmax(logits, -1)).sum(-1) * w).sum() / w.sum()
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(actor.parameters(), 1.0)
+            opt.step()
+            with torch.no_grad():
+                first = logits.argmax(-1, keepdim=True)
+                agree = (first == target.argmax(-1, keepdim=True)).squeeze(1)
+                safe = target.gather(1, first).squeeze(1) > 0
+                sums["loss"] += float(loss) * idx.numel()
+                sums["agree"] += float(agree.sum())
+                sums["safe"] += float(safe.sum())
+                sums["bind_agree"] += float(agree[bind].sum())
+                sums["bind_safe"] += float(safe[bind].sum())
+    actor.eval()
+    nb = max(int(data["bind"].sum()), 1)
+    return {"loss": sums["loss"] / n, "agreement": sums["agree"] / n, "safe": sums["safe"] / n,
+            "bind_agreement": sums["bind_agree"] / nb, "bind_safe": sums["bind_safe"] / nb, "rows": float(n),
+            "fit_seconds": time.time() - t0}
+
+
+def _teacher_config(cfg: DictConfig, name: str) -> DictConfig:
+    from hydra import compose
+    from hydra.core.global_hydra import GlobalHydra
+
+    overrides = [f"method={name}", f"scenario={cfg.scenario.name}"]
+    if GlobalHydra.instance().is_initialized():  # under run.py
+        return compose("config", overrides=overrides)
+    from hydra import initialize_config_dir
+
+    from formation.env.config import CONF_DIR
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("config", overrides=overrides)
+
+
+def distill(cfg: DictConfig, out_dir: Path) -> Path:
+    """Run the rounds of ``cfg.distill`` for the student ``cfg.method``; returns the last checkpoint's path."""
+    dc = OmegaConf.to_container(cfg.distill, resolve=True)
+    method = OmegaConf.to_container(cfg.method, resolve=True)
+    if method.get("kind") != "learned":
+        raise ConfigError(f"method={method.get('name')}: distillation trains a learned method's actor")
+    if method.get("edge_mask") or method.get("shield"):
+        raise ConfigError(f"method={method.get('name')}: the student acts without masks (that is the point); "
+                          "use the unmasked method, e.g. method=ours")
+    rounds, steps, num_envs, window = (int(dc[k]) for k in ("rounds", "steps", "num_envs", "window"))
+    if min(rounds, steps, num_envs, window) < 1:
+        raise ConfigError(f"distill.rounds={rounds}, steps={steps}, num_envs={num_envs}, window={window}: each "
+                          "must be >= 1")
+    if not 0.0 <= float(dc["keep"]) <= 1.0:
+        raise ConfigError(f"distill.keep={dc['keep']}: a fraction in [0, 1]")
+    stages = [(int(a), int(b)) for a, b in dc["stages"]]
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot,
+                               max_dynamic=max(a for a, _ in stages), max_static=max(b for _, b in stages))
+    teacher = load_learned_policy(_teacher_config(cfg, str(dc["teacher"])), env_cfg)
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot, max_entities=teacher.max_entities,
+                               max_dynamic=max(a for a, _ in stages), max_static=max(b for _, b in stages))
+    base = load_checkpoint(REPO_ROOT / teacher.checkpoint)  # absolute paths stay as they are
+    resume, start = dc.get("resume"), 0
+    source = resume or dc.get("init_from")  # the student starts from the teacher's weights unless told otherwise
+    init = load_checkpoint(source) if source else base
+    check_network(init, base["network"], source or teacher.checkpoint)
+    if method.get("encoder") and method["encoder"] != base["network"]["encoder"]:
+        raise ConfigError(f"method={method['name']} has the {method['encoder']} encoder, distill.teacher="
+                          f"{dc['teacher']}'s network the {base['network']['encoder']} one: the student is the "
+                          "teacher's network")
+    if resume:
+        start = int(init["distill"]["round"]) + 1
+        out_dir = Path(resume).resolve().parent
+    student_actor = copy.deepcopy(teacher.actor)
+    student_actor.load_state_dict(init["actor_state_dict"])
+    student = LearnedPolicy(student_actor, name=str(method["name"]))
+    student.max_entities = teacher.max_entities
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    val = dc.get("validate") or {}
+    val_cfg = None
+    if val.get("episodes"):
+        val_cfg = build_env_config(cfg.env, OmegaConf.load(_scenario_file(str(val.get("scenario", "dense")))),
+                                   cfg.reward, cfg.robot, max_entities=teacher.max_entities)
+    env = FormationEnv(env_cfg, num_envs=num_envs, seed=training_episode_seed(int(dc["seed"])))
+    gen = torch.Generator().manual_seed(int(dc["seed"]) + start)
+    table = torch.tensor(stages)
+    data: dict[str, list[torch.Tensor]] = {k: [] for k in ROW_KEYS}
+    t_all = time.time()
+    log_path = out_dir / "metrics.jsonl"
+    bar = tqdm(range(start, start + rounds), desc=f"distil {teacher.name} -> {method['name']}", unit="round")
+    path = out_dir / "last.pt"
+    for r in bar:
+        pick = torch.randint(0, len(stages), (num_envs,), generator=gen)
+        env.set_obstacle_counts(table[pick, 0], table[pick, 1])
+        env.reset(seed=training_episode_seed(int(dc["seed"]) + 1000 * r))
+        t0 = time.time()
+        rows, row = collect_round(env, teacher, student, steps, 1.0 if r == 0 else 0.5**r, float(dc["keep"]), gen)
+        for k in ROW_KEYS:
+            data[k] = [*data[k], rows[k]][-window:]
+        row = {"round": r, **row, "collect_seconds": time.time() - t0}
+        row |= fit(student_actor, {k: torch.cat(v) for k, v in data.items()}, int(dc["epochs"]), float(dc["lr"]),
+                   float(dc["bind_weight"]), int(dc["batch_size"]), seed=int(dc["seed"]) + r)
+        if val_cfg is not None and ((r - start + 1) % int(val.get("every", 1)) == 0 or r == start + rounds - 1):
+            from formation.evaluate import validation_score
+
+            score = validation_score(student, val_cfg, int(val["episodes"]), int(val["seed"]))
+            row |= {f"val_{k}": v for k, v in score.items()}
+            bar.set_postfix(val=f"{100 * score['success']:.1f}%", safe=f"{row['bind_safe']:.2f}")
+        row["elapsed_minutes"] = (time.time() - t_all) / 60 + (float(init.get("distill", {}).get("elapsed_minutes", 0))
+                                                               if resume else 0.0)
+        with log_path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        payload = {k: v for k, v in base.items() if k not in ("format", "actor_state_dict", "optimizer_state_dict")}
+        payload |= {"method": str(method["name"]), "actor_state_dict": student_actor.state_dict(),
+                    "distill": {"teacher": teacher.name, "teacher_checkpoint": teacher.checkpoint, **row,
+                                "command": " ".join(sys.argv)}}
+        path = save_checkpoint(out_dir / "last.pt", payload)
+        save_checkpoint(out_dir / f"round_{r:02d}.pt", payload)
+    print(f"checkpoint: {path} (round {start + rounds - 1})")
+    return path
+
+
+def _scenario_file(name: str) -> Path:
+    from formation.env.config import CONF_DIR
+
+    path = Path(CONF_DIR) / "scenario" / f"{name}.yaml"
+    if not path.is_file():
+        raise ConfigError(f"distill.validate.scenario={name!r}: no conf/scenario/{name}.yaml")
+    return path

@@ -1,0 +1,127 @@
+"""Self-distillation (mode=distill): the teacher's labels, the fit, and a short run end to end."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+from formation import load_env_config
+from formation.env import ConfigError, FormationEnv
+from formation.methods import make_method
+from formation.policies.checkpoint import load_checkpoint
+from formation.policies.distill import collect_round, distill, fit, teacher_targets
+from formation.policies.learned import LearnedPolicy
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+TINY = ["mode=distill", "method=ours", "threads=1", "distill.rounds=2", "distill.steps=15", "distill.num_envs=6",
+        "distill.validate.episodes=0", "distill.epochs=2"]
+
+
+def _cfg(*extra: str) -> DictConfig:
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose("config", overrides=[*TINY, *extra])
+
+
+def _teacher() -> tuple[LearnedPolicy, FormationEnv]:
+    env_cfg = load_env_config("dense")
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        teacher = make_method(compose("config", overrides=["method=ours_shield"]), env_cfg)
+    env = FormationEnv(load_env_config("dense", max_entities=teacher.max_entities), num_envs=40, seed=5)
+    env.reset(seed=5)
+    return teacher, env
+
+
+def test_teacher_targets_follow_the_masks() -> None:
+    teacher, env = _teacher()
+    obs = env.observation
+    for _ in range(40):  # walk into the crowd, where the shield binds
+        obs, *_ = env.step(teacher.act(obs))
+    lab = teacher_targets(teacher, obs)
+    logits, bad, _ = teacher.decide(obs)
+    assert bad is not None and bool(bad.any())
+    assert torch.equal(lab["target"] == 0, bad)  # no mass on an unavailable move, some on every other
+    assert torch.allclose(lab["target"].sum(-1), torch.ones(len(bad)))
+    assert torch.equal(lab["bind"], bad.gather(1, logits.argmax(-1, keepdim=True)).squeeze(1))
+    assert torch.equal(lab["world"], teacher.act(obs))  # what the teacher does when it drives
+    plain = LearnedPolicy(teacher.actor)
+    assert torch.equal(lab["world"] != plain.act(obs), lab["bind"].view(lab["world"].shape))
+
+
+def test_a_teacher_without_masks_is_refused() -> None:
+    teacher, env = _teacher()
+    with pytest.raises(ConfigError, match="no action masks"):
+        teacher_targets(LearnedPolicy(teacher.actor, name="ours"), env.observation)
+
+
+def test_fit_moves_the_student_to_the_teachers_choices() -> None:
+    teacher, env = _teacher()
+    student = LearnedPolicy(copy.deepcopy(teacher.actor))
+    gen = torch.Generator().manual_seed(0)
+    data, stats = collect_round(env, teacher, student, steps=60, beta=1.0, keep=0.3, gen=gen)
+    assert 0 < stats["bind_fraction"] < 0.5 and bool(data["bind"].any())
+    before = fit(copy.deepcopy(student.actor), data, epochs=1, lr=0.0, bind_weight=10.0)  # lr 0: a measurement
+    after = fit(student.actor, data, epochs=12, lr=1e-3, bind_weight=10.0)
+    assert before["bind_agreement"] == 0.0  # bind rows are exactly where the plain actor differs
+    assert after["bind_safe"] > 0.3 and after["loss"] < before["loss"]
+    assert after["agreement"] > 0.8
+
+
+def test_distill_run_writes_resumable_checkpoints(tmp_path: Path) -> None:
+    path = distill(_cfg(), tmp_path)
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [0, 1] and path == tmp_path / "last.pt"
+    ck = load_checkpoint(path)
+    assert ck["method"] == "ours" and ck["distill"]["teacher"] == "ours_shield" and ck["distill"]["round"] == 1
+    assert "critic_state_dict" in ck  # mode=train train.init_from can fine-tune it
+    # the result is an ordinary checkpoint of the unmasked method
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        policy = make_method(compose("config", overrides=["method=ours", f"eval.checkpoint={path}"]),
+                             load_env_config("dense"))
+    assert policy.edge_mask is None and policy.shield is None
+    # same seed, same weights; resume continues at the next round in the same folder
+    again = distill(_cfg(), tmp_path / "again")
+    for k, v in load_checkpoint(again)["actor_state_dict"].items():
+        assert torch.equal(v, ck["actor_state_dict"][k]), k
+    distill(_cfg(f"distill.resume={path}", "distill.rounds=1"), tmp_path / "ignored")
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [0, 1, 2] and not (tmp_path / "ignored").exists()
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ("method=ours_shield", "acts without masks"),
+    ("method=orca_f", "learned method"),
+    ("method=mappo", "nearest encoder"),
+    ("distill.rounds=0", "distill.rounds=0"),
+    ("distill.keep=1.5", "distill.keep=1.5"),
+    ("distill.validate.scenario=nowhere", "nowhere"),
+])
+def test_bad_distill_settings_fail_in_one_line(tmp_path: Path, override: str, message: str) -> None:
+    cfg = _cfg(override, "distill.validate.episodes=5")
+    with pytest.raises(ConfigError, match=message):
+        distill(cfg, tmp_path)
+
+
+def test_shipped_distilled_policy_avoids_where_the_shield_would_veto() -> None:
+    """method=ours_distill: the shipped distilled weights, unmasked, and on the rows where the shield changes
+    ours' choice (which ours, by definition, gets wrong every time) they mostly pick a move it allows."""
+    env_cfg = load_env_config("dense")
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        student = make_method(compose("config", overrides=["method=ours_distill"]), env_cfg)
+    assert student.edge_mask is None and student.shield is None
+    assert student.checkpoint == "formation/policies/shipped/ours_distill.pt"
+    meta = load_checkpoint(Path(CONF).parent / student.checkpoint)["distill"]
+    assert meta["teacher"] == "ours_shield" and meta["command"]
+    teacher, env = _teacher()
+    data, _ = collect_round(env, teacher, LearnedPolicy(teacher.actor), steps=150, beta=1.0, keep=0.0,
+                            gen=torch.Generator().manual_seed(1))
+    assert bool(data["bind"].all()) and len(data["bind"]) > 50  # keep=0: the bind rows only
+    with torch.no_grad():
+        first = student.actor.logits(data["own"], data["entities"], data["entity_count"]).argmax(-1, keepdim=True)
+    safe = float((data["target"].gather(1, first) > 0).float().mean())
+    assert safe > 0.5, safe
