@@ -31,6 +31,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from formation.env import ConfigError, FormationEnv, build_env_config
+from formation.methods import env_for_method
 from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
 from formation.policies.learned import REPO_ROOT, LearnedPolicy, load_learned_policy
 from formation.policies.models import EntityActor, to_world_actions
@@ -165,8 +166,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot,
                                max_dynamic=max(a for a, _ in stages), max_static=max(b for _, b in stages))
     teacher = load_learned_policy(_teacher_config(cfg, str(dc["teacher"])), env_cfg)
-    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot, max_entities=teacher.max_entities,
-                               max_dynamic=max(a for a, _ in stages), max_static=max(b for _, b in stages))
+    env_cfg = env_for_method(teacher, env_cfg)  # the teacher's K entity slots
     base = load_checkpoint(REPO_ROOT / teacher.checkpoint)  # absolute paths stay as they are
     resume, start = dc.get("resume"), 0
     source = resume or dc.get("init_from")  # the student starts from the teacher's weights unless told otherwise
@@ -176,8 +176,10 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         raise ConfigError(f"method={method['name']} has the {method['encoder']} encoder, distill.teacher="
                           f"{dc['teacher']}'s network the {base['network']['encoder']} one: the student is the "
                           "teacher's network")
+    minutes_before = 0.0
     if resume:
         start = int(init["distill"]["round"]) + 1
+        minutes_before = float(init["distill"]["elapsed_minutes"])
         out_dir = Path(resume).resolve().parent
     student_actor = copy.deepcopy(teacher.actor)
     student_actor.load_state_dict(init["actor_state_dict"])
@@ -215,14 +217,13 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
             score = validation_score(student, val_cfg, int(val["episodes"]), int(val["seed"]))
             row |= {f"val_{k}": v for k, v in score.items()}
             bar.set_postfix(val=f"{100 * score['success']:.1f}%", safe=f"{row['bind_safe']:.2f}")
-        row["elapsed_minutes"] = (time.time() - t_all) / 60 + (float(init.get("distill", {}).get("elapsed_minutes", 0))
-                                                               if resume else 0.0)
+        row["elapsed_minutes"] = minutes_before + (time.time() - t_all) / 60
         with log_path.open("a") as f:
             f.write(json.dumps(row) + "\n")
         payload = {k: v for k, v in base.items() if k not in ("format", "actor_state_dict", "optimizer_state_dict")}
         payload |= {"method": str(method["name"]), "actor_state_dict": student_actor.state_dict(),
                     "distill": {"teacher": teacher.name, "teacher_checkpoint": teacher.checkpoint, **row,
-                                "command": " ".join(sys.argv)}}
+                                "command": " ".join(sys.argv), "resumed_from": str(resume or "")}}
         path = save_checkpoint(out_dir / "last.pt", payload)
         save_checkpoint(out_dir / f"round_{r:02d}.pt", payload)
     print(f"checkpoint: {path} (round {start + rounds - 1})")
