@@ -99,14 +99,14 @@ def grid_cells(rc: dict[str, Any]) -> list[Cell]:
     return cells
 
 
-def scenario_node(cfg: DictConfig, name: str) -> Any:
+def scenario_node(cfg: DictConfig, name: str, setting: str = "robustness.scenarios") -> Any:
     """The composed scenario when ``name`` is it (command-line overrides kept), else conf/scenario/<name>."""
     if name == str(cfg.scenario.name):
         return cfg.scenario
     path = CONF_DIR / "scenario" / f"{name}.yaml"
     if not path.is_file():
         options = sorted(p.stem for p in (CONF_DIR / "scenario").glob("*.yaml"))
-        raise ConfigError(f"robustness.scenarios: unknown scenario {name!r}; options: {', '.join(options)}")
+        raise ConfigError(f"{setting}: unknown scenario {name!r}; options: {', '.join(options)}")
     return OmegaConf.load(path)
 
 

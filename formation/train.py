@@ -323,6 +323,9 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         )
     resume = tc.get("resume")
     ckpt = load_checkpoint(resume) if resume else None
+    if ckpt is not None and "optimizer_state_dict" not in ckpt:
+        raise ConfigError(f"train.resume={resume}: this checkpoint has no optimiser state (a distilled or shipped "
+                          "policy?); start a new run from its weights with train.init_from instead")
     init_from = tc.get("init_from")
     if init_from and resume:
         raise ConfigError("train.init_from and train.resume are exclusive: resume continues a run, init_from "

@@ -67,9 +67,9 @@ def test_fit_moves_the_student_to_the_teachers_choices() -> None:
     assert 0 < stats["bind_fraction"] < 0.5 and bool(data["bind"].any())
     before = fit(copy.deepcopy(student.actor), data, epochs=1, lr=0.0, bind_weight=10.0)  # lr 0: a measurement
     after = fit(student.actor, data, epochs=12, lr=1e-3, bind_weight=10.0)
-    assert before["bind_agreement"] == 0.0  # bind rows are exactly where the plain actor differs
-    assert after["bind_safe"] > 0.3 and after["loss"] < before["loss"]
-    assert after["agreement"] > 0.8
+    assert before["bind_agreement"] == 0.0 and before["bind_safe"] == 0.0  # where the plain actor goes wrong
+    assert after["bind_safe"] > 0.3 and after["loss"] < before["loss"]  # fitted (memorised: the held-out test
+    assert after["agreement"] > 0.8  # of generalisation is the shipped policy's below); the rest stays close
 
 
 def test_distill_run_writes_resumable_checkpoints(tmp_path: Path) -> None:
@@ -99,7 +99,13 @@ def test_distill_run_writes_resumable_checkpoints(tmp_path: Path) -> None:
     ("method=mappo", "nearest encoder"),
     ("distill.rounds=0", "distill.rounds=0"),
     ("distill.keep=1.5", "distill.keep=1.5"),
-    ("distill.validate.scenario=nowhere", "nowhere"),
+    ("distill.validate.scenario=nowhere", "distill.validate.scenario: unknown scenario 'nowhere'"),
+    ("distill.teacher=nobody", "distill.teacher='nobody': unknown method"),
+    ("distill.teacher=ours", "must be a learned method with action masks"),
+    ("distill.teacher=orca_f", "must be a learned method with action masks"),
+    ("distill.validate.every=0", "distill.validate.every=0"),
+    ("distill.epochs=0", "distill.epochs=0"),
+    (f"distill.resume={Path(CONF).parent / 'formation/policies/shipped/ours.pt'}", "not a distillation checkpoint"),
 ])
 def test_bad_distill_settings_fail_in_one_line(tmp_path: Path, override: str, message: str) -> None:
     cfg = _cfg(override, "distill.validate.episodes=5")
@@ -125,3 +131,14 @@ def test_shipped_distilled_policy_avoids_where_the_shield_would_veto() -> None:
         first = student.actor.logits(data["own"], data["entities"], data["entity_count"]).argmax(-1, keepdim=True)
     safe = float((data["target"].gather(1, first) > 0).float().mean())
     assert safe > 0.5, safe
+
+
+def test_a_distilled_checkpoint_is_fine_tuned_not_resumed(tmp_path: Path) -> None:
+    """mode=train train.resume=<distilled> would need an optimiser state the distillation never had."""
+    from formation.train import train
+
+    shipped = Path(CONF).parent / "formation/policies/shipped/ours_distill.pt"
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("config", overrides=["mode=train", "method=ours", f"train.resume={shipped}"])
+    with pytest.raises(ConfigError, match="no optimiser state.*train.init_from"):
+        train(cfg)

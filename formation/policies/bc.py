@@ -98,7 +98,7 @@ def behaviour_clone(
             loss.backward()
             torch.nn.utils.clip_grad_norm_(actor.parameters(), 1.0)
             opt.step()
-            tot_loss += float(loss) * idx.numel()
+            tot_loss += float(loss.detach()) * idx.numel()
             tot_acc += float((logits.argmax(-1) == target).float().sum())
         loss_v, acc = tot_loss / n, tot_acc / n
     return {"bc_loss": loss_v, "bc_accuracy": acc, "bc_rows": float(n), "bc_seconds": time.time() - t0}

@@ -133,15 +133,21 @@ def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: floa
 
 
 def _teacher_config(cfg: DictConfig, name: str) -> DictConfig:
+    """The composed config of method ``name`` (a fresh composition: command-line overrides of ``method.*``
+    apply to the student's method, not to the teacher)."""
     from hydra import compose
     from hydra.core.global_hydra import GlobalHydra
 
+    from formation.env.config import CONF_DIR
+
+    path = Path(CONF_DIR) / "method" / f"{name}.yaml"
+    if not path.is_file():
+        options = sorted(p.stem for p in (Path(CONF_DIR) / "method").glob("*.yaml"))
+        raise ConfigError(f"distill.teacher={name!r}: unknown method; options: {', '.join(options)}")
     overrides = [f"method={name}", f"scenario={cfg.scenario.name}"]
     if GlobalHydra.instance().is_initialized():  # under run.py
         return compose("config", overrides=overrides)
     from hydra import initialize_config_dir
-
-    from formation.env.config import CONF_DIR
 
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return compose("config", overrides=overrides)
@@ -156,16 +162,26 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     if method.get("edge_mask") or method.get("shield"):
         raise ConfigError(f"method={method.get('name')}: the student acts without masks (that is the point); "
                           "use the unmasked method, e.g. method=ours")
-    rounds, steps, num_envs, window = (int(dc[k]) for k in ("rounds", "steps", "num_envs", "window"))
-    if min(rounds, steps, num_envs, window) < 1:
-        raise ConfigError(f"distill.rounds={rounds}, steps={steps}, num_envs={num_envs}, window={window}: each "
-                          "must be >= 1")
+    counts = {k: int(dc[k]) for k in ("rounds", "steps", "num_envs", "window", "epochs", "batch_size")}
+    counts["validate.every"] = int((dc.get("validate") or {}).get("every", 1))
+    bad = [f"distill.{k}={v}" for k, v in counts.items() if v < 1]
+    if bad:
+        raise ConfigError(f"{', '.join(bad)}: must be >= 1")
+    rounds, steps, num_envs, window = (counts[k] for k in ("rounds", "steps", "num_envs", "window"))
+    if dc.get("resume") and dc.get("init_from"):
+        raise ConfigError("distill.resume and distill.init_from are exclusive: resume continues a run, init_from "
+                          "starts a new one from a checkpoint's weights")
     if not 0.0 <= float(dc["keep"]) <= 1.0:
         raise ConfigError(f"distill.keep={dc['keep']}: a fraction in [0, 1]")
     stages = [(int(a), int(b)) for a, b in dc["stages"]]
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot,
                                max_dynamic=max(a for a, _ in stages), max_static=max(b for _, b in stages))
-    teacher = load_learned_policy(_teacher_config(cfg, str(dc["teacher"])), env_cfg)
+    teacher_cfg = _teacher_config(cfg, str(dc["teacher"]))
+    if teacher_cfg.method.get("kind") != "learned" or not (teacher_cfg.method.get("edge_mask")
+                                                           or teacher_cfg.method.get("shield")):
+        raise ConfigError(f"distill.teacher={dc['teacher']}: the teacher must be a learned method with action masks "
+                          "(edge_mask or shield), e.g. ours_shield")
+    teacher = load_learned_policy(teacher_cfg, env_cfg)
     env_cfg = env_for_method(teacher, env_cfg)  # the teacher's K entity slots
     base = load_checkpoint(REPO_ROOT / teacher.checkpoint)  # absolute paths stay as they are
     resume, start = dc.get("resume"), 0
@@ -178,6 +194,12 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                           "teacher's network")
     minutes_before = 0.0
     if resume:
+        if "distill" not in init:
+            raise ConfigError(f"distill.resume={resume}: not a distillation checkpoint (use distill.init_from to start "
+                              "from its weights)")
+        if init["distill"]["teacher"] != teacher.name:
+            raise ConfigError(f"distill.resume={resume} was distilled from {init['distill']['teacher']}, the config "
+                              f"names distill.teacher={teacher.name}")
         start = int(init["distill"]["round"]) + 1
         minutes_before = float(init["distill"]["elapsed_minutes"])
         out_dir = Path(resume).resolve().parent
@@ -190,8 +212,10 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     val = dc.get("validate") or {}
     val_cfg = None
     if val.get("episodes"):
-        val_cfg = build_env_config(cfg.env, OmegaConf.load(_scenario_file(str(val.get("scenario", "dense")))),
-                                   cfg.reward, cfg.robot, max_entities=teacher.max_entities)
+        from formation.robustness import scenario_node
+
+        scenario = scenario_node(cfg, str(val.get("scenario", "dense")), "distill.validate.scenario")
+        val_cfg = build_env_config(cfg.env, scenario, cfg.reward, cfg.robot, max_entities=teacher.max_entities)
     env = FormationEnv(env_cfg, num_envs=num_envs, seed=training_episode_seed(int(dc["seed"])))
     gen = torch.Generator().manual_seed(int(dc["seed"]) + start)
     table = torch.tensor(stages)
@@ -205,7 +229,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         env.set_obstacle_counts(table[pick, 0], table[pick, 1])
         env.reset(seed=training_episode_seed(int(dc["seed"]) + 1000 * r))
         t0 = time.time()
-        rows, row = collect_round(env, teacher, student, steps, 1.0 if r == 0 else 0.5**r, float(dc["keep"]), gen)
+        rows, row = collect_round(env, teacher, student, steps, 0.5**r, float(dc["keep"]), gen)
         for k in ROW_KEYS:
             data[k] = [*data[k], rows[k]][-window:]
         row = {"round": r, **row, "collect_seconds": time.time() - t0}
@@ -229,11 +253,3 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     print(f"checkpoint: {path} (round {start + rounds - 1})")
     return path
 
-
-def _scenario_file(name: str) -> Path:
-    from formation.env.config import CONF_DIR
-
-    path = Path(CONF_DIR) / "scenario" / f"{name}.yaml"
-    if not path.is_file():
-        raise ConfigError(f"distill.validate.scenario={name!r}: no conf/scenario/{name}.yaml")
-    return path
