@@ -2,8 +2,8 @@
 # the sampling: the edge mask of ours_edge, and a collision shield that removes the moves which, with every
 # sensed agent and obstacle keeping its observed velocity, would come within shield_margin of contact in the
 # next shield_horizon seconds (a velocity-obstacle veto; the policy still chooses among what is left). The
-# shipped weights are ours'; mode=train method=ours_shield trains with both masks inside PPO. mode=export marks policy.json so that formation.runtime
-# applies both (docs/evaluation.md "Collision shield").
+# shipped weights are ours'; mode=train method=ours_shield trains with both masks inside PPO. mode=export
+# marks policy.json so that formation.runtime applies both (docs/evaluation.md "Collision shield").
 defaults:
   - ours_edge
   - _self_

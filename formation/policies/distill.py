@@ -33,7 +33,7 @@ from tqdm import tqdm
 from formation.env import ConfigError, FormationEnv, build_env_config
 from formation.methods import env_for_method
 from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
-from formation.policies.learned import REPO_ROOT, LearnedPolicy, load_learned_policy
+from formation.policies.learned import REPO_ROOT, LearnedPolicy, agent_rows, load_learned_policy
 from formation.policies.models import EntityActor, to_world_actions
 from formation.train import training_episode_seed
 
@@ -55,10 +55,11 @@ def teacher_targets(teacher: LearnedPolicy, obs: dict[str, torch.Tensor]) -> dic
                           "distil (use a method with edge_mask or shield, e.g. ours_shield)")
     bind = bad.gather(1, logits.argmax(-1, keepdim=True)).squeeze(1)
     masked = logits.masked_fill(bad, -torch.inf)
+    own, entities, count = agent_rows(obs)
     return {
-        "own": obs["own"].reshape(b * n, -1).float(),
-        "entities": obs["entities"].reshape(b * n, obs["entities"].shape[-2], 4).float(),
-        "entity_count": obs["entity_count"].reshape(b * n).long(),
+        "own": own,
+        "entities": entities,
+        "entity_count": count,
         "target": torch.softmax(masked, -1),
         "bind": bind,
         "world": to_world_actions(masked.argmax(-1), q).view(b, n),
@@ -70,6 +71,7 @@ def collect_round(env: FormationEnv, teacher: LearnedPolicy, student: LearnedPol
                   keep: float, gen: torch.Generator) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
     """One DAgger round of ``steps`` steps (the env already reset); returns the kept rows and rollout stats."""
     teacher_drives = torch.rand(env.num_envs, generator=gen) < beta
+    all_teacher = bool(teacher_drives.all())  # round 0: the student's actions would not be used
     rows: dict[str, list[torch.Tensor]] = {k: [] for k in ROW_KEYS}
     episodes = successes = 0
     seen = bound = 0
@@ -81,7 +83,7 @@ def collect_round(env: FormationEnv, teacher: LearnedPolicy, student: LearnedPol
             rows[k].append(lab[k][kept])
         seen += kept.numel()
         bound += int(lab["bind"].sum())
-        action = torch.where(teacher_drives[:, None], lab["world"], student.act(obs))
+        action = lab["world"] if all_teacher else torch.where(teacher_drives[:, None], lab["world"], student.act(obs))
         obs, _, _, _, info = env.step(action)
         done = info["done"]
         if bool(done.any()):
@@ -120,14 +122,15 @@ def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: floa
                 first = logits.argmax(-1, keepdim=True)
                 agree = (first == target.argmax(-1, keepdim=True)).squeeze(1)
                 safe = target.gather(1, first).squeeze(1) > 0
-                sums["loss"] += float(loss) * idx.numel()
+                sums["loss"] += float(loss) * float(w.sum())
                 sums["agree"] += float(agree.sum())
                 sums["safe"] += float(safe.sum())
                 sums["bind_agree"] += float(agree[bind].sum())
                 sums["bind_safe"] += float(safe[bind].sum())
     actor.eval()
     nb = max(int(data["bind"].sum()), 1)
-    return {"loss": sums["loss"] / n, "agreement": sums["agree"] / n, "safe": sums["safe"] / n,
+    weight = n + bind_weight * int(data["bind"].sum())  # the loss is a weighted mean over rows
+    return {"loss": sums["loss"] / weight, "agreement": sums["agree"] / n, "safe": sums["safe"] / n,
             "bind_agreement": sums["bind_agree"] / nb, "bind_safe": sums["bind_safe"] / nb, "rows": float(n),
             "fit_seconds": time.time() - t0}
 
@@ -220,6 +223,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     gen = torch.Generator().manual_seed(int(dc["seed"]) + start)
     table = torch.tensor(stages)
     data: dict[str, list[torch.Tensor]] = {k: [] for k in ROW_KEYS}
+    carried = {k: v for k, v in base.items() if k not in ("format", "actor_state_dict", "optimizer_state_dict")}
     t_all = time.time()
     log_path = out_dir / "metrics.jsonl"
     bar = tqdm(range(start, start + rounds), desc=f"distil {teacher.name} -> {method['name']}", unit="round")
@@ -244,8 +248,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         row["elapsed_minutes"] = minutes_before + (time.time() - t_all) / 60
         with log_path.open("a") as f:
             f.write(json.dumps(row) + "\n")
-        payload = {k: v for k, v in base.items() if k not in ("format", "actor_state_dict", "optimizer_state_dict")}
-        payload |= {"method": str(method["name"]), "actor_state_dict": student_actor.state_dict(),
+        payload = carried | {"method": str(method["name"]), "actor_state_dict": student_actor.state_dict(),
                     "distill": {"teacher": teacher.name, "teacher_checkpoint": teacher.checkpoint, **row,
                                 "command": " ".join(sys.argv), "resumed_from": str(resume or "")}}
         path = save_checkpoint(out_dir / "last.pt", payload)

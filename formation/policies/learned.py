@@ -23,6 +23,14 @@ from formation.policies.models import (
 )
 
 
+def agent_rows(obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The actor's inputs, one row per agent (``[B*N, ...]``, views): own features, entities, entity count."""
+    b, n = obs["own"].shape[:2]
+    ent = obs["entities"]
+    return (obs["own"].reshape(b * n, -1).float(), ent.reshape(b * n, ent.shape[-2], 4).float(),
+            obs["entity_count"].reshape(b * n).long())
+
+
 class LearnedPolicy(Policy):
     """Decentralised learned policy: every agent runs the shared actor on its own observation.
 
@@ -52,10 +60,9 @@ class LearnedPolicy(Policy):
     def decide(self, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Per agent row (``[B*N]``): the actor's logits in its local action order, the local mask of the
         unavailable moves (None without masks), and the goal octant that maps local to world (or None)."""
-        own, ent, count = obs["own"], obs["entities"], obs["entity_count"]
-        b, n = own.shape[:2]
-        own_rows, ent_rows = own.reshape(b * n, -1).float(), ent.reshape(b * n, ent.shape[-2], 4).float()
-        logits = self.actor.logits(own_rows, ent_rows, count.reshape(b * n))
+        b, n = obs["own"].shape[:2]
+        own_rows, ent_rows, count_rows = agent_rows(obs)
+        logits = self.actor.logits(own_rows, ent_rows, count_rows)
         _, q = canonical_own(own_rows, self.actor.frame)
         if self.edge_mask is None and self.shield is None:
             return logits, None, q
