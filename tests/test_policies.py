@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from rsl_rl.storage import RolloutStorage
 from tensordict import TensorDict
@@ -450,3 +451,22 @@ def test_shielded_policy_picks_a_safe_move_whenever_there_is_one() -> None:
     assert (clear.gather(1, a_plain.view(-1, 1)).view(-1)[safe_exists] < 0.1).any()  # it did bite
     keep = clear.gather(1, a_plain.view(-1, 1)).view(-1) >= 0.1
     assert torch.equal(shielded.act(obs).view(-1)[keep], a_plain[keep])  # safe choices are left alone
+
+
+@pytest.mark.parametrize("method", ["ours", "ours_edge", "ours_shield", "ours_distill", "mappo", "mappo_shield"])
+def test_shipped_policy_finishes_every_empty_world_episode(method: str) -> None:
+    """The easy case a user tries first: with no obstacle, every shipped learned policy brings the formation to
+    its goal in all of 100 episodes (a policy distilled on crowded worlds only once dithered at the goal)."""
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    from formation import load_env_config
+    from formation.evaluate import evaluate
+    from formation.methods import make_method
+
+    env_cfg = load_env_config("empty")
+    with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
+        policy = make_method(compose("config", overrides=[f"method={method}", "scenario=empty"]), env_cfg)
+    episodes = evaluate(policy, env_cfg, episodes=100, seed=0, progress=False).episodes
+    assert int(episodes["success"].sum()) == 100, episodes.loc[~episodes["success"], "cause"].value_counts().to_dict()

@@ -7,7 +7,8 @@ seed: 7                  # episodes: 2^31 + seed + 1000 * round (never the evalu
 rounds: 18
 steps: 300               # steps per world per round (most dense episodes end within 30 s)
 num_envs: 300
-stages: [[5, 2], [8, 3], [10, 3], [12, 4], [15, 4], [15, 4]]   # densities drawn per world (dense twice)
+stages: [[0, 0], [5, 2], [8, 3], [10, 3], [12, 4], [15, 4], [15, 4]]   # densities per world (dense twice;
+                         # without the empty world the student dithered at the goal there: 97 % empty)
 keep: 1.0                # fraction of the rows the masks did not change that is kept (bind rows: all)
 bind_weight: 10.0        # extra weight of the bind rows in the loss
 window: 8                # rounds whose rows the student is fitted to (older ones are dropped)
