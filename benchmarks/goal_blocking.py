@@ -1,0 +1,85 @@
+"""How often an obstacle sits on a goal slot: a ceiling on success that no method can lift.
+
+Obstacles ignore the agents (SPEC 1), so where every obstacle is at every step of an episode is fixed by the
+episode alone: a straight line from its spawn, reflected at the field edge, which ``spawn.fold`` gives in
+closed form (it matches the simulator's recordings to float precision). A slot is *covered* while an
+obstacle centre is within contact (agent radius + obstacle radius) of it: no agent can stand there then. For
+each scenario and seed this script counts the episodes in which a slot is covered at the 60 s limit, covered
+during the whole of the last ``--tail`` seconds, and those where no instant after ``--earliest`` seconds (the
+12 s a straight run at full speed needs) has every slot free at once, which no method can succeed in.
+
+``--results <folder>`` (an evaluation's run folder, with episodes.csv) splits that run's timeouts by whether a
+slot was covered at the limit, to tell a policy that arrived late from one that never arrived.
+
+    python benchmarks/goal_blocking.py [--scenarios sparse,medium,dense] [--seeds 0,1000] [--episodes 300] \\
+        [--results outputs/<run>] [--out docs/results/goal_blocking.csv]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import pandas as pd
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from formation import load_env_config  # noqa: E402
+from formation.env.spawn import fold, spawn  # noqa: E402
+
+
+def covered_slots(scenario: str, seed: int, episodes: int) -> tuple[torch.Tensor, float]:
+    """Bool ``[episodes, max_steps + 1]``: some goal slot covered by an obstacle at step t; and dt."""
+    cfg = load_env_config(scenario)
+    ids = torch.arange(episodes)
+    ep = spawn(cfg, seed, ids, torch.full_like(ids, cfg.num_dynamic), torch.full_like(ids, cfg.num_static))
+    t = torch.arange(cfg.max_steps + 1, dtype=torch.float64) * cfg.dt
+    pos, _ = fold(ep.obs_pos[:, None] + ep.obs_vel[:, None] * t[None, :, None, None], cfg.bound)  # [E, T, M, 2]
+    gap = (pos[:, :, None] - ep.goal_pos[:, None, :, None]).norm(dim=-1)  # [E, T, N, M]
+    inside = (gap < cfg.agent_radius + cfg.obstacle_radius) & ep.obs_active[:, None, None]
+    return inside.any(-1).any(-1), cfg.dt
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenarios", default="sparse,medium,dense")
+    ap.add_argument("--seeds", default="0,1000")
+    ap.add_argument("--episodes", type=int, default=300)
+    ap.add_argument("--tail", type=float, default=20.0, help="seconds before the limit a slot must stay covered")
+    ap.add_argument("--earliest", type=float, default=12.0, help="seconds before which no formation can arrive")
+    ap.add_argument("--results", type=Path, help="an evaluation run folder: split its timeouts by coverage")
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args()
+    rows = []
+    for scenario in args.scenarios.split(","):
+        for seed in (int(s) for s in args.seeds.split(",")):
+            covered, dt = covered_slots(scenario, seed, args.episodes)
+            tail, earliest = round(args.tail / dt), round(args.earliest / dt)
+            rows.append({"scenario": scenario, "seed": seed, "episodes": args.episodes,
+                         "covered_at_limit": int(covered[:, -1].sum()),
+                         f"covered_last_{args.tail:g}s": int(covered[:, -tail - 1:].all(1).sum()),
+                         f"never_all_free_after_{args.earliest:g}s": int(covered[:, earliest:].all(1).sum())})
+    table = pd.DataFrame(rows)
+    print(table.to_markdown(index=False))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        table.to_csv(args.out, index=False)
+        print(f"wrote {args.out}")
+    if args.results:
+        import json
+
+        summary = json.loads((args.results / "results.json").read_text())
+        eps = pd.read_csv(args.results / "episodes.csv")
+        covered, dt = covered_slots(summary["scenario"], int(summary["seed"]), int(eps["episode"].max()) + 1)
+        tail = round(args.tail / dt)
+        out = torch.as_tensor(eps.loc[eps["cause"] == "timeout", "episode"].to_numpy().copy())
+        at_limit = covered[out, -1]
+        whole_tail = covered[out, -tail - 1:].all(1)
+        print(f"{summary['method']} on {summary['scenario']} (seed {summary['seed']}): {len(out)} timeouts of "
+              f"{len(eps)}; a slot covered at the limit in {int(at_limit.sum())}, during the last {args.tail:g} s "
+              f"in {int(whole_tail.sum())}")
+
+
+if __name__ == "__main__":
+    main()
