@@ -93,6 +93,24 @@ def test_distill_run_writes_resumable_checkpoints(tmp_path: Path) -> None:
     assert [r["round"] for r in rows] == [0, 1, 2] and not (tmp_path / "ignored").exists()
 
 
+def test_a_wider_student_grows_from_the_teachers_weights(tmp_path: Path) -> None:
+    """distill.student_network=wide: the student is the teacher's policy grown into LSTM 128 / MLP 256 (the
+    function is kept, test_policies), fitted and saved with its own sizes, loadable as any ours checkpoint."""
+    path = distill(_cfg("distill.student_network=wide", "distill.rounds=1"), tmp_path)
+    net = load_checkpoint(path)["network"]
+    assert net["encoder_hidden"] == 128 and net["hidden_dims"] == [256, 256, 256] and net["max_entities"] == 8
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        policy = make_method(compose("config", overrides=["method=ours_distill", f"eval.checkpoint={path}"]),
+                             load_env_config("dense"))
+    assert policy.actor.encoder.lstm.hidden_size == 128
+    distill(_cfg(f"distill.resume={path}", "distill.rounds=1", "distill.student_network=wide"), tmp_path / "x")
+    assert load_checkpoint(path)["distill"]["round"] == 1
+    with pytest.raises(ConfigError, match="a resumed run keeps its network"):
+        distill(_cfg(f"distill.resume={path}", "distill.student_network=fast"), tmp_path / "x")
+    with pytest.raises(ConfigError, match="cannot grow from 128"):
+        distill(_cfg(f"distill.init_from={path}", "distill.student_network=fast"), tmp_path / "y")
+
+
 @pytest.mark.parametrize(("override", "message"), [
     ("method=ours_shield", "acts without masks"),
     ("method=orca_f", "learned method"),
@@ -105,6 +123,7 @@ def test_distill_run_writes_resumable_checkpoints(tmp_path: Path) -> None:
     ("distill.teacher=orca_f", "must be a learned method with action masks"),
     ("distill.validate.every=0", "distill.validate.every=0"),
     ("distill.epochs=0", "distill.epochs=0"),
+    ("distill.student_network=nowhere", "distill.student_network='nowhere': unknown network"),
     (f"distill.resume={Path(CONF).parent / 'formation/policies/shipped/ours.pt'}", "not a distillation checkpoint"),
 ])
 def test_bad_distill_settings_fail_in_one_line(tmp_path: Path, override: str, message: str) -> None:

@@ -173,6 +173,28 @@ def test_widened_actor_computes_the_old_policy() -> None:
         assert torch.allclose(new.logits(own, ent, count), old.logits(own, ent, count), atol=1e-5), encoder
 
 
+def test_grown_actor_computes_the_old_policy_and_trains_its_new_units() -> None:
+    """widen_actor_state also grows the LSTM and the MLP (distill.student_network): the same logits, and the
+    new units receive gradient from the first step."""
+    from formation.policies.models import widen_actor_state
+
+    gen = torch.Generator().manual_seed(8)
+    ent, count = _entities(25, 6, gen)
+    own = torch.randn(25, 6, generator=gen)
+    for encoder, extra in (("lstm", {"encoder_hidden": 24, "hidden_dims": [48, 40, 36]}),
+                           ("nearest", {"hidden_dims": [64, 64, 64], "approach_features": True})):
+        torch.manual_seed(8)
+        old = build_actor({**SPEC, "encoder": encoder, "relative_velocity": True})
+        new = build_actor({**SPEC, "encoder": encoder, "relative_velocity": True, **extra})
+        new.load_state_dict(widen_actor_state(old.state_dict(), new))
+        assert torch.allclose(new.logits(own, ent, count), old.logits(own, ent, count), atol=1e-5), encoder
+        torch.nn.functional.cross_entropy(new.logits(own, ent, count), torch.zeros(25, dtype=torch.long)).backward()
+        grad = new.mlp[-1].weight.grad
+        assert grad[:, 32:].abs().sum() > 0, encoder  # the new units' outgoing weights move
+    with pytest.raises(ValueError, match="the layers differ"):
+        widen_actor_state(old.state_dict(), build_actor({**SPEC, "encoder": "nearest", "hidden_dims": [64, 64]}))
+
+
 def test_actor_shapes_and_export(tmp_path) -> None:  # type: ignore[no-untyped-def]
     gen = torch.Generator().manual_seed(3)
     torch.manual_seed(3)

@@ -2,6 +2,8 @@
 # unmasked actor to what distill.teacher decides behind its action masks (DAgger rounds).
 teacher: ours_shield     # conf/method/<teacher>.yaml: a learned method with edge_mask and/or shield
 init_from: null          # the student's first weights; null = the teacher's checkpoint
+student_network: null    # null: the first weights' network; a conf/network name (e.g. wide): grow them into
+                         # its widths first (the same policy at the start, more units to fit with)
 resume: null             # <run dir>/last.pt: continue after its round (the collected rows are not kept)
 seed: 7                  # episodes: 2^31 + seed + 1000 * round (never the evaluation seeds 0 and 1000+)
 rounds: 18

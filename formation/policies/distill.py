@@ -19,7 +19,6 @@ training checkpoints (the critic carried over from the teacher's checkpoint), so
 
 from __future__ import annotations
 
-import copy
 import json
 import sys
 import time
@@ -32,9 +31,9 @@ from tqdm import tqdm
 
 from formation.env import ConfigError, FormationEnv, build_env_config
 from formation.methods import env_for_method
-from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
+from formation.policies.checkpoint import SIZE_KEYS, WIDTH_KEYS, check_network, load_checkpoint, save_checkpoint
 from formation.policies.learned import REPO_ROOT, LearnedPolicy, agent_rows, load_learned_policy
-from formation.policies.models import EntityActor, to_world_actions
+from formation.policies.models import EntityActor, build_actor, to_world_actions, widen_actor_state
 from formation.train import training_episode_seed
 
 ROW_KEYS = ("own", "entities", "entity_count", "target", "bind")
@@ -135,25 +134,47 @@ def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: floa
             "fit_seconds": time.time() - t0}
 
 
-def _teacher_config(cfg: DictConfig, name: str) -> DictConfig:
-    """The composed config of method ``name`` (a fresh composition: command-line overrides of ``method.*``
-    apply to the student's method, not to the teacher)."""
+def _compose(cfg: DictConfig, group: str, name: str, key: str) -> DictConfig:
+    """The config composed with ``<group>=<name>`` (a fresh composition: command-line overrides of that group
+    stay with the student's config); ``key`` names the setting in the error for an unknown option."""
     from hydra import compose
     from hydra.core.global_hydra import GlobalHydra
 
     from formation.env.config import CONF_DIR
 
-    path = Path(CONF_DIR) / "method" / f"{name}.yaml"
-    if not path.is_file():
-        options = sorted(p.stem for p in (Path(CONF_DIR) / "method").glob("*.yaml"))
-        raise ConfigError(f"distill.teacher={name!r}: unknown method; options: {', '.join(options)}")
-    overrides = [f"method={name}", f"scenario={cfg.scenario.name}"]
+    if not (Path(CONF_DIR) / group / f"{name}.yaml").is_file():
+        options = sorted(p.stem for p in (Path(CONF_DIR) / group).glob("*.yaml"))
+        raise ConfigError(f"{key}={name!r}: unknown {group}; options: {', '.join(options)}")
+    overrides = [f"{group}={name}", f"scenario={cfg.scenario.name}"]
     if GlobalHydra.instance().is_initialized():  # under run.py
         return compose("config", overrides=overrides)
     from hydra import initialize_config_dir
 
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return compose("config", overrides=overrides)
+
+
+def _student_spec(dc: dict, cfg: DictConfig, init: dict, teacher_spec: dict, source: str) -> tuple[dict, bool]:
+    """The student's network spec and whether it grows from ``init``'s widths (``distill.student_network``)."""
+    spec = dict(init["network"])
+    # what the observation and its encoding depend on must be the teacher's; the widths may differ
+    check_network(init, teacher_spec, source, keys=tuple(k for k in SIZE_KEYS if k not in WIDTH_KEYS))
+    name = dc.get("student_network")
+    if not name:
+        return spec, False
+    net = _compose(cfg, "network", str(name), "distill.student_network").network
+    wanted = {"encoder_hidden": int(net.encoder_hidden), "hidden_dims": [int(h) for h in net.hidden_dims]}
+    if all(spec[k] == v for k, v in wanted.items()):
+        return spec, False
+    if dc.get("resume"):
+        raise ConfigError(f"distill.resume={dc['resume']} has encoder_hidden={spec['encoder_hidden']}, hidden_dims="
+                          f"{spec['hidden_dims']}: a resumed run keeps its network (drop distill.student_network)")
+    if len(wanted["hidden_dims"]) != len(spec["hidden_dims"]) or wanted["encoder_hidden"] < spec["encoder_hidden"] \
+            or any(w < h for w, h in zip(wanted["hidden_dims"], spec["hidden_dims"], strict=True)):
+        raise ConfigError(f"distill.student_network={name}: encoder_hidden={wanted['encoder_hidden']}, hidden_dims="
+                          f"{wanted['hidden_dims']} cannot grow from {spec['encoder_hidden']}, {spec['hidden_dims']} "
+                          "(as wide or wider, the same number of layers)")
+    return {**spec, **wanted}, True
 
 
 def distill(cfg: DictConfig, out_dir: Path) -> Path:
@@ -179,7 +200,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     stages = [(int(a), int(b)) for a, b in dc["stages"]]
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot,
                                max_dynamic=max(a for a, _ in stages), max_static=max(b for _, b in stages))
-    teacher_cfg = _teacher_config(cfg, str(dc["teacher"]))
+    teacher_cfg = _compose(cfg, "method", str(dc["teacher"]), "distill.teacher")
     if teacher_cfg.method.get("kind") != "learned" or not (teacher_cfg.method.get("edge_mask")
                                                            or teacher_cfg.method.get("shield")):
         raise ConfigError(f"distill.teacher={dc['teacher']}: the teacher must be a learned method with action masks "
@@ -190,7 +211,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     resume, start = dc.get("resume"), 0
     source = resume or dc.get("init_from")  # the student starts from the teacher's weights unless told otherwise
     init = load_checkpoint(source) if source else base
-    check_network(init, base["network"], source or teacher.checkpoint)
+    student_spec, grow = _student_spec(dc, cfg, init, base["network"], source or teacher.checkpoint)
     if method.get("encoder") and method["encoder"] != base["network"]["encoder"]:
         raise ConfigError(f"method={method['name']} has the {method['encoder']} encoder, distill.teacher="
                           f"{dc['teacher']}'s network the {base['network']['encoder']} one: the student is the "
@@ -206,8 +227,9 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         start = int(init["distill"]["round"]) + 1
         minutes_before = float(init["distill"]["elapsed_minutes"])
         out_dir = Path(resume).resolve().parent
-    student_actor = copy.deepcopy(teacher.actor)
-    student_actor.load_state_dict(init["actor_state_dict"])
+    student_actor = build_actor(student_spec)
+    state = init["actor_state_dict"]
+    student_actor.load_state_dict(widen_actor_state(state, student_actor) if grow else state)
     student = LearnedPolicy(student_actor, name=str(method["name"]))
     student.max_entities = teacher.max_entities
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -248,9 +270,10 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         row["elapsed_minutes"] = minutes_before + (time.time() - t_all) / 60
         with log_path.open("a") as f:
             f.write(json.dumps(row) + "\n")
-        payload = carried | {"method": str(method["name"]), "actor_state_dict": student_actor.state_dict(),
-                    "distill": {"teacher": teacher.name, "teacher_checkpoint": teacher.checkpoint, **row,
-                                "command": " ".join(sys.argv), "resumed_from": str(resume or "")}}
+        payload = carried | {"method": str(method["name"]), "network": student_spec,
+                             "actor_state_dict": student_actor.state_dict(),
+                             "distill": {"teacher": teacher.name, "teacher_checkpoint": teacher.checkpoint, **row,
+                                         "command": " ".join(sys.argv), "resumed_from": str(resume or "")}}
         path = save_checkpoint(out_dir / "last.pt", payload)
         save_checkpoint(out_dir / f"round_{r:02d}.pt", payload)
     print(f"checkpoint: {path} (round {start + rounds - 1})")

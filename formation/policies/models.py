@@ -467,18 +467,21 @@ def build_actor(spec: dict, bf16: bool = False) -> EntityActor:
     return EntityActor(obs, {"actor": ACTOR_GROUPS}, "actor", 1, **cfg)
 
 
-# Weights whose input grows by the two closest-approach features (appended last, so zero columns there
-# leave the network's function unchanged): the LSTM's input projection (ours), the MLP's first layer (mappo,
-# whose latent ends with the nearest entity's features).
-_WIDENED_INPUTS = ("encoder.lstm.weight_ih_l0", "mlp.0.weight")
-
-
 def widen_actor_state(state: dict[str, torch.Tensor], actor: EntityActor) -> dict[str, torch.Tensor]:
-    """An actor state dict trained without ``approach_features``, fitted to ``actor`` (which has them).
+    """An actor state dict fitted to a wider ``actor`` that computes exactly the same policy.
 
-    The new input columns start at zero and the feature scale is the new actor's, so the widened actor
-    computes exactly the old policy until fine-tuning teaches it to use the new features."""
+    Two kinds of growth, alone or together: more inputs (``approach_features``: two features appended to each
+    entity, and to mappo's latent) and more units (a larger ``encoder_hidden`` or ``hidden_dims`` with the
+    same number of layers). Every old unit keeps its weights and ignores whatever is new (zero columns);
+    every new unit keeps ``actor``'s random initialisation and its output enters the next layer through zero
+    columns. The old function is computed exactly, and the gradient reaches the new units from the first
+    step (through their outgoing weights), so training can use the new capacity. The LSTM's four gates are
+    widened block by block; the feature scale is the new actor's.
+    """
     target = actor.state_dict()
+    if set(state) != set(target):  # another encoder or another number of layers: nothing to widen
+        diff = sorted(set(state) ^ set(target))
+        raise ValueError(f"cannot widen the actor: the layers differ ({', '.join(diff)})")
     out = {}
     for key, want in target.items():
         have = state[key]
@@ -486,8 +489,16 @@ def widen_actor_state(state: dict[str, torch.Tensor], actor: EntityActor) -> dic
             out[key] = have
         elif key.endswith("features.scale"):
             out[key] = want
-        elif key in _WIDENED_INPUTS and have.dim() == 2 and have.shape[0] == want.shape[0]:
-            out[key] = torch.cat([have, have.new_zeros(have.shape[0], want.shape[1] - have.shape[1])], 1)
+        elif have.dim() == want.dim() and all(h <= w for h, w in zip(have.shape, want.shape, strict=True)):
+            gates = 4 if key.startswith("encoder.lstm.") else 1  # nn.LSTM stacks the i, f, g, o blocks
+            if have.shape[0] % gates or want.shape[0] % gates:
+                raise ValueError(f"cannot widen {key}: {tuple(have.shape)} -> {tuple(want.shape)}")
+            old = have.reshape(gates, have.shape[0] // gates, *have.shape[1:])
+            grown = want.detach().clone().reshape(gates, want.shape[0] // gates, *want.shape[1:])
+            if have.dim() == 2:
+                grown[:, : old.shape[1], old.shape[2] :] = 0.0  # old units ignore the new inputs
+            grown[(slice(None), *(slice(0, n) for n in old.shape[1:]))] = old
+            out[key] = grown.reshape(want.shape)
         else:
             raise ValueError(f"cannot widen {key}: {tuple(have.shape)} -> {tuple(want.shape)}")
     return out
