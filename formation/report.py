@@ -11,6 +11,10 @@ subfolder per run), but any folder works: results.json files are found recursive
 - ``success_rates.png``: success rates with their intervals as error bars, grouped by scenario.
 
 ``--compare-to-paper`` adds SPEC section 10's numbers beside ours (a Markdown section and CSV columns).
+``--paired A,B`` compares two methods episode by episode where both ran the same episodes (every method
+sees the same episode k of a seed): the episodes only A solved, only B solved, and the exact McNemar test
+on them (a two-sided binomial test of the discordant pairs), which is far more sensitive than comparing two
+intervals; a section of results.md and ``paired.csv``.
 Two results for the same (method, scenario) cell: the newest results.json (modification time) is kept and
 the others are named in a note. Bad input (no results.json, an unreadable or incomplete one) is one line
 on stderr naming the file, and exit code 2.
@@ -67,6 +71,7 @@ class Report:
     table: pd.DataFrame  # one row per (scenario, method), in paper order; columns CSV_COLUMNS (+ paper_*)
     notes: list[str] = field(default_factory=list)
     paths: dict[str, Path] = field(default_factory=dict)
+    paired: pd.DataFrame | None = None  # --paired A,B: one row per scenario (see :func:`paired`)
 
 
 # ----------------------------------------------------------------------------------------------- reading
@@ -192,9 +197,10 @@ def _label(method: str) -> str:
     return METHOD_LABELS.get(method, method)
 
 
-def _md(df: pd.DataFrame) -> str:
-    """Markdown via tabulate; cells are already formatted text (no re-parsing), names left, numbers right."""
-    align = ["left", "left"] + ["right"] * (df.shape[1] - 2)
+def _md(df: pd.DataFrame, names: int = 2) -> str:
+    """Markdown via tabulate; cells are already formatted text (no re-parsing), the first ``names`` columns
+    (names) left, numbers right."""
+    align = ["left"] * names + ["right"] * (df.shape[1] - names)
     return df.to_markdown(index=False, disable_numparse=True, colalign=align)
 
 
@@ -249,6 +255,71 @@ def markdown(table: pd.DataFrame, notes: Sequence[str] = (), compare_to_paper: b
     return "\n".join(parts)
 
 
+def _episodes(folder: Path, source: str) -> pd.Series:
+    """Success per episode id from the episodes.csv beside a results.json."""
+    path = (folder / source).parent / "episodes.csv"
+    try:
+        eps = pd.read_csv(path)
+        success = eps.set_index("episode")["success"]
+    except FileNotFoundError:
+        raise ReportError(f"{path}: no episodes.csv beside {source} (--paired needs every episode)") from None
+    except (KeyError, ValueError, pd.errors.ParserError) as err:
+        raise ReportError(f"{path}: not an episodes.csv with episode and success columns ({err})") from None
+    if success.dtype != bool:
+        raise ReportError(f"{path}: the success column holds {success.dtype}, not True/False")
+    return success
+
+
+def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFrame, list[str]]:
+    """Per scenario where both ``a`` and ``b`` have a cell on the same episodes: the paired success counts and
+    the exact McNemar p-value (a two-sided binomial test of the episodes only one of the two solved)."""
+    from scipy.stats import binomtest
+
+    for m in (a, b):
+        if m not in set(table["method"]):
+            raise ReportError(f"--paired {a},{b}: no cell of method {m!r} below {folder}")
+    rows, notes = [], []
+    for scenario in table["scenario"].drop_duplicates():
+        cell = table[table["scenario"] == scenario].set_index("method")
+        if a not in cell.index or b not in cell.index:
+            continue
+        ca, cb = cell.loc[a], cell.loc[b]
+        if (ca["seed"], ca["episodes"]) != (cb["seed"], cb["episodes"]):
+            notes.append(f"paired {a},{b} in {scenario}: not the same episodes (seed {ca['seed']} x {ca['episodes']} "
+                         f"against seed {cb['seed']} x {cb['episodes']}), skipped")
+            continue
+        sa, sb = _episodes(folder, ca["source"]), _episodes(folder, cb["source"])
+        if not sa.index.equals(sb.index):
+            notes.append(f"paired {a},{b} in {scenario}: the episode ids differ, skipped")
+            continue
+        only_a, only_b = int((sa & ~sb).sum()), int((~sa & sb).sum())
+        n = len(sa)
+        rows.append({"scenario": scenario, "seed": int(ca["seed"]), "episodes": n, "a": a, "b": b,
+                     "a_success": int(sa.sum()), "b_success": int(sb.sum()), "only_a": only_a, "only_b": only_b,
+                     "difference": (only_a - only_b) / n,
+                     "p_value": binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0})
+    if not rows:
+        raise ReportError(f"--paired {a},{b}: no scenario where both ran the same episodes below {folder}")
+    return pd.DataFrame(rows), notes
+
+
+def paired_markdown(pairs: pd.DataFrame) -> str:
+    a, b = pairs["a"].iloc[0], pairs["b"].iloc[0]
+    t = pd.DataFrame({
+        "scenario": pairs["scenario"], "episodes": pairs["episodes"],
+        f"{_label(a)} success": [f"{k} ({_pct(k / n)})" for k, n in zip(pairs["a_success"], pairs["episodes"],
+                                                                        strict=True)],
+        f"{_label(b)} success": [f"{k} ({_pct(k / n)})" for k, n in zip(pairs["b_success"], pairs["episodes"],
+                                                                        strict=True)],
+        f"only {a}": pairs["only_a"], f"only {b}": pairs["only_b"],
+        "difference": [f"{100 * d:+.1f} pts" for d in pairs["difference"]],
+        "McNemar p": [f"{p:.3g}" for p in pairs["p_value"]],
+    })
+    return "\n".join([f"## Paired: {_label(a)} against {_label(b)}", "",
+                      "The same episodes for both; p is the exact McNemar test (two-sided binomial test of the "
+                      "episodes only one of the two solved).", "", _md(t, names=1), ""])
+
+
 def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -> Path:
     """Success rates (%) with Wilson 95 % error bars, one group of bars per scenario."""
     import matplotlib
@@ -295,19 +366,28 @@ def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -
     return path
 
 
-def report(folder: Path | str, compare_to_paper: bool = False) -> Report:
-    """Gather, then write results.md, results.csv and success_rates.png into folder."""
+def report(folder: Path | str, compare_to_paper: bool = False, pair: tuple[str, str] | None = None) -> Report:
+    """Gather, then write results.md, results.csv and success_rates.png (and paired.csv) into folder."""
     folder = Path(folder)
     table, notes = collect(folder)
     csv_table = add_paper(table) if compare_to_paper else table
+    pairs = None
+    if pair is not None:
+        pairs, pair_notes = paired(table, folder, *pair)
+        notes = notes + pair_notes
     paths = {"md": folder / "results.md", "csv": folder / "results.csv", "png": folder / "success_rates.png"}
     try:
-        paths["md"].write_text(markdown(table, notes, compare_to_paper), encoding="utf-8")
+        text = markdown(table, notes, compare_to_paper)
+        if pairs is not None:
+            text += "\n" + paired_markdown(pairs)
+            paths["paired"] = folder / "paired.csv"
+            pairs.to_csv(paths["paired"], index=False)
+        paths["md"].write_text(text, encoding="utf-8")
         csv_table.to_csv(paths["csv"], index=False)
         bar_chart(table, paths["png"], compare_to_paper)
     except OSError as err:
         raise ReportError(f"{err.filename or folder}: cannot write ({err.strerror or err})") from None
-    return Report(csv_table, notes, paths)
+    return Report(csv_table, notes, paths, pairs)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -316,15 +396,27 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="a multirun folder, or any folder with results.json files below it")
     parser.add_argument("--compare-to-paper", action="store_true",
                         help="put SPEC section 10's numbers (the paper's Tables II and III) beside ours")
+    parser.add_argument("--paired", metavar="A,B",
+                        help="compare two methods episode by episode (exact McNemar test) where both ran the same "
+                             "episodes")
     args = parser.parse_args(argv)
+    pair = None
+    if args.paired is not None:
+        pair = tuple(m.strip() for m in args.paired.split(","))
+        if len(pair) != 2 or not all(pair) or pair[0] == pair[1]:
+            print(f"error: --paired {args.paired!r}: name two different methods, e.g. --paired ours_distill,orca_f",
+                  file=sys.stderr)
+            return 2
     try:
-        rep = report(args.folder, compare_to_paper=args.compare_to_paper)
+        rep = report(args.folder, compare_to_paper=args.compare_to_paper, pair=pair)
     except ReportError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     for note in rep.notes:
         print(f"note: {note}", file=sys.stderr)
     print(main_table(rep.table))
+    if rep.paired is not None:
+        print("\n" + paired_markdown(rep.paired))
     print("wrote " + ", ".join(str(p) for p in rep.paths.values()))
     return 0
 

@@ -153,6 +153,51 @@ def test_bad_input_is_one_line_naming_the_file(tmp_path: Path, capsys: pytest.Ca
     assert not (root / "results.md").exists()
 
 
+def _episodes_csv(results: Path, success: list[bool]) -> None:
+    pd.DataFrame({"episode": range(len(success)), "success": success,
+                  "cause": ["success" if x else "collision_dynamic" for x in success]}).to_csv(
+        results.parent / "episodes.csv", index=False)
+
+
+def test_paired_comparison_counts_the_discordant_episodes(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """--paired A,B: same episodes, so the test is on the episodes only one method solved (exact McNemar)."""
+    from scipy.stats import binomtest
+
+    a = [True] * 14 + [False] * 2 + [True] * 2 + [False] * 2   # 16 of 20
+    b = [True] * 8 + [False] * 6 + [True] * 2 + [False] * 4    # 10 of 20: A alone 8, B alone 2
+    _episodes_csv(put(tmp_path / "0_ours_dense", "ours", "dense", 16, n=20), a)
+    _episodes_csv(put(tmp_path / "1_orca_f_dense", "orca_f", "dense", 10, n=20), b)
+    _episodes_csv(put(tmp_path / "2_ours_sparse", "ours", "sparse", 20, n=20), [True] * 20)
+    _episodes_csv(put(tmp_path / "3_orca_f_sparse", "orca_f", "sparse", 20, n=20, seed=1000), [True] * 20)
+    assert main([str(tmp_path), "--paired", "ours,orca_f"]) == 0
+    out = capsys.readouterr()
+    pairs = pd.read_csv(tmp_path / "paired.csv")
+    assert len(pairs) == 1  # sparse: other episodes (seed 1000), skipped with a note
+    row = pairs.iloc[0]
+    counts = (row["scenario"], row["a_success"], row["b_success"], row["only_a"], row["only_b"])
+    assert counts == ("dense", 16, 10, 8, 2)
+    assert row["difference"] == pytest.approx(0.3) and row["p_value"] == pytest.approx(binomtest(8, 10).pvalue)
+    assert "not the same episodes" in out.err and "## Paired: ours (LSTM) against ORCA-F" in out.out
+    assert "## Paired" in (tmp_path / "results.md").read_text()
+
+
+@pytest.mark.parametrize(("arg", "expected"), [
+    ("ours", "name two different methods"),
+    ("ours,ours", "name two different methods"),
+    ("ours,apf_f", "no cell of method 'apf_f'"),
+    ("ours,orca_f", "no episodes.csv beside"),
+    ("ours,orca_f ", "not an episodes.csv"),
+])
+def test_paired_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], arg: str, expected: str):
+    put(tmp_path / "0_ours_dense", "ours", "dense", 16, n=20)
+    put(tmp_path / "1_orca_f_dense", "orca_f", "dense", 10, n=20)
+    if expected.startswith("not an"):  # a file that is not the evaluation's episode table
+        (tmp_path / "0_ours_dense" / "episodes.csv").write_text("id,result\n0,1\n")
+    assert main([str(tmp_path), "--paired", arg]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and expected in err[0], err
+
+
 @pytest.mark.filterwarnings("ignore:'formation.report' found in sys.modules:RuntimeWarning")
 def test_module_entry_point_exit_code(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                      monkeypatch: pytest.MonkeyPatch):
