@@ -23,6 +23,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -177,10 +178,8 @@ def _student_spec(dc: dict, cfg: DictConfig, init: dict, teacher_spec: dict, sou
     return {**spec, **wanted}, True
 
 
-def distill(cfg: DictConfig, out_dir: Path) -> Path:
-    """Run the rounds of ``cfg.distill`` for the student ``cfg.method``; returns the last checkpoint's path."""
-    dc = OmegaConf.to_container(cfg.distill, resolve=True)
-    method = OmegaConf.to_container(cfg.method, resolve=True)
+def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
+    """The student method and the counts of ``distill``, checked (one-line ConfigErrors)."""
     if method.get("kind") != "learned":
         raise ConfigError(f"method={method.get('name')}: distillation trains a learned method's actor")
     if method.get("edge_mask") or method.get("shield"):
@@ -191,45 +190,65 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     bad = [f"distill.{k}={v}" for k, v in counts.items() if v < 1]
     if bad:
         raise ConfigError(f"{', '.join(bad)}: must be >= 1")
-    rounds, steps, num_envs, window = (counts[k] for k in ("rounds", "steps", "num_envs", "window"))
     if dc.get("resume") and dc.get("init_from"):
         raise ConfigError("distill.resume and distill.init_from are exclusive: resume continues a run, init_from "
                           "starts a new one from a checkpoint's weights")
     if not 0.0 <= float(dc["keep"]) <= 1.0:
         raise ConfigError(f"distill.keep={dc['keep']}: a fraction in [0, 1]")
-    stages = [(int(a), int(b)) for a, b in dc["stages"]]
-    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot,
-                               max_dynamic=max(a for a, _ in stages), max_static=max(b for _, b in stages))
+    return counts
+
+
+def _load_teacher(cfg: DictConfig, dc: dict, method: dict, env_cfg: Any) -> tuple[LearnedPolicy, Any, dict]:
+    """The masked teacher, the env config with its K entity slots, and its checkpoint."""
     teacher_cfg = _compose(cfg, "method", str(dc["teacher"]), "distill.teacher")
     if teacher_cfg.method.get("kind") != "learned" or not (teacher_cfg.method.get("edge_mask")
                                                            or teacher_cfg.method.get("shield")):
         raise ConfigError(f"distill.teacher={dc['teacher']}: the teacher must be a learned method with action masks "
                           "(edge_mask or shield), e.g. ours_shield")
     teacher = load_learned_policy(teacher_cfg, env_cfg)
-    env_cfg = env_for_method(teacher, env_cfg)  # the teacher's K entity slots
     base = load_checkpoint(REPO_ROOT / teacher.checkpoint)  # absolute paths stay as they are
-    resume, start = dc.get("resume"), 0
-    source = resume or dc.get("init_from")  # the student starts from the teacher's weights unless told otherwise
-    init = load_checkpoint(source) if source else base
-    student_spec, grow = _student_spec(dc, cfg, init, base["network"], source or teacher.checkpoint)
     if method.get("encoder") and method["encoder"] != base["network"]["encoder"]:
         raise ConfigError(f"method={method['name']} has the {method['encoder']} encoder, distill.teacher="
                           f"{dc['teacher']}'s network the {base['network']['encoder']} one: the student is the "
                           "teacher's network")
-    minutes_before = 0.0
-    if resume:
-        if "distill" not in init:
-            raise ConfigError(f"distill.resume={resume}: not a distillation checkpoint (use distill.init_from to start "
-                              "from its weights)")
-        if init["distill"]["teacher"] != teacher.name:
-            raise ConfigError(f"distill.resume={resume} was distilled from {init['distill']['teacher']}, the config "
-                              f"names distill.teacher={teacher.name}")
-        start = int(init["distill"]["round"]) + 1
-        minutes_before = float(init["distill"]["elapsed_minutes"])
-        out_dir = Path(resume).resolve().parent
-    student_actor = build_actor(student_spec)
+    return teacher, env_for_method(teacher, env_cfg), base
+
+
+def _load_student(cfg: DictConfig, dc: dict, teacher: LearnedPolicy, base: dict) -> tuple[EntityActor, dict, dict]:
+    """The student's actor (its first weights, grown if asked), its network spec, and the resumed run's
+    distillation metadata (empty for a new run)."""
+    resume = dc.get("resume")
+    source = resume or dc.get("init_from")  # the student starts from the teacher's weights unless told otherwise
+    init = load_checkpoint(source) if source else base
+    if resume and "distill" not in init:
+        raise ConfigError(f"distill.resume={resume}: not a distillation checkpoint (use distill.init_from to start "
+                          "from its weights)")
+    if resume and init["distill"]["teacher"] != teacher.name:
+        raise ConfigError(f"distill.resume={resume} was distilled from {init['distill']['teacher']}, the config "
+                          f"names distill.teacher={teacher.name}")
+    spec, grow = _student_spec(dc, cfg, init, base["network"], source or teacher.checkpoint)
+    actor = build_actor(spec)
     state = init["actor_state_dict"]
-    student_actor.load_state_dict(widen_actor_state(state, student_actor) if grow else state)
+    actor.load_state_dict(widen_actor_state(state, actor) if grow else state)
+    return actor, spec, init["distill"] if resume else {}
+
+
+def distill(cfg: DictConfig, out_dir: Path) -> Path:
+    """Run the rounds of ``cfg.distill`` for the student ``cfg.method``; returns the last checkpoint's path."""
+    dc = OmegaConf.to_container(cfg.distill, resolve=True)
+    method = OmegaConf.to_container(cfg.method, resolve=True)
+    counts = _checked_counts(dc, method)
+    rounds, steps, num_envs, window = (counts[k] for k in ("rounds", "steps", "num_envs", "window"))
+    stages = [(int(a), int(b)) for a, b in dc["stages"]]
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot,
+                               max_dynamic=max(a for a, _ in stages), max_static=max(b for _, b in stages))
+    teacher, env_cfg, base = _load_teacher(cfg, dc, method, env_cfg)
+    student_actor, student_spec, resumed = _load_student(cfg, dc, teacher, base)
+    resume = dc.get("resume")
+    start = int(resumed["round"]) + 1 if resumed else 0
+    minutes_before = float(resumed.get("elapsed_minutes", 0.0))
+    if resume:
+        out_dir = Path(resume).resolve().parent
     student = LearnedPolicy(student_actor, name=str(method["name"]))
     student.max_entities = teacher.max_entities
     out_dir.mkdir(parents=True, exist_ok=True)
