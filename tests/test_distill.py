@@ -140,6 +140,7 @@ def test_shipped_distilled_policy_avoids_where_the_shield_would_veto() -> None:
         student = make_method(compose("config", overrides=["method=ours_distill"]), env_cfg)
     assert student.edge_mask is None and student.shield is None
     assert student.checkpoint == "formation/policies/shipped/ours_distill.pt"
+    assert student.actor.encoder.lstm.hidden_size == 128  # grown into network=wide (docs/training.md, Session 8)
     meta = load_checkpoint(Path(CONF).parent / student.checkpoint)["distill"]
     assert meta["teacher"] == "ours_shield" and meta["command"]
     teacher, env = _teacher()
@@ -149,7 +150,7 @@ def test_shipped_distilled_policy_avoids_where_the_shield_would_veto() -> None:
     with torch.no_grad():
         first = student.actor.logits(data["own"], data["entities"], data["entity_count"]).argmax(-1, keepdim=True)
     safe = float((data["target"].gather(1, first) > 0).float().mean())
-    assert safe > 0.5, safe
+    assert safe > 0.7, safe  # 0.79 on these 310 rows (ours: 0, by definition of a bind row)
 
 
 def test_a_distilled_checkpoint_is_fine_tuned_not_resumed(tmp_path: Path) -> None:
