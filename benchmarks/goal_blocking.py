@@ -1,15 +1,21 @@
-"""How often an obstacle sits on a goal slot: a ceiling on success that no method can lift.
+"""How often an obstacle sits on a goal slot: what the goal area of an episode allows, whatever the method.
 
 Obstacles ignore the agents (SPEC 1), so where every obstacle is at every step of an episode is fixed by the
 episode alone: a straight line from its spawn, reflected at the field edge, which ``spawn.fold`` gives in
-closed form (it matches the simulator's recordings to float precision). A slot is *covered* while an
-obstacle centre is within contact (agent radius + obstacle radius) of it: no agent can stand there then. For
-each scenario and seed this script counts the episodes in which a slot is covered at the 60 s limit, covered
-during the whole of the last ``--tail`` seconds, and those where no instant after ``--earliest`` seconds (the
-12 s a straight run at full speed needs) has every slot free at once, which no method can succeed in.
+closed form (it matches the simulator's recordings to float precision). Two radii around a slot centre:
 
-``--results <folder>`` (an evaluation's run folder, with episodes.csv) splits that run's timeouts by whether a
-slot was covered at the limit, to tell a policy that arrived late from one that never arrived.
+- *possibly covered*: an obstacle centre within contact (agent radius + obstacle radius, 1.0 m) of the slot:
+  an agent exactly on its slot would touch it;
+- *certainly covered*: within contact minus the goal tolerance (0.75 m): no agent that counts as arrived
+  (within 0.25 m of the slot) can be clear of it.
+
+For each scenario, seed and radius the script counts the episodes in which a slot is covered at the 60 s
+limit, covered during the whole of the last ``--tail`` seconds, and those where no instant after
+``--earliest`` seconds (11.75 s: 12 m at full speed, less the tolerance) has every slot free at once. With
+the certain radius that last count is a hard ceiling: no method can succeed in those episodes.
+
+``--results <folder>`` (an evaluation's run folder, with episodes.csv and results.json; the scenario is
+rebuilt from its defaults) splits that run's timeouts by whether a slot was covered at the limit.
 
     python benchmarks/goal_blocking.py [--scenarios sparse,medium,dense] [--seeds 0,1000] [--episodes 300] \\
         [--results outputs/<run>] [--out docs/results/goal_blocking.csv]
@@ -18,6 +24,7 @@ slot was covered at the limit, to tell a policy that arrived late from one that 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -29,15 +36,16 @@ from formation import load_env_config  # noqa: E402
 from formation.env.spawn import fold, spawn  # noqa: E402
 
 
-def covered_slots(scenario: str, seed: int, episodes: int) -> tuple[torch.Tensor, float]:
-    """Bool ``[episodes, max_steps + 1]``: some goal slot covered by an obstacle at step t; and dt."""
+def covered_slots(scenario: str, seed: int, episodes: int, certain: bool) -> tuple[torch.Tensor, float]:
+    """Bool ``[episodes, max_steps + 1]``: some goal slot (possibly or certainly) covered at step t; and dt."""
     cfg = load_env_config(scenario)
     ids = torch.arange(episodes)
     ep = spawn(cfg, seed, ids, torch.full_like(ids, cfg.num_dynamic), torch.full_like(ids, cfg.num_static))
     t = torch.arange(cfg.max_steps + 1, dtype=torch.float64) * cfg.dt
     pos, _ = fold(ep.obs_pos[:, None] + ep.obs_vel[:, None] * t[None, :, None, None], cfg.bound)  # [E, T, M, 2]
     gap = (pos[:, :, None] - ep.goal_pos[:, None, :, None]).norm(dim=-1)  # [E, T, N, M]
-    inside = (gap < cfg.agent_radius + cfg.obstacle_radius) & ep.obs_active[:, None, None]
+    radius = cfg.agent_radius + cfg.obstacle_radius - (cfg.goal_tolerance if certain else 0.0)
+    inside = (gap < radius) & ep.obs_active[:, None, None]
     return inside.any(-1).any(-1), cfg.dt
 
 
@@ -47,38 +55,42 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1000")
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--tail", type=float, default=20.0, help="seconds before the limit a slot must stay covered")
-    ap.add_argument("--earliest", type=float, default=12.0, help="seconds before which no formation can arrive")
+    ap.add_argument("--earliest", type=float, default=11.75, help="seconds before which no formation can arrive")
     ap.add_argument("--results", type=Path, help="an evaluation run folder: split its timeouts by coverage")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
+    if args.results:
+        import json
+
+        summary = json.loads((args.results / "results.json").read_text())
+        eps = pd.read_csv(args.results / "episodes.csv")
+        out = torch.as_tensor(eps.loc[eps["cause"] == "timeout", "episode"].to_numpy().copy())
+        for certain in (False, True):
+            covered, dt = covered_slots(summary["scenario"], int(summary["seed"]), int(eps["episode"].max()) + 1,
+                                        certain)
+            tail = round(args.tail / dt)
+            print(f"{summary['method']} on {summary['scenario']} (seed {summary['seed']}): {len(out)} timeouts of "
+                  f"{len(eps)}; a slot {'certainly' if certain else 'possibly'} covered at the limit in "
+                  f"{int(covered[out, -1].sum())}, during the last {args.tail:g} s in "
+                  f"{int(covered[out, -tail - 1:].all(1).sum())}")
+        return
     rows = []
     for scenario in args.scenarios.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
-            covered, dt = covered_slots(scenario, seed, args.episodes)
-            tail, earliest = round(args.tail / dt), round(args.earliest / dt)
-            rows.append({"scenario": scenario, "seed": seed, "episodes": args.episodes,
-                         "covered_at_limit": int(covered[:, -1].sum()),
-                         f"covered_last_{args.tail:g}s": int(covered[:, -tail - 1:].all(1).sum()),
-                         f"never_all_free_after_{args.earliest:g}s": int(covered[:, earliest:].all(1).sum())})
+            for certain in (False, True):
+                covered, dt = covered_slots(scenario, seed, args.episodes, certain)
+                tail, earliest = round(args.tail / dt), math.floor(args.earliest / dt)
+                rows.append({"scenario": scenario, "seed": seed, "episodes": args.episodes,
+                             "covered": "certainly" if certain else "possibly",
+                             "at_limit": int(covered[:, -1].sum()),
+                             f"last_{args.tail:g}s": int(covered[:, -tail - 1:].all(1).sum()),
+                             f"no_free_instant_after_{args.earliest:g}s": int(covered[:, earliest:].all(1).sum())})
     table = pd.DataFrame(rows)
     print(table.to_markdown(index=False))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         table.to_csv(args.out, index=False)
         print(f"wrote {args.out}")
-    if args.results:
-        import json
-
-        summary = json.loads((args.results / "results.json").read_text())
-        eps = pd.read_csv(args.results / "episodes.csv")
-        covered, dt = covered_slots(summary["scenario"], int(summary["seed"]), int(eps["episode"].max()) + 1)
-        tail = round(args.tail / dt)
-        out = torch.as_tensor(eps.loc[eps["cause"] == "timeout", "episode"].to_numpy().copy())
-        at_limit = covered[out, -1]
-        whole_tail = covered[out, -tail - 1:].all(1)
-        print(f"{summary['method']} on {summary['scenario']} (seed {summary['seed']}): {len(out)} timeouts of "
-              f"{len(eps)}; a slot covered at the limit in {int(at_limit.sum())}, during the last {args.tail:g} s "
-              f"in {int(whole_tail.sum())}")
 
 
 if __name__ == "__main__":

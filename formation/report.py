@@ -260,11 +260,14 @@ def _episodes(folder: Path, source: str) -> pd.Series:
     path = (folder / source).parent / "episodes.csv"
     try:
         eps = pd.read_csv(path)
-        success = eps.set_index("episode")["success"]
+        success = eps.set_index("episode")["success"].sort_index()
     except FileNotFoundError:
         raise ReportError(f"{path}: no episodes.csv beside {source} (--paired needs every episode)") from None
+    except OSError as err:
+        raise ReportError(f"{path}: cannot read ({err.strerror or err})") from None
     except (KeyError, ValueError, pd.errors.ParserError) as err:
-        raise ReportError(f"{path}: not an episodes.csv with episode and success columns ({err})") from None
+        why = " ".join(str(err).split())  # pandas' parser messages end in a newline
+        raise ReportError(f"{path}: not an episodes.csv with episode and success columns ({why})") from None
     if success.dtype != bool:
         raise ReportError(f"{path}: the success column holds {success.dtype}, not True/False")
     return success
@@ -289,8 +292,9 @@ def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFr
                          f"against seed {cb['seed']} x {cb['episodes']}), skipped")
             continue
         sa, sb = _episodes(folder, ca["source"]), _episodes(folder, cb["source"])
-        if not sa.index.equals(sb.index):
-            notes.append(f"paired {a},{b} in {scenario}: the episode ids differ, skipped")
+        if not sa.index.equals(sb.index) or len(sa) != int(ca["episodes"]):
+            notes.append(f"paired {a},{b} in {scenario}: the episodes.csv files do not hold the same "
+                         f"{int(ca['episodes'])} episodes, skipped")
             continue
         only_a, only_b = int((sa & ~sb).sum()), int((~sa & sb).sum())
         n = len(sa)

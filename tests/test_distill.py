@@ -96,6 +96,19 @@ def test_distill_run_writes_resumable_checkpoints(tmp_path: Path) -> None:
 def test_a_wider_student_grows_from_the_teachers_weights(tmp_path: Path) -> None:
     """distill.student_network=wide: the student is the teacher's policy grown into LSTM 128 / MLP 256 (the
     function is kept, test_policies), fitted and saved with its own sizes, loadable as any ours checkpoint."""
+    from omegaconf import OmegaConf
+
+    from formation.policies.distill import _load_student
+
+    cfg = _cfg("distill.student_network=wide")
+    teacher, env = _teacher()
+    base = load_checkpoint(Path(CONF).parent / teacher.checkpoint)
+    grown, spec, _ = _load_student(cfg, OmegaConf.to_container(cfg.distill), teacher, base)
+    assert spec["encoder_hidden"] == 128 and grown.encoder.lstm.hidden_size == 128
+    obs = env.observation
+    rows = (obs["own"].reshape(-1, 6), obs["entities"].reshape(-1, 8, 4), obs["entity_count"].reshape(-1))
+    with torch.no_grad():  # before any fit, the wide student is the teacher's unmasked policy
+        assert torch.allclose(grown.logits(*rows), teacher.actor.logits(*rows), atol=1e-4)
     path = distill(_cfg("distill.student_network=wide", "distill.rounds=1"), tmp_path)
     net = load_checkpoint(path)["network"]
     assert net["encoder_hidden"] == 128 and net["hidden_dims"] == [256, 256, 256] and net["max_entities"] == 8

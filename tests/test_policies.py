@@ -181,13 +181,15 @@ def test_grown_actor_computes_the_old_policy_and_trains_its_new_units() -> None:
     gen = torch.Generator().manual_seed(8)
     ent, count = _entities(25, 6, gen)
     own = torch.randn(25, 6, generator=gen)
+    from formation.export import random_actor
+
     for encoder, extra in (("lstm", {"encoder_hidden": 24, "hidden_dims": [48, 40, 36]}),
                            ("nearest", {"hidden_dims": [64, 64, 64], "approach_features": True})):
-        torch.manual_seed(8)
-        old = build_actor({**SPEC, "encoder": encoder, "relative_velocity": True})
-        new = build_actor({**SPEC, "encoder": encoder, "relative_velocity": True, **extra})
+        old = random_actor({**SPEC, "encoder": encoder, "relative_velocity": True}, seed=8)  # logits of order 1
+        new = random_actor({**SPEC, "encoder": encoder, "relative_velocity": True, **extra}, seed=9)
         new.load_state_dict(widen_actor_state(old.state_dict(), new))
-        assert torch.allclose(new.logits(own, ent, count), old.logits(own, ent, count), atol=1e-5), encoder
+        want = old.logits(own, ent, count)
+        assert want.std() > 0.1 and torch.allclose(new.logits(own, ent, count), want, atol=1e-5), encoder
         torch.nn.functional.cross_entropy(new.logits(own, ent, count), torch.zeros(25, dtype=torch.long)).backward()
         grad = new.mlp[-1].weight.grad
         assert grad[:, 32:].abs().sum() > 0, encoder  # the new units' outgoing weights move

@@ -169,15 +169,22 @@ def test_paired_comparison_counts_the_discordant_episodes(tmp_path: Path, capsys
     _episodes_csv(put(tmp_path / "1_orca_f_dense", "orca_f", "dense", 10, n=20), b)
     _episodes_csv(put(tmp_path / "2_ours_sparse", "ours", "sparse", 20, n=20), [True] * 20)
     _episodes_csv(put(tmp_path / "3_orca_f_sparse", "orca_f", "sparse", 20, n=20, seed=1000), [True] * 20)
+    _episodes_csv(put(tmp_path / "4_ours_medium", "ours", "medium", 20, n=20), [True] * 20)
+    _episodes_csv(put(tmp_path / "5_orca_f_medium", "orca_f", "medium", 20, n=20), [True] * 20)
+    _episodes_csv(put(tmp_path / "6_ours_empty", "ours", "empty", 20, n=20), [True] * 20)
+    _episodes_csv(put(tmp_path / "7_orca_f_empty", "orca_f", "empty", 20, n=20), [True] * 19)
     assert main([str(tmp_path), "--paired", "ours,orca_f"]) == 0
     out = capsys.readouterr()
-    pairs = pd.read_csv(tmp_path / "paired.csv")
-    assert len(pairs) == 1  # sparse: other episodes (seed 1000), skipped with a note
-    row = pairs.iloc[0]
+    pairs = pd.read_csv(tmp_path / "paired.csv").set_index("scenario")
+    # sparse: other episodes (seed 1000); empty: an episodes.csv one episode short. Both skipped with a note.
+    assert list(pairs.index) == ["medium", "dense"]
+    assert pairs.loc["medium", "p_value"] == 1.0 and pairs.loc["medium", "difference"] == 0.0  # no discordant pair
+    row = pairs.reset_index().iloc[1]
     counts = (row["scenario"], row["a_success"], row["b_success"], row["only_a"], row["only_b"])
     assert counts == ("dense", 16, 10, 8, 2)
     assert row["difference"] == pytest.approx(0.3) and row["p_value"] == pytest.approx(binomtest(8, 10).pvalue)
-    assert "not the same episodes" in out.err and "## Paired: ours (LSTM) against ORCA-F" in out.out
+    assert "not the same episodes" in out.err and "do not hold the same 20 episodes" in out.err
+    assert "## Paired: ours (LSTM) against ORCA-F" in out.out
     assert "## Paired" in (tmp_path / "results.md").read_text()
 
 
@@ -187,12 +194,15 @@ def test_paired_comparison_counts_the_discordant_episodes(tmp_path: Path, capsys
     ("ours,apf_f", "no cell of method 'apf_f'"),
     ("ours,orca_f", "no episodes.csv beside"),
     ("ours,orca_f ", "not an episodes.csv"),
+    (" ours,orca_f", "not True/False"),
 ])
 def test_paired_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], arg: str, expected: str):
     put(tmp_path / "0_ours_dense", "ours", "dense", 16, n=20)
     put(tmp_path / "1_orca_f_dense", "orca_f", "dense", 10, n=20)
-    if expected.startswith("not an"):  # a file that is not the evaluation's episode table
-        (tmp_path / "0_ours_dense" / "episodes.csv").write_text("id,result\n0,1\n")
+    if expected.startswith("not an"):  # a file that is not the evaluation's episode table (ragged, too)
+        (tmp_path / "0_ours_dense" / "episodes.csv").write_text("id,result\n0,1\n1,2,3\n")
+    if expected == "not True/False":
+        (tmp_path / "0_ours_dense" / "episodes.csv").write_text("episode,success\n0,1\n1,0\n")
     assert main([str(tmp_path), "--paired", arg]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and expected in err[0], err

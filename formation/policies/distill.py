@@ -3,7 +3,8 @@
 ``python run.py mode=distill method=ours`` (conf/distill/default.yaml). The teacher is a learned method with
 action masks (``distill.teacher``, by default ours_shield: the shipped ours weights behind the edge mask and
 the collision shield). Its decisions use only the agent's own observation, so an unmasked actor of the same
-network can in principle compute them; this module fits one to them, so that it no longer needs the masks.
+network (or one grown wider, ``student_network``) can in principle compute them; this module fits one to
+them, so that it no longer needs the masks.
 
 Each round runs ``num_envs`` worlds for ``steps`` steps at random curriculum densities. A world is driven
 by the teacher with probability ``0.5 ** round`` and by the student otherwise (round 0: teacher only), so
