@@ -79,6 +79,7 @@ def test_distill_run_writes_resumable_checkpoints(tmp_path: Path) -> None:
     ck = load_checkpoint(path)
     assert ck["method"] == "ours" and ck["distill"]["teacher"] == "ours_shield" and ck["distill"]["round"] == 1
     assert "critic_state_dict" in ck  # mode=train train.init_from can fine-tune it
+    assert ck["distill"]["settings"]["stages"][0] == [0, 0] and ck["distill"]["settings"]["rounds"] == 2
     # the result is an ordinary checkpoint of the unmasked method
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         policy = make_method(compose("config", overrides=["method=ours", f"eval.checkpoint={path}"]),

@@ -293,7 +293,8 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         payload = carried | {"method": str(method["name"]), "network": student_spec,
                              "actor_state_dict": student_actor.state_dict(),
                              "distill": {"teacher": teacher.name, "teacher_checkpoint": teacher.checkpoint, **row,
-                                         "command": " ".join(sys.argv), "resumed_from": str(resume or "")}}
+                                         "command": " ".join(sys.argv), "resumed_from": str(resume or ""),
+                                         "settings": dc}}  # the full distill config: defaults change
         path = save_checkpoint(out_dir / "last.pt", payload)
         save_checkpoint(out_dir / f"round_{r:02d}.pt", payload)
     print(f"checkpoint: {path} (round {start + rounds - 1})")
