@@ -36,17 +36,18 @@ from formation import load_env_config  # noqa: E402
 from formation.env.spawn import fold, spawn  # noqa: E402
 
 
-def covered_slots(scenario: str, seed: int, episodes: int, certain: bool) -> tuple[torch.Tensor, float]:
-    """Bool ``[episodes, max_steps + 1]``: some goal slot (possibly or certainly) covered at step t; and dt."""
+def covered_slots(scenario: str, seed: int, episodes: int) -> tuple[dict[str, torch.Tensor], float]:
+    """Bool ``[episodes, max_steps + 1]`` per radius ("possibly", "certainly"): some goal slot covered at step
+    t; and dt. Spawns and moves the obstacles once; both radii threshold the same nearest gap."""
     cfg = load_env_config(scenario)
     ids = torch.arange(episodes)
     ep = spawn(cfg, seed, ids, torch.full_like(ids, cfg.num_dynamic), torch.full_like(ids, cfg.num_static))
     t = torch.arange(cfg.max_steps + 1, dtype=torch.float64) * cfg.dt
     pos, _ = fold(ep.obs_pos[:, None] + ep.obs_vel[:, None] * t[None, :, None, None], cfg.bound)  # [E, T, M, 2]
     gap = (pos[:, :, None] - ep.goal_pos[:, None, :, None]).norm(dim=-1)  # [E, T, N, M]
-    radius = cfg.agent_radius + cfg.obstacle_radius - (cfg.goal_tolerance if certain else 0.0)
-    inside = (gap < radius) & ep.obs_active[:, None, None]
-    return inside.any(-1).any(-1), cfg.dt
+    nearest = gap.masked_fill(~ep.obs_active[:, None, None], torch.inf).flatten(2).amin(-1)  # [E, T]
+    contact = cfg.agent_radius + cfg.obstacle_radius
+    return {"possibly": nearest < contact, "certainly": nearest < contact - cfg.goal_tolerance}, cfg.dt
 
 
 def main() -> None:
@@ -65,23 +66,20 @@ def main() -> None:
         summary = json.loads((args.results / "results.json").read_text())
         eps = pd.read_csv(args.results / "episodes.csv")
         out = torch.as_tensor(eps.loc[eps["cause"] == "timeout", "episode"].to_numpy().copy())
-        for certain in (False, True):
-            covered, dt = covered_slots(summary["scenario"], int(summary["seed"]), int(eps["episode"].max()) + 1,
-                                        certain)
-            tail = round(args.tail / dt)
+        by_radius, dt = covered_slots(summary["scenario"], int(summary["seed"]), int(eps["episode"].max()) + 1)
+        tail = round(args.tail / dt)
+        for how, covered in by_radius.items():
             print(f"{summary['method']} on {summary['scenario']} (seed {summary['seed']}): {len(out)} timeouts of "
-                  f"{len(eps)}; a slot {'certainly' if certain else 'possibly'} covered at the limit in "
-                  f"{int(covered[out, -1].sum())}, during the last {args.tail:g} s in "
-                  f"{int(covered[out, -tail - 1:].all(1).sum())}")
+                  f"{len(eps)}; a slot {how} covered at the limit in {int(covered[out, -1].sum())}, during the "
+                  f"last {args.tail:g} s in {int(covered[out, -tail - 1:].all(1).sum())}")
         return
     rows = []
     for scenario in args.scenarios.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
-            for certain in (False, True):
-                covered, dt = covered_slots(scenario, seed, args.episodes, certain)
-                tail, earliest = round(args.tail / dt), math.floor(args.earliest / dt)
-                rows.append({"scenario": scenario, "seed": seed, "episodes": args.episodes,
-                             "covered": "certainly" if certain else "possibly",
+            by_radius, dt = covered_slots(scenario, seed, args.episodes)
+            tail, earliest = round(args.tail / dt), math.floor(args.earliest / dt)
+            for how, covered in by_radius.items():
+                rows.append({"scenario": scenario, "seed": seed, "episodes": args.episodes, "covered": how,
                              "at_limit": int(covered[:, -1].sum()),
                              f"last_{args.tail:g}s": int(covered[:, -tail - 1:].all(1).sum()),
                              f"no_free_instant_after_{args.earliest:g}s": int(covered[:, earliest:].all(1).sum())})

@@ -17,7 +17,8 @@ from formation.env.config import CONF_DIR
 __all__ = ["CAUSES", "ConfigError", "EnvConfig", "FormationEnv", "load_env_config", "make_env"]
 
 
-def _group_file(group: str, name: str) -> Path:
+def group_file(group: str, name: str) -> Path:
+    """conf/<group>/<name>.yaml, or a one-line ConfigError naming the options."""
     path = CONF_DIR / group / f"{name}.yaml"
     if not path.is_file():
         options = sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
@@ -28,8 +29,8 @@ def _group_file(group: str, name: str) -> Path:
 def load_env_config(scenario: str = "dense", reward: str = "paper", env: str = "default", robot: str = "mecanum",
                     **overrides: Any) -> EnvConfig:
     """EnvConfig from conf/ by group option names, with keyword overrides of env/scenario/reward keys."""
-    return build_env_config(OmegaConf.load(_group_file("env", env)), OmegaConf.load(_group_file("scenario", scenario)),
-                            OmegaConf.load(_group_file("reward", reward)), OmegaConf.load(_group_file("robot", robot)),
+    return build_env_config(OmegaConf.load(group_file("env", env)), OmegaConf.load(group_file("scenario", scenario)),
+                            OmegaConf.load(group_file("reward", reward)), OmegaConf.load(group_file("robot", robot)),
                             **overrides)
 
 

@@ -142,11 +142,13 @@ def _compose(cfg: DictConfig, group: str, name: str, key: str) -> DictConfig:
     from hydra import compose
     from hydra.core.global_hydra import GlobalHydra
 
+    from formation import group_file
     from formation.env.config import CONF_DIR
 
-    if not (Path(CONF_DIR) / group / f"{name}.yaml").is_file():
-        options = sorted(p.stem for p in (Path(CONF_DIR) / group).glob("*.yaml"))
-        raise ConfigError(f"{key}={name!r}: unknown {group}; options: {', '.join(options)}")
+    try:
+        group_file(group, name)
+    except ConfigError as err:
+        raise ConfigError(f"{key}={name!r}: {err}") from None
     overrides = [f"{group}={name}", f"scenario={cfg.scenario.name}"]
     if GlobalHydra.instance().is_initialized():  # under run.py
         return compose("config", overrides=overrides)
