@@ -14,8 +14,9 @@ limit, covered during the whole of the last ``--tail`` seconds, and those where 
 ``--earliest`` seconds (11.75 s: 12 m at full speed, less the tolerance) has every slot free at once. With
 the certain radius that last count is a hard ceiling: no method can succeed in those episodes.
 
-``--results <folder>`` (an evaluation's run folder, with episodes.csv and results.json; the scenario is
-rebuilt from its defaults) splits that run's timeouts by whether a slot was covered at the limit.
+``--results <folder>`` (an evaluation's run folder, with episodes.csv and results.json; the world is rebuilt
+from the run's own .hydra/config.yaml, so its overrides count) splits that run's timeouts by whether a slot
+was covered at the limit.
 
     python benchmarks/goal_blocking.py [--scenarios sparse,medium,dense] [--seeds 0,1000] [--episodes 300] \\
         [--results outputs/<run>] [--out docs/results/goal_blocking.csv]
@@ -32,22 +33,41 @@ import pandas as pd
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from formation import load_env_config  # noqa: E402
-from formation.env.spawn import fold, spawn  # noqa: E402
+from formation import EnvConfig, build_env_config, load_env_config  # noqa: E402
+from formation.env.spawn import Episode, fold, spawn  # noqa: E402
 
 
-def covered_slots(scenario: str, seed: int, episodes: int) -> tuple[dict[str, torch.Tensor], float]:
-    """Bool ``[episodes, max_steps + 1]`` per radius ("possibly", "certainly"): some goal slot covered at step
-    t; and dt. Spawns and moves the obstacles once; both radii threshold the same nearest gap."""
-    cfg = load_env_config(scenario)
+def obstacle_paths(cfg: EnvConfig, seed: int, episodes: int) -> tuple[Episode, torch.Tensor]:
+    """Episodes 0..episodes-1 of ``seed`` and every obstacle centre at steps 0..max_steps, ``[E, T, M, 2]``
+    (float64): the closed form of what the simulator steps, since obstacles ignore the agents."""
     ids = torch.arange(episodes)
     ep = spawn(cfg, seed, ids, torch.full_like(ids, cfg.num_dynamic), torch.full_like(ids, cfg.num_static))
     t = torch.arange(cfg.max_steps + 1, dtype=torch.float64) * cfg.dt
-    pos, _ = fold(ep.obs_pos[:, None] + ep.obs_vel[:, None] * t[None, :, None, None], cfg.bound)  # [E, T, M, 2]
+    return ep, fold(ep.obs_pos[:, None] + ep.obs_vel[:, None] * t[None, :, None, None], cfg.bound)[0]
+
+
+def covered_slots(scenario: str | EnvConfig, seed: int, episodes: int) -> tuple[dict[str, torch.Tensor], float]:
+    """Bool ``[episodes, max_steps + 1]`` per radius ("possibly", "certainly"): some goal slot covered at step
+    t; and dt. ``scenario``: a conf/scenario name or a built EnvConfig. Spawns and moves the obstacles once;
+    both radii threshold the same nearest gap."""
+    cfg = load_env_config(scenario) if isinstance(scenario, str) else scenario
+    ep, pos = obstacle_paths(cfg, seed, episodes)
     gap = (pos[:, :, None] - ep.goal_pos[:, None, :, None]).norm(dim=-1)  # [E, T, N, M]
     nearest = gap.masked_fill(~ep.obs_active[:, None, None], torch.inf).flatten(2).amin(-1)  # [E, T]
     contact = cfg.agent_radius + cfg.obstacle_radius
     return {"possibly": nearest < contact, "certainly": nearest < contact - cfg.goal_tolerance}, cfg.dt
+
+
+def run_env_config(folder: Path, scenario: str) -> EnvConfig:
+    """The world an evaluation ran in: from its .hydra/config.yaml (overrides included), else the defaults."""
+    composed = folder / ".hydra" / "config.yaml"
+    if not composed.is_file():
+        print(f"note: {composed} missing: rebuilding scenario={scenario} from its defaults")
+        return load_env_config(scenario)
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(composed)
+    return build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
 
 
 def main() -> None:
@@ -66,7 +86,8 @@ def main() -> None:
         summary = json.loads((args.results / "results.json").read_text())
         eps = pd.read_csv(args.results / "episodes.csv")
         out = torch.as_tensor(eps.loc[eps["cause"] == "timeout", "episode"].to_numpy().copy())
-        by_radius, dt = covered_slots(summary["scenario"], int(summary["seed"]), int(eps["episode"].max()) + 1)
+        world = run_env_config(args.results, summary["scenario"])
+        by_radius, dt = covered_slots(world, int(summary["seed"]), int(eps["episode"].max()) + 1)
         tail = round(args.tail / dt)
         for how, covered in by_radius.items():
             print(f"{summary['method']} on {summary['scenario']} (seed {summary['seed']}): {len(out)} timeouts of "

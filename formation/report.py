@@ -386,6 +386,8 @@ def report(folder: Path | str, compare_to_paper: bool = False, pair: tuple[str, 
             text += "\n" + paired_markdown(pairs)
             paths["paired"] = folder / "paired.csv"
             pairs.to_csv(paths["paired"], index=False)
+        else:  # an earlier --paired run's table would no longer match the results.md written now
+            (folder / "paired.csv").unlink(missing_ok=True)
         paths["md"].write_text(text, encoding="utf-8")
         csv_table.to_csv(paths["csv"], index=False)
         bar_chart(table, paths["png"], compare_to_paper)

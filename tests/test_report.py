@@ -186,6 +186,9 @@ def test_paired_comparison_counts_the_discordant_episodes(tmp_path: Path, capsys
     assert "not the same episodes" in out.err and "do not hold the same 20 episodes" in out.err
     assert "## Paired: ours (LSTM) against ORCA-F" in out.out
     assert "## Paired" in (tmp_path / "results.md").read_text()
+    # Rerun without --paired: results.md loses the section, so the old paired.csv must not stay behind.
+    assert main([str(tmp_path)]) == 0
+    assert "## Paired" not in (tmp_path / "results.md").read_text() and not (tmp_path / "paired.csv").exists()
 
 
 @pytest.mark.parametrize(("arg", "expected"), [

@@ -1,0 +1,72 @@
+"""benchmarks/goal_blocking.py: its closed-form obstacle paths are the simulator's, coverage counts follow
+from a hand-placed obstacle, and ``--results`` rebuilds the world the evaluation ran in (overrides included)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from formation import load_env_config, make_env
+from formation.env.spawn import Episode
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("goal_blocking", ROOT / "benchmarks" / "goal_blocking.py")
+goal_blocking = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(goal_blocking)
+
+
+def test_closed_form_paths_are_the_simulators():
+    cfg = load_env_config("dense", terminate_on_collision=False)
+    ep, paths = goal_blocking.obstacle_paths(cfg, seed=5, episodes=4)
+    env = make_env("dense", num_envs=4, seed=5, terminate_on_collision=False)
+    env.reset(seed=5)
+    still = torch.zeros(4, cfg.num_agents, dtype=torch.long)  # action 0: speed 0, nobody arrives or leaves
+    active = ep.obs_active
+    for t in range(1, 201):
+        env.step(still)
+        sim = env.obs_pos.double()
+        assert torch.allclose(sim[active], paths[:, t][active], atol=1e-3), t
+
+
+def test_coverage_of_a_hand_placed_obstacle(monkeypatch: pytest.MonkeyPatch):
+    cfg = load_env_config("sparse")
+    real = goal_blocking.obstacle_paths(cfg, 0, 1)[0]
+    # One static obstacle 0.9 m from slot 0 (possibly, not certainly covered), everything else switched off.
+    active = torch.zeros_like(real.obs_active)
+    active[0, 0] = True
+    obs_pos = torch.full_like(real.obs_pos, 100.0)
+    obs_pos[0, 0] = real.goal_pos[0, 0] + torch.tensor([0.9, 0.0], dtype=obs_pos.dtype)
+    ep = Episode(real.start_centroid, real.heading, real.offsets, real.start_pos, real.goal_pos, obs_pos,
+                 torch.zeros_like(real.obs_vel), active)
+    monkeypatch.setattr(goal_blocking, "spawn", lambda *a, **k: ep)
+    by_radius, dt = goal_blocking.covered_slots(cfg, 0, 1)
+    assert dt == cfg.dt and by_radius["possibly"].shape == (1, cfg.max_steps + 1)
+    assert bool(by_radius["possibly"].all()) and not bool(by_radius["certainly"].any())
+
+
+def test_results_rebuild_the_runs_own_world(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                            monkeypatch: pytest.MonkeyPatch):
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    cfg = OmegaConf.create({"env": OmegaConf.load(ROOT / "conf/env/default.yaml"),
+                            "scenario": OmegaConf.load(ROOT / "conf/scenario/dense.yaml"),
+                            "reward": OmegaConf.load(ROOT / "conf/reward/paper.yaml"),
+                            "robot": OmegaConf.load(ROOT / "conf/robot/mecanum.yaml")})
+    cfg.scenario.num_dynamic = 3  # an override on the evaluation's command line
+    OmegaConf.save(cfg, run / ".hydra" / "config.yaml")
+    assert goal_blocking.run_env_config(run, "dense").num_dynamic == 3
+    assert goal_blocking.run_env_config(tmp_path, "dense").num_dynamic == load_env_config("dense").num_dynamic
+    assert "missing" in capsys.readouterr().out
+
+    (run / "results.json").write_text(json.dumps({"method": "x", "scenario": "dense", "seed": 0}))
+    pd.DataFrame({"episode": [0, 1, 2], "cause": ["timeout", "success", "timeout"]}).to_csv(run / "episodes.csv")
+    monkeypatch.setattr("sys.argv", ["goal_blocking.py", "--results", str(run)])
+    goal_blocking.main()
+    out = capsys.readouterr().out
+    assert "2 timeouts of 3" in out and out.count("covered at the limit") == 2
