@@ -33,7 +33,7 @@ import pandas as pd
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from formation import EnvConfig, build_env_config, load_env_config  # noqa: E402
+from formation import ConfigError, EnvConfig, build_env_config, load_env_config  # noqa: E402
 from formation.env.spawn import Episode, fold, spawn  # noqa: E402
 
 
@@ -67,7 +67,10 @@ def run_env_config(folder: Path, scenario: str) -> EnvConfig:
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.load(composed)
-    return build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
+    try:
+        return build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
+    except (ConfigError, AttributeError, KeyError, TypeError) as err:  # a run folder from an older or foreign config
+        raise SystemExit(f"error: {composed}: cannot rebuild its world ({err})") from None
 
 
 def main() -> None:

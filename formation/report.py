@@ -386,11 +386,14 @@ def report(folder: Path | str, compare_to_paper: bool = False, pair: tuple[str, 
             text += "\n" + paired_markdown(pairs)
             paths["paired"] = folder / "paired.csv"
             pairs.to_csv(paths["paired"], index=False)
-        else:  # an earlier --paired run's table would no longer match the results.md written now
-            (folder / "paired.csv").unlink(missing_ok=True)
+        old_md = paths["md"].read_text(encoding="utf-8") if paths["md"].is_file() else ""
         paths["md"].write_text(text, encoding="utf-8")
         csv_table.to_csv(paths["csv"], index=False)
         bar_chart(table, paths["png"], compare_to_paper)
+        stale = folder / "paired.csv"
+        if pairs is None and "## Paired" in old_md and stale.is_file():
+            stale.unlink()  # an earlier --paired run's table: the results.md written now has no such section
+            notes = notes + [f"removed {stale} (written by an earlier --paired run; rerun with --paired to keep it)"]
     except OSError as err:
         raise ReportError(f"{err.filename or folder}: cannot write ({err.strerror or err})") from None
     return Report(csv_table, notes, paths, pairs)

@@ -28,7 +28,7 @@ def test_closed_form_paths_are_the_simulators():
     env.reset(seed=5)
     still = torch.zeros(4, cfg.num_agents, dtype=torch.long)  # action 0: speed 0, nobody arrives or leaves
     active = ep.obs_active
-    for t in range(1, 201):
+    for t in range(1, cfg.max_steps):  # the last step resets the worlds (timeout), so up to max_steps - 1
         env.step(still)
         sim = env.obs_pos.double()
         assert torch.allclose(sim[active], paths[:, t][active], atol=1e-3), t
@@ -37,11 +37,13 @@ def test_closed_form_paths_are_the_simulators():
 def test_coverage_of_a_hand_placed_obstacle(monkeypatch: pytest.MonkeyPatch):
     cfg = load_env_config("sparse")
     real = goal_blocking.obstacle_paths(cfg, 0, 1)[0]
-    # One static obstacle 0.9 m from slot 0 (possibly, not certainly covered), everything else switched off.
+    # One static obstacle 0.9 m from slot 0 (possibly, not certainly covered); an inactive one right on slot 1
+    # (inactive slots must not count); everything else switched off and parked far from the slots.
     active = torch.zeros_like(real.obs_active)
     active[0, 0] = True
     obs_pos = torch.full_like(real.obs_pos, 100.0)
     obs_pos[0, 0] = real.goal_pos[0, 0] + torch.tensor([0.9, 0.0], dtype=obs_pos.dtype)
+    obs_pos[0, 1] = real.goal_pos[0, 1]
     ep = Episode(real.start_centroid, real.heading, real.offsets, real.start_pos, real.goal_pos, obs_pos,
                  torch.zeros_like(real.obs_vel), active)
     monkeypatch.setattr(goal_blocking, "spawn", lambda *a, **k: ep)
@@ -66,7 +68,16 @@ def test_results_rebuild_the_runs_own_world(tmp_path: Path, capsys: pytest.Captu
 
     (run / "results.json").write_text(json.dumps({"method": "x", "scenario": "dense", "seed": 0}))
     pd.DataFrame({"episode": [0, 1, 2], "cause": ["timeout", "success", "timeout"]}).to_csv(run / "episodes.csv")
+    seen = []
+    real = goal_blocking.covered_slots
+    monkeypatch.setattr(goal_blocking, "covered_slots", lambda cfg, *a: seen.append(cfg.num_dynamic) or real(cfg, *a))
     monkeypatch.setattr("sys.argv", ["goal_blocking.py", "--results", str(run)])
     goal_blocking.main()
     out = capsys.readouterr().out
+    assert seen == [3]  # the run's world, not dense's defaults
     assert "2 timeouts of 3" in out and out.count("covered at the limit") == 2
+
+    # A config the current code cannot build: one line, no traceback.
+    OmegaConf.save(OmegaConf.create({"env": {}, "scenario": {}}), run / ".hydra" / "config.yaml")
+    with pytest.raises(SystemExit, match="cannot rebuild its world"):
+        goal_blocking.run_env_config(run, "dense")

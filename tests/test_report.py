@@ -189,6 +189,11 @@ def test_paired_comparison_counts_the_discordant_episodes(tmp_path: Path, capsys
     # Rerun without --paired: results.md loses the section, so the old paired.csv must not stay behind.
     assert main([str(tmp_path)]) == 0
     assert "## Paired" not in (tmp_path / "results.md").read_text() and not (tmp_path / "paired.csv").exists()
+    assert "removed" in capsys.readouterr().err
+    # A paired.csv this tool did not write beside a results.md without the section stays.
+    (tmp_path / "paired.csv").write_text("mine\n")
+    assert main([str(tmp_path)]) == 0
+    assert (tmp_path / "paired.csv").read_text() == "mine\n"
 
 
 @pytest.mark.parametrize(("arg", "expected"), [
