@@ -46,11 +46,9 @@ def obstacle_paths(cfg: EnvConfig, seed: int, episodes: int) -> tuple[Episode, t
     return ep, fold(ep.obs_pos[:, None] + ep.obs_vel[:, None] * t[None, :, None, None], cfg.bound)[0]
 
 
-def covered_slots(scenario: str | EnvConfig, seed: int, episodes: int) -> tuple[dict[str, torch.Tensor], float]:
+def covered_slots(cfg: EnvConfig, seed: int, episodes: int) -> tuple[dict[str, torch.Tensor], float]:
     """Bool ``[episodes, max_steps + 1]`` per radius ("possibly", "certainly"): some goal slot covered at step
-    t; and dt. ``scenario``: a conf/scenario name or a built EnvConfig. Spawns and moves the obstacles once;
-    both radii threshold the same nearest gap."""
-    cfg = load_env_config(scenario) if isinstance(scenario, str) else scenario
+    t; and dt. Spawns and moves the obstacles once; both radii threshold the same nearest gap."""
     ep, pos = obstacle_paths(cfg, seed, episodes)
     gap = (pos[:, :, None] - ep.goal_pos[:, None, :, None]).norm(dim=-1)  # [E, T, N, M]
     nearest = gap.masked_fill(~ep.obs_active[:, None, None], torch.inf).flatten(2).amin(-1)  # [E, T]
@@ -100,7 +98,7 @@ def main() -> None:
     rows = []
     for scenario in args.scenarios.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
-            by_radius, dt = covered_slots(scenario, seed, args.episodes)
+            by_radius, dt = covered_slots(load_env_config(scenario), seed, args.episodes)
             tail, earliest = round(args.tail / dt), math.floor(args.earliest / dt)
             for how, covered in by_radius.items():
                 rows.append({"scenario": scenario, "seed": seed, "episodes": args.episodes, "covered": how,

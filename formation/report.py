@@ -380,20 +380,21 @@ def report(folder: Path | str, compare_to_paper: bool = False, pair: tuple[str, 
         pairs, pair_notes = paired(table, folder, *pair)
         notes = notes + pair_notes
     paths = {"md": folder / "results.md", "csv": folder / "results.csv", "png": folder / "success_rates.png"}
+    paired_csv = folder / "paired.csv"
     try:
         text = markdown(table, notes, compare_to_paper)
         if pairs is not None:
             text += "\n" + paired_markdown(pairs)
-            paths["paired"] = folder / "paired.csv"
-            pairs.to_csv(paths["paired"], index=False)
+            paths["paired"] = paired_csv
+            pairs.to_csv(paired_csv, index=False)
         old_md = paths["md"].read_text(encoding="utf-8") if paths["md"].is_file() else ""
         paths["md"].write_text(text, encoding="utf-8")
         csv_table.to_csv(paths["csv"], index=False)
         bar_chart(table, paths["png"], compare_to_paper)
-        stale = folder / "paired.csv"
-        if pairs is None and "## Paired" in old_md and stale.is_file():
-            stale.unlink()  # an earlier --paired run's table: the results.md written now has no such section
-            notes = notes + [f"removed {stale} (written by an earlier --paired run; rerun with --paired to keep it)"]
+        if pairs is None and "## Paired" in old_md and paired_csv.is_file():
+            paired_csv.unlink()  # an earlier --paired run's table: the results.md written now has no such section
+            notes = notes + [f"removed {paired_csv} (written by an earlier --paired run; rerun with --paired to keep "
+                             "it)"]
     except OSError as err:
         raise ReportError(f"{err.filename or folder}: cannot write ({err.strerror or err})") from None
     return Report(csv_table, notes, paths, pairs)
