@@ -488,10 +488,15 @@ def train(cfg: DictConfig) -> Path:
 
     writer = SummaryWriter(log_dir=str(out_dir), flush_secs=30)
     bc = tc.get("bc") or {}
-    frozen_until = 0
+    # A fine-tune's critic was fitted to another policy's returns: its first advantages would be noise that
+    # PPO turns into actor steps. Warm-up iterations fit the critic to the new policy first (counted from the
+    # run's iteration 0, so a resume inside the warm-up keeps the actor frozen for the rest of it).
+    frozen_until = int(_get(tc, "critic_warmup", 0) or 0)
+    if frozen_until < 0:
+        raise ConfigError(f"train.critic_warmup={frozen_until}: must be >= 0 iterations")
     if bc.get("enabled") and ckpt is None:
         t_bc = time.time()
-        frozen_until = _warm_start(st, bc, writer, save)
+        frozen_until = max(frozen_until, _warm_start(st, bc, writer, save))
         elapsed_before += time.time() - t_bc  # wall-clock figures include the warm start
         wall0 += time.time() - t_bc
     stop_flag = [False]

@@ -111,6 +111,22 @@ def test_init_from_starts_a_new_run_from_the_weights(tmp_path: Path) -> None:
                    f"train.resume={tmp_path / 'source' / 'last.pt'}"))
 
 
+def test_critic_warmup_keeps_the_initial_actor(tmp_path: Path) -> None:
+    source = load_checkpoint(train(_cfg(tmp_path / "source", "train.iterations=1")))
+    init = f"train.init_from={tmp_path / 'source' / 'last.pt'}"
+    warm = load_checkpoint(train(_cfg(tmp_path / "tuned", "train.iterations=2", "train.critic_warmup=2", init)))
+    assert warm["iteration"] == 2
+    for name, t in source["actor_state_dict"].items():
+        assert torch.equal(t, warm["actor_state_dict"][name]), name
+    assert any(not torch.equal(t, warm["critic_state_dict"][k]) for k, t in source["critic_state_dict"].items())
+    # resumed past the warm-up, PPO moves the actor again
+    moved = load_checkpoint(train(_cfg(tmp_path / "tuned", "train.iterations=3", "train.critic_warmup=2",
+                                       f"train.resume={tmp_path / 'tuned' / 'last.pt'}")))
+    assert any(not torch.equal(t, moved["actor_state_dict"][k]) for k, t in source["actor_state_dict"].items())
+    with pytest.raises(ConfigError, match="train.critic_warmup=-1"):
+        train(_cfg(tmp_path / "bad", "train.iterations=1", "train.critic_warmup=-1"))
+
+
 def test_network_mismatch_is_one_clear_line(tmp_path: Path) -> None:
     path = train(_cfg(tmp_path, "train.iterations=1"))
     with pytest.raises(CheckpointMismatchError) as err:

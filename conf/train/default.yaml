@@ -12,6 +12,7 @@ reward_scale: 0.01        # rewards are divided by 100 before PPO (SPEC 12: avoi
 save_interval: 5          # iterations between atomic writes of last.pt
 resume: null              # path of a checkpoint (last.pt) to continue a killed run in its folder
 init_from: null           # a checkpoint whose weights start a new run (fine-tuning; fresh optimiser and count)
+critic_warmup: 0          # first iterations update only the critic (for init_from: its critic knew another policy)
 out_dir: null             # null = the Hydra run folder
 progress: true            # tqdm bar (false: one summary line every log_every iterations)
 log_every: 10
