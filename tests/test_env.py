@@ -146,6 +146,19 @@ def test_out_of_bounds_penalty_per_agent_out(penalty):
     assert float(info["reward_terms"]["avoid"][0]) == pytest.approx(-env.cfg.reward.avoid_weight * 2 * penalty)
 
 
+def test_failure_penalty_once_per_episode():
+    """The option charges the episode's first failure once, however many agents left; not a later one."""
+    plain, charged = blank(), blank(failure_penalty=10.0, terminate_on_collision=False)
+    for env in (plain, charged):
+        place(env, [[9.45, 4.0], [9.45, 0.0], [8.0, -4.0]])  # far apart: no danger terms
+    cmd = still(plain)
+    cmd[0, :2] = torch.tensor([1.0, 0.0])
+    avoid = [float(env.step(cmd)[4]["reward_terms"]["avoid"][0]) for env in (plain, charged)]
+    assert avoid[0] == 0.0 and avoid[1] == pytest.approx(-50.0 * 10.0)
+    _, _, term, _, info = charged.step(cmd)  # still out, episode goes on: no second charge
+    assert not bool(term[0]) and float(info["reward_terms"]["avoid"][0]) == 0.0
+
+
 def test_goal_reaching_success_time_and_bonus_once():
     env = blank()
     goals = [[-4.5, 0.0], [-5.5, 1.0], [-5.5, -1.0]]

@@ -9,3 +9,6 @@ danger_c: 0.5
 goal_bonus: 5.0           # r_goal, once when all agents reach their slots
 out_of_bounds_penalty: 0.0  # beyond the paper (0 = SPEC 6): r_avoid also loses this per agent out of the field,
                             # so leaving is no cheaper than a collision (5.0 = r_collision makes the wall a body)
+failure_penalty: 0.0      # beyond the paper (0 = SPEC 6): r_avoid also loses this once, when the episode fails by
+                          # a collision or an exit. Ending an episode also ends its danger and formation penalties,
+                          # so without it a failure can cost less than enduring a crowd (docs/training.md, Session 10)

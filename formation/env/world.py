@@ -380,12 +380,15 @@ class FormationEnv(VectorEnv):
         all_at_goal = (goal_dist <= cfg.goal_tolerance).all(-1)
         failed = hit_agent | hit_dyn | hit_sta | oob
         success = all_at_goal & ~failed & ~collided
+        first_failure = failed & ~collided  # when training continues after a collision, charged once
         collided = collided | failed
 
         # Reward (SPEC 6): one shared team reward per step; agent pairs count once per ordered pair.
         r_avoid = -pair_penalty(gap, rw.collision_penalty, rw.danger_distance, rw.danger_b, rw.danger_c).sum((1, 2))
         if rw.out_of_bounds_penalty:
             r_avoid = r_avoid - rw.out_of_bounds_penalty * out_agent.sum(-1)
+        if rw.failure_penalty:
+            r_avoid = r_avoid - rw.failure_penalty * first_failure
         r_nav = (prev_goal_dist - goal_dist).sum(-1)
         r_goal = success.to(r_nav.dtype) * rw.goal_bonus
         f = formation_error(agent_pos, self.desired_laplacian)
