@@ -159,6 +159,20 @@ def test_failure_penalty_once_per_episode():
     assert not bool(term[0]) and float(info["reward_terms"]["avoid"][0]) == 0.0
 
 
+def test_wall_danger_treats_the_edge_as_a_body():
+    """0.3 m from the x edge (danger zone 0.5 m) the term is r_danger(0.3); in a corner both edges count."""
+    from formation.env.geometry import danger_penalty
+
+    def avoid(env):
+        place(env, [[9.2, 0.0], [9.2, 9.2], [0.0, -4.0]])  # agent 0 by one edge, agent 1 in a corner, 2 clear
+        return float(env.step(still(env))[4]["reward_terms"]["avoid"][0])
+
+    r = float(danger_penalty(torch.tensor(0.3), 0.5, 0.5, 0.5, 2.5))
+    assert r == pytest.approx(0.5 * (1 / math.expm1(0.6) - 1 / math.expm1(1.0)), rel=1e-5)
+    assert avoid(blank()) == 0.0
+    assert avoid(blank(wall_danger=2.0)) == pytest.approx(-50.0 * 2.0 * 3 * r, rel=1e-4)
+
+
 def test_goal_reaching_success_time_and_bonus_once():
     env = blank()
     goals = [[-4.5, 0.0], [-5.5, 1.0], [-5.5, -1.0]]

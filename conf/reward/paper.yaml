@@ -12,3 +12,5 @@ out_of_bounds_penalty: 0.0  # beyond the paper (0 = SPEC 6): r_avoid also loses 
 failure_penalty: 0.0      # beyond the paper (0 = SPEC 6): r_avoid also loses this once, when the episode fails by
                           # a collision or an exit. Ending an episode also ends its danger and formation penalties,
                           # so without it a failure can cost less than enduring a crowd (docs/training.md, Session 10)
+wall_danger: 0.0          # beyond the paper (0 = SPEC 6): weight of the danger term between each agent's centre and
+                          # the field's edge lines, as if the edge were a body (without it, ground by the edge is free)

@@ -43,6 +43,7 @@ class RewardConfig:
     goal_bonus: float
     out_of_bounds_penalty: float = 0.0  # per agent out of the field, in r_avoid's units (0: the paper)
     failure_penalty: float = 0.0  # once per episode, on its first collision or exit, in r_avoid's units (0: the paper)
+    wall_danger: float = 0.0  # weight of the danger term between each agent and the field's edge (0: the paper)
 
 
 @dataclass(frozen=True)

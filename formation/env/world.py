@@ -22,6 +22,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from formation.env.config import ConfigError, EnvConfig
 from formation.env.geometry import (
     clip_norm,
+    danger_penalty,
     distance,
     distance_error_from,
     formation_error,
@@ -387,6 +388,12 @@ class FormationEnv(VectorEnv):
         r_avoid = -pair_penalty(gap, rw.collision_penalty, rw.danger_distance, rw.danger_b, rw.danger_c).sum((1, 2))
         if rw.out_of_bounds_penalty:
             r_avoid = r_avoid - rw.out_of_bounds_penalty * out_agent.sum(-1)
+        if rw.wall_danger:
+            # the edge as a body for the danger term: the gap is the centre's distance to each nearer edge line
+            # (an exit itself is the out-of-bounds event); without it, open ground by the edge costs nothing
+            edge_gap = (cfg.bound - agent_pos.abs()).clamp_min(0.0)
+            wall = danger_penalty(edge_gap, rw.danger_distance, rw.danger_b, rw.danger_c, rw.collision_penalty / 2)
+            r_avoid = r_avoid - rw.wall_danger * wall.sum((1, 2))
         if rw.failure_penalty:
             r_avoid = r_avoid - rw.failure_penalty * first_failure
         r_nav = (prev_goal_dist - goal_dist).sum(-1)
