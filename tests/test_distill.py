@@ -94,6 +94,20 @@ def test_distill_run_writes_resumable_checkpoints(tmp_path: Path) -> None:
     assert [r["round"] for r in rows] == [0, 1, 2] and not (tmp_path / "ignored").exists()
 
 
+def test_the_teacher_may_be_other_weights_behind_the_masks(tmp_path: Path) -> None:
+    """distill.teacher_checkpoint: the masks of distill.teacher over another checkpoint's weights (e.g. one
+    trained with the masks); the student starts from those weights, and a resume must keep the same teacher."""
+    other = tmp_path / "other.pt"
+    ck = load_checkpoint(Path(CONF).parent / "formation/policies/shipped/ours.pt")
+    ck["actor_state_dict"] = {k: v * 0.5 for k, v in ck["actor_state_dict"].items()}  # a different policy
+    torch.save(ck, other)
+    path = distill(_cfg("distill.rounds=1", f"distill.teacher_checkpoint={other}"), tmp_path / "run")
+    meta = load_checkpoint(path)["distill"]
+    assert meta["teacher"] == "ours_shield" and meta["teacher_checkpoint"] == str(other)
+    with pytest.raises(ConfigError, match="was distilled from .*other.pt.*set distill.teacher_checkpoint"):
+        distill(_cfg(f"distill.resume={path}"), tmp_path / "ignored")
+
+
 def test_a_wider_student_grows_from_the_teachers_weights(tmp_path: Path) -> None:
     """distill.student_network=wide: the student is the teacher's policy grown into LSTM 128 / MLP 256 (the
     function is kept, test_policies), fitted and saved with its own sizes, loadable as any ours checkpoint."""

@@ -1,6 +1,7 @@
 # Self-distillation (formation/policies/distill.py): `python run.py mode=distill method=ours` fits the
 # unmasked actor to what distill.teacher decides behind its action masks (DAgger rounds).
 teacher: ours_shield     # conf/method/<teacher>.yaml: a learned method with edge_mask and/or shield
+teacher_checkpoint: null # null: the teacher method's own checkpoint; else the weights behind its masks
 init_from: null          # the student's first weights; null = the teacher's checkpoint
 student_network: null    # null: the first weights' network; a conf/network name (e.g. wide): grow them into
                          # its widths first (the same policy at the start, more units to fit with)

@@ -208,6 +208,8 @@ def _load_teacher(cfg: DictConfig, dc: dict, method: dict, env_cfg: Any) -> tupl
                                                            or teacher_cfg.method.get("shield")):
         raise ConfigError(f"distill.teacher={dc['teacher']}: the teacher must be a learned method with action masks "
                           "(edge_mask or shield), e.g. ours_shield")
+    if dc.get("teacher_checkpoint"):  # e.g. a policy trained with the masks (mode=train method=ours_shield)
+        teacher_cfg.eval.checkpoint = str(dc["teacher_checkpoint"])
     teacher = load_learned_policy(teacher_cfg, env_cfg)
     base = load_checkpoint(REPO_ROOT / teacher.checkpoint)  # absolute paths stay as they are
     if method.get("encoder") and method["encoder"] != base["network"]["encoder"]:
@@ -229,6 +231,9 @@ def _load_student(cfg: DictConfig, dc: dict, teacher: LearnedPolicy, base: dict)
     if resume and init["distill"]["teacher"] != teacher.name:
         raise ConfigError(f"distill.resume={resume} was distilled from {init['distill']['teacher']}, the config "
                           f"names distill.teacher={teacher.name}")
+    if resume and init["distill"].get("teacher_checkpoint", teacher.checkpoint) != teacher.checkpoint:
+        raise ConfigError(f"distill.resume={resume} was distilled from {init['distill']['teacher_checkpoint']}, the "
+                          f"config's teacher is {teacher.checkpoint} (set distill.teacher_checkpoint)")
     spec, grow = _student_spec(dc, cfg, init, base["network"], source or teacher.checkpoint)
     actor = build_actor(spec)
     state = init["actor_state_dict"]
