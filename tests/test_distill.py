@@ -106,6 +106,8 @@ def test_the_teacher_may_be_other_weights_behind_the_masks(tmp_path: Path) -> No
     assert meta["teacher"] == "ours_shield" and meta["teacher_checkpoint"] == str(other)
     with pytest.raises(ConfigError, match="was distilled from .*other.pt.*set distill.teacher_checkpoint"):
         distill(_cfg(f"distill.resume={path}"), tmp_path / "ignored")
+    distill(_cfg(f"distill.resume={path}", "distill.rounds=1", f"distill.teacher_checkpoint={other}"), tmp_path / "x")
+    assert load_checkpoint(path)["distill"]["round"] == 1  # the same teacher, given again: resumed
 
 
 def test_a_wider_student_grows_from_the_teachers_weights(tmp_path: Path) -> None:
@@ -178,7 +180,7 @@ def test_shipped_distilled_policy_avoids_where_the_shield_would_veto() -> None:
     with torch.no_grad():
         first = student.actor.logits(data["own"], data["entities"], data["entity_count"]).argmax(-1, keepdim=True)
     safe = float((data["target"].gather(1, first) > 0).float().mean())
-    assert safe > 0.7, safe  # 0.79 on these 310 rows (ours: 0, by definition of a bind row)
+    assert safe > 0.7, safe  # 0.92 on these 310 rows (session 9's file: 0.79; ours: 0, by definition of a bind row)
 
 
 def test_a_distilled_checkpoint_is_fine_tuned_not_resumed(tmp_path: Path) -> None:

@@ -119,6 +119,13 @@ def test_critic_warmup_keeps_the_initial_actor(tmp_path: Path) -> None:
     for name, t in source["actor_state_dict"].items():
         assert torch.equal(t, warm["actor_state_dict"][name]), name
     assert any(not torch.equal(t, warm["critic_state_dict"][k]) for k, t in source["critic_state_dict"].items())
+    # resumed inside the warm-up (the same override given again), the actor stays
+    short = load_checkpoint(train(_cfg(tmp_path / "short", "train.iterations=1", "train.critic_warmup=3", init)))
+    short = load_checkpoint(train(_cfg(tmp_path / "short", "train.iterations=2", "train.critic_warmup=3",
+                                       f"train.resume={tmp_path / 'short' / 'last.pt'}")))
+    assert short["iteration"] == 2
+    for name, t in source["actor_state_dict"].items():
+        assert torch.equal(t, short["actor_state_dict"][name]), name
     # resumed past the warm-up, PPO moves the actor again
     moved = load_checkpoint(train(_cfg(tmp_path / "tuned", "train.iterations=3", "train.critic_warmup=2",
                                        f"train.resume={tmp_path / 'tuned' / 'last.pt'}")))

@@ -391,9 +391,10 @@ class FormationEnv(VectorEnv):
         if rw.wall_danger:
             # the edge as a body for the danger term: the gap is the centre's distance to each nearer edge line
             # (an exit itself is the out-of-bounds event); without it, open ground by the edge costs nothing
-            edge_gap = (cfg.bound - agent_pos.abs()).clamp_min(0.0)
-            wall = danger_penalty(edge_gap, rw.danger_distance, rw.danger_b, rw.danger_c, rw.collision_penalty / 2)
-            r_avoid = r_avoid - rw.wall_danger * wall.sum((1, 2))
+            edge_gap = cfg.bound - agent_pos.abs()  # < 0 past the edge: danger_penalty gives 0 there
+            edge_danger = danger_penalty(edge_gap, rw.danger_distance, rw.danger_b, rw.danger_c,
+                                         rw.collision_penalty / 2)
+            r_avoid = r_avoid - rw.wall_danger * edge_danger.sum((1, 2))
         if rw.failure_penalty:
             r_avoid = r_avoid - rw.failure_penalty * first_failure
         r_nav = (prev_goal_dist - goal_dist).sum(-1)

@@ -231,7 +231,8 @@ def _load_student(cfg: DictConfig, dc: dict, teacher: LearnedPolicy, base: dict)
     if resume and init["distill"]["teacher"] != teacher.name:
         raise ConfigError(f"distill.resume={resume} was distilled from {init['distill']['teacher']}, the config "
                           f"names distill.teacher={teacher.name}")
-    if resume and init["distill"].get("teacher_checkpoint", teacher.checkpoint) != teacher.checkpoint:
+    saved_teacher = init["distill"].get("teacher_checkpoint", teacher.checkpoint) if resume else teacher.checkpoint
+    if (REPO_ROOT / saved_teacher).resolve() != (REPO_ROOT / teacher.checkpoint).resolve():
         raise ConfigError(f"distill.resume={resume} was distilled from {init['distill']['teacher_checkpoint']}, the "
                           f"config's teacher is {teacher.checkpoint} (set distill.teacher_checkpoint)")
     spec, grow = _student_spec(dc, cfg, init, base["network"], source or teacher.checkpoint)
