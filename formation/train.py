@@ -331,6 +331,8 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         raise ConfigError("train.init_from and train.resume are exclusive: resume continues a run, init_from "
                           "starts a new one from another run's weights")
     init = load_checkpoint(init_from) if init_from else None
+    if int(_get(tc, "critic_warmup", 0) or 0) < 0:
+        raise ConfigError(f"train.critic_warmup={tc['critic_warmup']}: must be >= 0 iterations")
 
     stages = _stages(tc, cfg.scenario)
     overrides: dict[str, Any] = {
@@ -492,8 +494,6 @@ def train(cfg: DictConfig) -> Path:
     # PPO turns into actor steps. Warm-up iterations fit the critic to the new policy first (counted from the
     # run's iteration 0, so a resume inside the warm-up keeps the actor frozen for the rest of it).
     frozen_until = int(_get(tc, "critic_warmup", 0) or 0)
-    if frozen_until < 0:
-        raise ConfigError(f"train.critic_warmup={frozen_until}: must be >= 0 iterations")
     if bc.get("enabled") and ckpt is None:
         t_bc = time.time()
         frozen_until = max(frozen_until, _warm_start(st, bc, writer, save))

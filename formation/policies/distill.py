@@ -228,13 +228,14 @@ def _load_student(cfg: DictConfig, dc: dict, teacher: LearnedPolicy, base: dict)
     if resume and "distill" not in init:
         raise ConfigError(f"distill.resume={resume}: not a distillation checkpoint (use distill.init_from to start "
                           "from its weights)")
-    if resume and init["distill"]["teacher"] != teacher.name:
-        raise ConfigError(f"distill.resume={resume} was distilled from {init['distill']['teacher']}, the config "
-                          f"names distill.teacher={teacher.name}")
-    saved_teacher = init["distill"].get("teacher_checkpoint", teacher.checkpoint) if resume else teacher.checkpoint
-    if (REPO_ROOT / saved_teacher).resolve() != (REPO_ROOT / teacher.checkpoint).resolve():
-        raise ConfigError(f"distill.resume={resume} was distilled from {init['distill']['teacher_checkpoint']}, the "
-                          f"config's teacher is {teacher.checkpoint} (set distill.teacher_checkpoint)")
+    if resume:  # the same teacher method, and the same weights behind its masks
+        if init["distill"]["teacher"] != teacher.name:
+            raise ConfigError(f"distill.resume={resume} was distilled from {init['distill']['teacher']}, the config "
+                              f"names distill.teacher={teacher.name}")
+        saved = init["distill"].get("teacher_checkpoint", teacher.checkpoint)
+        if (REPO_ROOT / saved).resolve() != (REPO_ROOT / teacher.checkpoint).resolve():
+            raise ConfigError(f"distill.resume={resume} was distilled from {saved}, the config's teacher is "
+                              f"{teacher.checkpoint} (set distill.teacher_checkpoint)")
     spec, grow = _student_spec(dc, cfg, init, base["network"], source or teacher.checkpoint)
     actor = build_actor(spec)
     state = init["actor_state_dict"]
