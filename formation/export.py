@@ -381,7 +381,8 @@ def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
             "shield_horizon": float(OmegaConf.select(cfg, "method.shield_horizon",
                                                      default=CollisionShield.DEFAULT_HORIZON)),
             "shield_margin": float(OmegaConf.select(cfg, "method.shield_margin",
-                                                    default=CollisionShield.DEFAULT_MARGIN))}
+                                                    default=CollisionShield.DEFAULT_MARGIN)),
+            "shield_moving_horizon": OmegaConf.select(cfg, "method.shield_moving_horizon", default=None)}
     paths = export_actor(actor, out_dir, k, meta)
     chk = json.loads(paths.meta.read_text())["check"]
     src = "random initialisation" if info["random_init"] else info["checkpoint"]

@@ -145,8 +145,9 @@ class FormationRuntime:
     to policy.json's ``env`` block, then to the env defaults. ``half_length``/``half_width`` are the
     chassis' H and W (formation.robot defaults). ``yaw_gain`` (1/s, default 0 as in the simulator)
     adds omega = -yaw_gain * (heading - yaw_ref) to hold the chassis' heading against drift.
-    ``edge_mask``/``shield`` (and their settings, ``agent_radius``/``obstacle_radius`` for the shield's contact
-    distances) override what policy.json says; with the shield, pass the obstacles' velocities.
+    ``edge_mask``/``shield`` (and their settings, ``shield_moving_horizon`` included; ``agent_radius``/
+    ``obstacle_radius`` for the shield's contact distances) override what policy.json says; with the shield,
+    pass the obstacles' velocities.
     """
 
     def __init__(
@@ -175,6 +176,7 @@ class FormationRuntime:
         shield: bool | None = None,
         shield_horizon: float | None = None,
         shield_margin: float | None = None,
+        shield_moving_horizon: float | None = None,
         agent_radius: float | None = None,
         obstacle_radius: float | None = None,
     ) -> None:
@@ -229,7 +231,8 @@ class FormationRuntime:
             self._shield = CollisionShield.from_radii(
                 self.action_table, *radii,
                 float(setting("shield_horizon", shield_horizon, CollisionShield.DEFAULT_HORIZON)),
-                float(setting("shield_margin", shield_margin, CollisionShield.DEFAULT_MARGIN)))
+                float(setting("shield_margin", shield_margin, CollisionShield.DEFAULT_MARGIN)),
+                setting("shield_moving_horizon", shield_moving_horizon, None))
 
     def set_offsets(self, offsets: ArrayLike) -> None:
         """New formation offsets ``[N, 2]`` (world axes), e.g. for a new mission with another heading."""

@@ -110,6 +110,28 @@ def test_the_teacher_may_be_other_weights_behind_the_masks(tmp_path: Path) -> No
     assert load_checkpoint(path)["distill"]["round"] == 1  # the same teacher, given again: resumed
 
 
+def test_the_teachers_method_settings_may_be_changed_for_distillation(tmp_path: Path) -> None:
+    """distill.teacher_method: settings of the teacher's method (here the shield's moving-obstacle horizon) for
+    the teacher only; stored with the run, and a resume must give the same; unknown keys fail in one line."""
+    from omegaconf import OmegaConf
+
+    from formation.policies.distill import _load_teacher
+
+    cfg = _cfg("+distill.teacher_method.shield_moving_horizon=1.0", "distill.rounds=1")
+    dc = OmegaConf.to_container(cfg.distill)
+    method = OmegaConf.to_container(cfg.method)
+    teacher, _, _ = _load_teacher(cfg, dc, method, load_env_config("dense"))
+    assert teacher.shield.moving_horizon == 1.0 and teacher.shield.horizon == 0.5
+    plain, _, _ = _load_teacher(_cfg(), OmegaConf.to_container(_cfg().distill), method, load_env_config("dense"))
+    assert plain.shield.moving_horizon is None
+    path = distill(cfg, tmp_path / "run")
+    assert load_checkpoint(path)["distill"]["settings"]["teacher_method"] == {"shield_moving_horizon": 1.0}
+    with pytest.raises(ConfigError, match="was distilled with distill.teacher_method=.*shield_moving_horizon"):
+        distill(_cfg(f"distill.resume={path}"), tmp_path / "ignored")
+    with pytest.raises(ConfigError, match="distill.teacher_method.horizon: not a setting of method ours_shield"):
+        distill(_cfg("+distill.teacher_method.horizon=1.0"), tmp_path / "bad")
+
+
 def test_a_wider_student_grows_from_the_teachers_weights(tmp_path: Path) -> None:
     """distill.student_network=wide: the student is the teacher's policy grown into LSTM 128 / MLP 256 (the
     function is kept, test_policies), fitted and saved with its own sizes, loadable as any ours checkpoint."""

@@ -438,6 +438,57 @@ def test_collision_shield_known_answers() -> None:
         CollisionShield(table, 1.0, 1.0, margin=-0.5)
 
 
+def test_moving_horizon_looks_further_at_moving_obstacles_only() -> None:
+    """shield_moving_horizon: moves unsafe within it against a dynamic obstacle go first, unless that leaves
+    nothing; agents and static bodies keep the short horizon. Hand-computed, then against a time grid."""
+    import pytest
+
+    from formation.env.config import action_table
+    from formation.env.masks import CollisionShield
+
+    table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8)
+    short = CollisionShield(table, agent_contact=1.0, obstacle_contact=1.0, horizon=0.5, margin=0.1)
+    tiered = CollisionShield(table, agent_contact=1.0, obstacle_contact=1.0, horizon=0.5, margin=0.1,
+                             moving_horizon=1.0)
+    # 2.3 m east, coming west at 1 m/s; moving east at v the gap is 0.8 - 0.5 v after 0.5 s (always safe),
+    # 0.3 - v after 1 s: unsafe (< 0.1) from 0.25 m/s on
+    ent = torch.tensor([[[2.3, 0.0, -1.0, 0.0]]])
+    east = [0, 8, 16, 24, 32]
+    assert not short.unavailable(ent, torch.tensor([[2]]))[0].any()
+    assert tiered.unavailable(ent, torch.tensor([[2]]))[0][east].tolist() == [False, True, True, True, True]
+    assert tiered.clearance(ent, torch.tensor([[2]]), 1.0)[0, 0].item() == pytest.approx(0.3)  # standing
+    # the same body as an agent: the short horizon only
+    assert torch.equal(tiered.unavailable(ent, torch.tensor([[1]])), short.unavailable(ent, torch.tensor([[1]])))
+    # closing in from all sides at 2 m: every move unsafe within 1 s, standing still safe within 0.5 s, so the
+    # short rule decides
+    ring = torch.stack([torch.tensor([2.0 * math.cos(a), 2.0 * math.sin(a), -math.cos(a), -math.sin(a)])
+                        for a in torch.arange(8) * math.pi / 4 + 0.1]).unsqueeze(0)
+    kinds = torch.full((1, 8), 2)
+    assert (tiered.clearance(ring, kinds, 1.0) < 0.1).all() and not short.unavailable(ring, kinds)[0, 0]
+    assert torch.equal(tiered.unavailable(ring, kinds), short.unavailable(ring, kinds))
+    # brute force: dynamic bodies over [0, 1] s, the others over [0, 0.5] s
+    gen = torch.Generator().manual_seed(4)
+    ent = torch.cat([torch.rand(200, 6, 2, generator=gen) * 6 - 3, torch.rand(200, 6, 2, generator=gen) * 2 - 1], -1)
+    kind = torch.randint(0, 5, (200, 6), generator=gen)
+    t = torch.linspace(0, 1.0, 4001).view(-1, 1, 1, 1, 1)
+    rel = ent[None, :, None, :, :2] + (ent[None, :, None, :, 2:] - table.float()[None, None, :, None]) * t
+    gap = rel.norm(dim=-1) - 1.0  # [T, 200, 40, 6]
+    within = (t.view(-1, 1, 1, 1) <= torch.where(kind == 2, 1.0, 0.5).unsqueeze(1)[None] + 1e-9)
+    gap = torch.where(within, gap, torch.inf).amin(0)
+    body = ((kind >= 1) & (kind <= 3)).unsqueeze(1)
+    want = torch.where(body, gap, torch.inf).amin(-1)
+    got = tiered.clearance(ent, kind, 1.0)
+    assert torch.allclose(torch.where(want.isinf(), 0, got - want), torch.zeros(()), atol=1e-4)
+    assert torch.equal(got.isinf(), want.isinf())
+    with pytest.raises(ValueError, match="shield_moving_horizon=0.2: must be >= shield_horizon=0.5"):
+        CollisionShield(table, 1.0, 1.0, horizon=0.5, moving_horizon=0.2)
+    from formation import load_env_config
+    from formation.policies.learned import masks_for_method
+
+    method = {"name": "ours_shield", "edge_mask": True, "shield": True, "shield_moving_horizon": 1.0}
+    assert masks_for_method(method, load_env_config("dense"))[1].moving_horizon == 1.0
+
+
 def test_shielded_policy_picks_a_safe_move_whenever_there_is_one() -> None:
     """ours_shield's policy: every row keeps the actor's choice unless it is unsafe, and then takes its best
     safe move (greedy) or samples among the safe ones; rows with nothing near act exactly as before."""

@@ -171,3 +171,14 @@ def test_shield_runtime_equals_shielded_policy(exported: tuple[Path, LearnedPoli
             still = rt.act_team(**{k: v for k, v in _world(env, b).items() if k != "obstacle_velocities"})
         blind += [c.action for c in still] != want[b].tolist()
     assert blind >= 1
+    # the moving-obstacle horizon (shield_moving_horizon) is applied by the runtime as by the policy; later in
+    # the episodes, where obstacles have closed in
+    env = _stepped_env("dense", num_envs=64, seed=9, steps=40, max_entities=K)
+    obs = env._observe()
+    far = LearnedPolicy(policy.actor, edge_mask=edge, shield=CollisionShield.for_env(env.cfg, moving_horizon=1.0))
+    want_far = far.act(obs)
+    assert (want_far != shielded.act(obs)).sum() >= 1
+    rt_far = FormationRuntime(model, env.offsets[0], index=0, edge_mask=True, shield=True, shield_moving_horizon=1.0)
+    for b in range(env.num_envs):
+        rt_far.set_offsets(env.offsets[b])
+        assert [c.action for c in rt_far.act_team(**_world(env, b))] == want_far[b].tolist()

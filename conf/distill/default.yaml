@@ -2,6 +2,8 @@
 # unmasked actor to what distill.teacher decides behind its action masks (DAgger rounds).
 teacher: ours_shield     # conf/method/<teacher>.yaml: a learned method with edge_mask and/or shield
 teacher_checkpoint: null # null: the teacher method's own checkpoint; else the weights behind its masks
+teacher_method: {}       # settings of the teacher method changed for distillation only, e.g.
+                         # +distill.teacher_method.shield_moving_horizon=1.0 (a resume must give the same)
 init_from: null          # the student's first weights; null = the teacher's checkpoint
 student_network: null    # null: the first weights' network; a conf/network name (e.g. wide): grow them into
                          # its widths first (the same policy at the start, more units to fit with)

@@ -9,3 +9,4 @@ edge_margin: 0.2
 shield: true
 shield_horizon: 0.5
 shield_margin: 0.1
+shield_moving_horizon: null

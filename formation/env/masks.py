@@ -73,42 +73,62 @@ class CollisionShield:
     leave every row something, as the edge mask does). The closest approach includes t = 0, so an agent already
     inside the margin of a body finds every move that does not close in tied at the present gap: the shield
     then stops it from closing in further but does not tell it which way is out.
+
+    ``moving_horizon`` (off by default) looks further ahead at moving obstacles only: a move is first removed
+    if it would come within the margin of a dynamic obstacle during the next ``moving_horizon`` seconds (or of
+    anything during ``horizon``); only when that would leave nothing does the ``horizon`` rule above decide.
+    Every collision that the 0.5 s shield let through was preceded by steps on which every move was already
+    unsafe: an obstacle aimed at the agent is cornering it before the short horizon sees it. Static bodies
+    and agents keep the short horizon, since an agent can always stop short of them.
     """
 
     DEFAULT_HORIZON = 0.5  # s: chosen on validation episodes (docs/evaluation.md "Collision shield")
     DEFAULT_MARGIN = 0.1  # m
 
     def __init__(self, action_table: torch.Tensor, agent_contact: float, obstacle_contact: float,
-                 horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN) -> None:
+                 horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN,
+                 moving_horizon: float | None = None) -> None:
         if not horizon > 0:
             raise ValueError(f"shield_horizon={horizon}: must be > 0 (seconds looked ahead)")
         if not margin >= 0:
             raise ValueError(f"shield_margin={margin}: must be >= 0 (metres kept free before contact)")
+        if moving_horizon is not None and not moving_horizon >= horizon:
+            raise ValueError(f"shield_moving_horizon={moving_horizon}: must be >= shield_horizon={horizon} (or null: "
+                             "off)")
         self.action_table = action_table.float()
         self.agent_contact, self.obstacle_contact = float(agent_contact), float(obstacle_contact)
         self.horizon, self.margin = float(horizon), float(margin)
+        self.moving_horizon = None if moving_horizon is None else float(moving_horizon)
 
     @classmethod
     def from_radii(cls, action_table: torch.Tensor, agent_radius: float, obstacle_radius: float,
-                   horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN) -> CollisionShield:
+                   horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN,
+                   moving_horizon: float | None = None) -> CollisionShield:
         """Contact distances from the body radii: two agents touch at 2 r_agent, an agent and an obstacle
         at r_agent + r_obstacle (the env's collision rule)."""
-        return cls(action_table, 2 * agent_radius, agent_radius + obstacle_radius, horizon, margin)
+        return cls(action_table, 2 * agent_radius, agent_radius + obstacle_radius, horizon, margin, moving_horizon)
 
     @classmethod
-    def for_env(cls, env_cfg: Any, horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN) -> CollisionShield:
+    def for_env(cls, env_cfg: Any, horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN,
+                moving_horizon: float | None = None) -> CollisionShield:
         """The shield for an environment config's action table and body radii."""
-        return cls.from_radii(env_cfg.action_table(), env_cfg.agent_radius, env_cfg.obstacle_radius, horizon, margin)
+        return cls.from_radii(env_cfg.action_table(), env_cfg.agent_radius, env_cfg.obstacle_radius, horizon, margin,
+                              moving_horizon)
 
-    def clearance(self, entities: torch.Tensor, kind: torch.Tensor) -> torch.Tensor:
+    def clearance(self, entities: torch.Tensor, kind: torch.Tensor,
+                  moving_horizon: float | None = None) -> torch.Tensor:
         """``[M, A]``: the smallest gap to contact (m) over the horizon and the sensed agents and obstacles
-        (+inf where there is none); entities ``[M, K, 4]`` (relative position, velocity; world axes)."""
+        (+inf where there is none); entities ``[M, K, 4]`` (relative position, velocity; world axes). With
+        ``moving_horizon``, dynamic obstacles are looked at over that horizon instead."""
         v = self.action_table.to(entities.device)
         if entities.shape[1] == 0:  # nothing sensed (K = 0)
             return torch.full((entities.shape[0], v.shape[0]), torch.inf, device=entities.device)
         p = entities[..., :2].float().unsqueeze(1)  # [M, 1, K, 2]
         w = entities[..., 2:4].float().unsqueeze(1) - v.view(1, -1, 1, 2)  # [M, A, K, 2] motion relative to the move
-        t = (-(p * w).sum(-1) / (w * w).sum(-1).clamp_min(1e-12)).clamp(0.0, self.horizon)
+        horizon: float | torch.Tensor = self.horizon
+        if moving_horizon is not None:
+            horizon = torch.where(kind == ENTITY_DYNAMIC, moving_horizon, self.horizon).unsqueeze(1).float()
+        t = (-(p * w).sum(-1) / (w * w).sum(-1).clamp_min(1e-12)).clamp_min(0.0).clamp(max=horizon)
         gap = (p + w * t.unsqueeze(-1)).norm(dim=-1)
         contact = torch.where(kind == ENTITY_AGENT, self.agent_contact, self.obstacle_contact).unsqueeze(1)
         body = ((kind == ENTITY_AGENT) | (kind == ENTITY_DYNAMIC) | (kind == ENTITY_STATIC)).unsqueeze(1)
@@ -117,14 +137,19 @@ class CollisionShield:
     def unavailable(self, entities: torch.Tensor, kind: torch.Tensor, also: torch.Tensor | None = None) -> torch.Tensor:
         """Bool ``[M, A]`` over world action indices: the unsafe moves, together with ``also`` (e.g. the edge
         mask's). A row where nothing would be left keeps the moves of ``also``'s complement with the largest
-        clearance."""
+        clearance. With ``moving_horizon``, the moves unsafe over it are removed first where that leaves
+        something."""
         clear = self.clearance(entities, kind)
         bad = clear < self.margin
         if also is not None:
             bad = bad | also
             clear = clear.masked_fill(also, -torch.inf)
         best = clear >= clear.amax(-1, keepdim=True)
-        return torch.where(bad.all(-1, keepdim=True), ~best, bad)
+        short = torch.where(bad.all(-1, keepdim=True), ~best, bad)
+        if self.moving_horizon is None:
+            return short
+        far = (self.clearance(entities, kind, self.moving_horizon) < self.margin) | bad  # a longer look only adds
+        return torch.where(far.all(-1, keepdim=True), short, far)
 
 
 def unavailable_moves(entities: torch.Tensor, kind: torch.Tensor, edge: EdgeMask | None = None,

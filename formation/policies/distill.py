@@ -210,6 +210,11 @@ def _load_teacher(cfg: DictConfig, dc: dict, method: dict, env_cfg: Any) -> tupl
                           "(edge_mask or shield), e.g. ours_shield")
     if dc.get("teacher_checkpoint"):  # e.g. a policy trained with the masks (mode=train method=ours_shield)
         teacher_cfg.eval.checkpoint = str(dc["teacher_checkpoint"])
+    for key, value in (dc.get("teacher_method") or {}).items():  # e.g. the shield's settings
+        if key not in teacher_cfg.method or key in ("name", "kind"):
+            raise ConfigError(f"distill.teacher_method.{key}: not a setting of method {dc['teacher']} "
+                              f"(it has {', '.join(k for k in teacher_cfg.method if k not in ('name', 'kind'))})")
+        teacher_cfg.method[key] = value
     teacher = load_learned_policy(teacher_cfg, env_cfg)
     base = load_checkpoint(REPO_ROOT / teacher.checkpoint)  # absolute paths stay as they are
     if method.get("encoder") and method["encoder"] != base["network"]["encoder"]:
@@ -236,6 +241,10 @@ def _load_student(cfg: DictConfig, dc: dict, teacher: LearnedPolicy, base: dict)
         if (REPO_ROOT / saved).resolve() != (REPO_ROOT / teacher.checkpoint).resolve():
             raise ConfigError(f"distill.resume={resume} was distilled from {saved}, the config's teacher is "
                               f"{teacher.checkpoint} (set distill.teacher_checkpoint)")
+        was, now = init["distill"].get("settings", {}).get("teacher_method") or {}, dc.get("teacher_method") or {}
+        if was != now:
+            raise ConfigError(f"distill.resume={resume} was distilled with distill.teacher_method={was}, the config "
+                              f"gives {now}")
     spec, grow = _student_spec(dc, cfg, init, base["network"], source or teacher.checkpoint)
     actor = build_actor(spec)
     state = init["actor_state_dict"]
