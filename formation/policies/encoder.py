@@ -13,6 +13,8 @@ Entities arrive right-padded and sorted FAR TO NEAR (docs/CONTRACTS.md): row ``m
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 import torch.nn as nn
 
@@ -59,6 +61,30 @@ class _EntityFeatures(nn.Module):
         return x * self.scale
 
 
+_BF16_LSTM: dict[str, bool] = {}
+
+
+def bf16_lstm_supported(device_type: str) -> bool:
+    """Whether ``nn.LSTM`` runs under bf16 autocast on this device (probed once, forward and backward).
+
+    On CPUs without AVX-512 (e.g. AVX2-only AMD EPYC), oneDNN cannot build its bf16 LSTM primitive and raises
+    "could not create a primitive descriptor"; the encoder then runs the LSTM in fp32 instead."""
+    if device_type not in _BF16_LSTM:
+        with torch.inference_mode(False), torch.enable_grad():  # the probe needs autograd, even inside evaluation
+            lstm = nn.LSTM(2, 2, batch_first=True).to(device_type)
+            try:
+                with torch.autocast(device_type=device_type, dtype=torch.bfloat16):
+                    out, _ = lstm(torch.zeros(1, 1, 2, device=device_type))
+                out.float().sum().backward()
+                _BF16_LSTM[device_type] = True
+            except RuntimeError:
+                _BF16_LSTM[device_type] = False
+                warnings.warn(f"bf16 autocast of the LSTM is not supported on this {device_type} (oneDNN needs "
+                              "AVX-512 for it): network.bf16 is ignored, the LSTM runs in fp32 (slower, as accurate)",
+                              stacklevel=3)
+    return _BF16_LSTM[device_type]
+
+
 class LSTMEncoder(nn.Module):
     """LSTM over the far-to-near entity sequence; returns the state after the nearest entity."""
 
@@ -90,7 +116,8 @@ class LSTMEncoder(nn.Module):
                 return entities.new_zeros(m, self.out_dim)
             entities = entities[:, :kmax]
         x = self.features(entities, own_velocity)
-        with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+        bf16 = self.bf16 and bf16_lstm_supported(x.device.type)
+        with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16, enabled=bf16):
             out, _ = self.lstm(x)
         out = out.float()
         idx = (count - 1).clamp(min=0, max=out.shape[1] - 1)
