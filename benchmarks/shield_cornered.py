@@ -3,7 +3,9 @@
 A cornered agent is one whose collision shield (formation/env/masks.py, at the method's horizon and margin;
 the default shield for an unshielded method) finds every one of the 40 moves within the margin of contact:
 the shield then keeps the least bad moves, and a collision may follow. For each collision the script reports
-how many decisions before the end the colliding world last had a cornered agent. Validation episodes only.
+how many decisions before the end the colliding world last had a cornered agent (any of its agents), and as
+the base rate the share of all decisions with a cornered agent that close before them. Cornered is judged at
+the short horizon, also for a method with ``shield_moving_horizon``. Validation episodes only.
 
     python benchmarks/shield_cornered.py [--seed 1000] [--episodes 300] [--window 10] \\
         [method=ours_shield eval.checkpoint=formation/policies/shipped/ours_distill.pt ...]
@@ -43,12 +45,16 @@ def cornered_before_collisions(overrides: list[str], seed: int = 1000, episodes:
     obs, _ = env.reset(seed=seed, options={"episode_ids": torch.arange(num)})
     since = torch.full((num,), 10**6)  # decisions since a world last had a cornered agent
     outcome: dict[int, tuple[str, int]] = {}
+    steps = near_steps = 0  # the base rate: world-decisions with a cornered agent within the last `window`
     with torch.inference_mode():
         while len(outcome) < episodes:
             _, ent, _ = agent_rows(obs)
             clear = shield.clearance(ent, obs["entity_kind"].reshape(ent.shape[0], -1))
             cornered = (clear < shield.margin).all(-1).view(num, -1).any(-1)
             since = torch.where(cornered, 0, since + 1)
+            counted = env.episode_id < episodes
+            steps += int(counted.sum())
+            near_steps += int((counted & (since < window)).sum())
             ids = env.episode_id.clone()
             obs, _, _, _, info = env.step(policy.act(obs))
             if info["done"].any():
@@ -61,7 +67,8 @@ def cornered_before_collisions(overrides: list[str], seed: int = 1000, episodes:
                 policy.reset(info["done"])
     hits = [s for c, s in outcome.values() if c.startswith("collision")]
     return {"method": policy.name, "episodes": episodes, "success": sum(c == "success" for c, _ in outcome.values()),
-            "collisions": len(hits), "cornered_before": sum(s < window for s in hits)}
+            "collisions": len(hits), "cornered_before": sum(s < window for s in hits),
+            "base_rate": near_steps / max(steps, 1)}
 
 
 def main() -> None:
@@ -75,7 +82,7 @@ def main() -> None:
     r = cornered_before_collisions(args.overrides, args.seed, args.episodes, args.window)
     print(f"{r['method']} dense seed {args.seed}: {r['success']} of {r['episodes']} succeed, {r['collisions']} "
           f"collide; {r['cornered_before']} of the {r['collisions']} collisions had a cornered agent within the last "
-          f"{args.window} decisions")
+          f"{args.window} decisions (of all decisions, {100 * r['base_rate']:.1f} % had one that close)")
 
 
 if __name__ == "__main__":

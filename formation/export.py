@@ -370,6 +370,10 @@ def env_meta(env_cfg: EnvConfig) -> dict[str, Any]:
     }
 
 
+def _optional_float(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
 def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
     """``mode=export``: the method's actor to ONNX + TorchScript + JSON in ``out_dir``, checked."""
     actor, info = load_actor(cfg, env_cfg)
@@ -382,7 +386,8 @@ def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
                                                      default=CollisionShield.DEFAULT_HORIZON)),
             "shield_margin": float(OmegaConf.select(cfg, "method.shield_margin",
                                                     default=CollisionShield.DEFAULT_MARGIN)),
-            "shield_moving_horizon": OmegaConf.select(cfg, "method.shield_moving_horizon", default=None)}
+            "shield_moving_horizon": _optional_float(OmegaConf.select(cfg, "method.shield_moving_horizon",
+                                                                      default=None))}
     paths = export_actor(actor, out_dir, k, meta)
     chk = json.loads(paths.meta.read_text())["check"]
     src = "random initialisation" if info["random_init"] else info["checkpoint"]

@@ -42,6 +42,7 @@ import torch
 from formation.env.config import action_table
 from formation.env.masks import CollisionShield, EdgeMask, unavailable_moves
 from formation.env.observation import Sensing, observe
+from formation.env.world import ENTITY_DYNAMIC, ENTITY_STATIC
 from formation.robot import DEFAULT_CONFIG, wheel_speeds
 
 ArrayLike = Sequence[float] | Sequence[Sequence[float]] | np.ndarray | torch.Tensor
@@ -80,7 +81,7 @@ class Observation:
     own: torch.Tensor
     entities: torch.Tensor
     entity_count: torch.Tensor
-    entity_kind: torch.Tensor  # [R, K] 0 pad, 1 agent, 2 obstacle, 4 wall (the env's codes; no static/dynamic split)
+    entity_kind: torch.Tensor  # [R, K] 0 pad, 1 agent, 2 moving / 3 static obstacle, 4 wall (the env's codes)
 
 
 def formation_offsets(canonical: ArrayLike, heading: float) -> np.ndarray:
@@ -226,6 +227,7 @@ class FormationRuntime:
         self.shield = bool(setting("shield", shield, False))
         self._shield = None
         self._warned_still = False
+        self._warned_static = False
         if self.shield:  # contact distances from the body radii of policy.json's env
             radii = float(pick("agent_radius", agent_radius)), float(pick("obstacle_radius", obstacle_radius))
             self._shield = CollisionShield.from_radii(
@@ -248,9 +250,13 @@ class FormationRuntime:
         obstacle_positions: ArrayLike | None = None,
         obstacle_velocities: ArrayLike | None = None,
         rows: Sequence[int] | None = None,
+        obstacle_static: ArrayLike | None = None,
     ) -> Observation:
         """Observations of robots ``rows`` (all by default) from the team's ``[N, 2]`` positions and
         velocities, their goals (``[N, 2]`` or ``[len(rows), 2]``) and the obstacles' ``[M, 2]``.
+        ``obstacle_static`` (bool ``[M]``) marks the obstacles that never move; it matters only to a shield
+        with ``shield_moving_horizon``, which looks further at the others (without it every obstacle counts
+        as moving).
 
         The environment's observation function for one world (b = 1), noise off.
         """
@@ -277,7 +283,17 @@ class FormationRuntime:
         gp = gp.unsqueeze(0)
 
         m = op.shape[1]
+        static = torch.zeros(m, dtype=torch.bool) if obstacle_static is None else \
+            torch.as_tensor(np.asarray(obstacle_static), dtype=torch.bool).reshape(-1)
+        if static.shape[0] != m:
+            raise ValueError(f"obstacle_static has {static.shape[0]} entries for {m} obstacles")
+        if (obstacle_static is None and m and self._shield is not None and self._shield.moving_horizon is not None
+                and not self._warned_static):
+            warnings.warn("FormationRuntime: shield_moving_horizon is on but no obstacle_static was given; every "
+                          "obstacle is looked at as a moving one", stacklevel=2)
+            self._warned_static = True
         kinds = torch.tensor([1] * n + [2] * m + [4] * (4 if self.sense_walls else 0))
+        kinds[n:n + m] = torch.where(static, ENTITY_STATIC, ENTITY_DYNAMIC)
         sensing = Sensing(self.sensing_radius, K, self.sense_walls, self.bound, self.consensus_gain, self.max_speed)
         obs = observe(ap, av, gp, self.offsets.unsqueeze(0), op, ov, kinds, sensing)
         own, ent, count, kind = obs["own"], obs["entities"], obs["entity_count"], obs["entity_kind"]
@@ -292,11 +308,12 @@ class FormationRuntime:
         partner_velocities: ArrayLike,
         obstacle_positions: ArrayLike | None = None,
         obstacle_velocities: ArrayLike | None = None,
+        obstacle_static: ArrayLike | None = None,
     ) -> Observation:
         """This robot's observation (a batch of one)."""
         pos, vel = self._team(position, velocity, partner_positions, partner_velocities)
         return self.observe_team(pos, vel, _t(goal, (2,)).view(1, 2), obstacle_positions, obstacle_velocities,
-                                 rows=[self.index])
+                                 rows=[self.index], obstacle_static=obstacle_static)
 
     def _team(self, position: ArrayLike, velocity: ArrayLike, partner_positions: ArrayLike,
               partner_velocities: ArrayLike) -> tuple[torch.Tensor, torch.Tensor]:
@@ -341,10 +358,11 @@ class FormationRuntime:
         obstacle_positions: ArrayLike | None = None,
         obstacle_velocities: ArrayLike | None = None,
         heading: float = 0.0,
+        obstacle_static: ArrayLike | None = None,
     ) -> Command:
         """One decision for this robot from raw world positions and velocities (``heading``: its yaw, rad)."""
         obs = self.observe(position, velocity, goal, partner_positions, partner_velocities,
-                           obstacle_positions, obstacle_velocities)
+                           obstacle_positions, obstacle_velocities, obstacle_static)
         return self.decide(obs, heading)[0]
 
     def act_team(
@@ -355,7 +373,9 @@ class FormationRuntime:
         obstacle_positions: ArrayLike | None = None,
         obstacle_velocities: ArrayLike | None = None,
         headings: ArrayLike | float = 0.0,
+        obstacle_static: ArrayLike | None = None,
     ) -> list[Command]:
         """Decisions for all N robots in one batched policy call (a central computer driving the team)."""
-        obs = self.observe_team(team_positions, team_velocities, goals, obstacle_positions, obstacle_velocities)
+        obs = self.observe_team(team_positions, team_velocities, goals, obstacle_positions, obstacle_velocities,
+                                obstacle_static=obstacle_static)
         return self.decide(obs, headings)

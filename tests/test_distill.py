@@ -130,6 +130,12 @@ def test_the_teachers_method_settings_may_be_changed_for_distillation(tmp_path: 
         distill(_cfg(f"distill.resume={path}"), tmp_path / "ignored")
     with pytest.raises(ConfigError, match="distill.teacher_method.horizon: not a setting of method ours_shield"):
         distill(_cfg("+distill.teacher_method.horizon=1.0"), tmp_path / "bad")
+    with pytest.raises(ConfigError, match="distill.teacher_method=5: a mapping"):
+        distill(_cfg("distill.teacher_method=5"), tmp_path / "bad")
+    with pytest.raises(ConfigError, match="shield_moving_horizon=0.2: must be >= shield_horizon"):
+        distill(_cfg("+distill.teacher_method.shield_moving_horizon=0.2"), tmp_path / "bad")
+    with pytest.raises(ConfigError, match="the teacher must be a learned method with action masks"):
+        distill(_cfg("+distill.teacher_method.shield=false", "+distill.teacher_method.edge_mask=false"), tmp_path / "b")
 
 
 def test_a_wider_student_grows_from_the_teachers_weights(tmp_path: Path) -> None:

@@ -143,7 +143,7 @@ def test_masked_export_carries_the_masks_to_the_runtime(tmp_path: Path, method: 
         assert small._shield.agent_contact == pytest.approx(2 * arena_env.agent_radius)
         assert small._shield.agent_contact < rt._shield.agent_contact
         assert small._shield.obstacle_contact == pytest.approx(arena_env.agent_radius + arena_env.obstacle_radius)
-        assert rt._shield.moving_horizon is None  # off unless the method sets it
+        assert meta["shield_moving_horizon"] is None and rt._shield.moving_horizon is None  # off unless set
         looking = FormationRuntime(export(_cfg(method, "method.shield_moving_horizon=1.0"), env_cfg,
                                           tmp_path / "moving").onnx, offsets)
         assert looking._shield.moving_horizon == 1.0 and looking._shield.horizon == rt._shield.horizon

@@ -106,6 +106,25 @@ def test_lstm_encoder_padding_invariance() -> None:
     assert (enc(ent, count) - base).abs().max() < 0.05
 
 
+def test_bf16_falls_back_to_fp32_where_the_cpu_cannot_run_it(monkeypatch) -> None:
+    """network.bf16 on a CPU whose oneDNN has no bf16 LSTM (AVX2-only): the encoder runs in fp32, the same
+    numbers as with bf16 off, instead of failing with "could not create a primitive descriptor"."""
+    from formation.policies import encoder as encoder_module
+
+    gen = torch.Generator().manual_seed(5)
+    torch.manual_seed(5)
+    enc = LSTMEncoder(hidden_size=16)
+    ent, count = _entities(30, 6, gen)
+    base = enc(ent, count)
+    monkeypatch.setitem(encoder_module._BF16_LSTM, "cpu", False)
+    enc.bf16 = True
+    assert torch.equal(enc(ent, count), base)
+    monkeypatch.delitem(encoder_module._BF16_LSTM, "cpu")
+    with torch.inference_mode():  # the probe itself needs autograd; it must work inside evaluation too
+        supported = encoder_module.bf16_lstm_supported("cpu")
+    assert (enc(ent, count) - base).abs().max() < (0.05 if supported else 1e-9)
+
+
 def test_nearest_encoder() -> None:
     gen = torch.Generator().manual_seed(2)
     ent, count = _entities(20, 5, gen)
@@ -457,6 +476,13 @@ def test_moving_horizon_looks_further_at_moving_obstacles_only() -> None:
     assert not short.unavailable(ent, torch.tensor([[2]]))[0].any()
     assert tiered.unavailable(ent, torch.tensor([[2]]))[0][east].tolist() == [False, True, True, True, True]
     assert tiered.clearance(ent, torch.tensor([[2]]), 1.0)[0, 0].item() == pytest.approx(0.3)  # standing
+    # where the other mask leaves only moves the longer look removes, the short rule decides among them
+    also = torch.ones(1, 40, dtype=torch.bool)
+    also[0, east[1:]] = False
+    got = tiered.unavailable(ent, torch.tensor([[2]]), also=also)
+    assert torch.equal(got, short.unavailable(ent, torch.tensor([[2]]), also=also)) and not got[0, east[1:]].any()
+    # nothing sensed (K = 0): nothing removed
+    assert not tiered.unavailable(torch.zeros(2, 0, 4), torch.zeros(2, 0, dtype=torch.long)).any()
     # the same body as an agent: the short horizon only
     assert torch.equal(tiered.unavailable(ent, torch.tensor([[1]])), short.unavailable(ent, torch.tensor([[1]])))
     # closing in from all sides at 2 m: every move unsafe within 1 s, standing still safe within 0.5 s, so the

@@ -42,7 +42,8 @@ def _stepped_env(scenario: str, num_envs: int, seed: int, steps: int, **override
 def _world(env: FormationEnv, b: int) -> dict[str, torch.Tensor]:
     active = env.obs_active[b]
     return {"team_positions": env.agent_pos[b], "team_velocities": env.agent_vel[b], "goals": env.goal_pos[b],
-            "obstacle_positions": env.obs_pos[b][active], "obstacle_velocities": env.obs_vel[b][active]}
+            "obstacle_positions": env.obs_pos[b][active], "obstacle_velocities": env.obs_vel[b][active],
+            "obstacle_static": env.obs_static[b][active]}
 
 
 @pytest.fixture(scope="module")
@@ -68,9 +69,11 @@ def test_observation_equals_env(exported: tuple[Path, LearnedPolicy], scenario: 
         assert torch.equal(team.own, obs["own"][b])
         assert torch.equal(team.entity_count, obs["entity_count"][b])
         assert torch.equal(team.entities, obs["entities"][b])
+        assert torch.equal(team.entity_kind, obs["entity_kind"][b])  # static obstacles marked as such
+        blind = rt.observe_team(**{k: v for k, v in _world(env, b).items() if k != "obstacle_static"})
         kind = obs["entity_kind"][b].clone()
-        kind[kind == 3] = 2  # the runtime does not tell static from dynamic obstacles
-        assert torch.equal(team.entity_kind, kind)
+        kind[kind == 3] = 2  # without obstacle_static every obstacle counts as moving; nothing else changes
+        assert torch.equal(blind.entity_kind, kind) and torch.equal(blind.entities, team.entities)
         # one robot's view from its own state, its partners (in formation order) and the obstacles
         for i in range(env.num_agents):
             rt.index = i
@@ -78,8 +81,9 @@ def test_observation_equals_env(exported: tuple[Path, LearnedPolicy], scenario: 
             others = [j for j in range(env.num_agents) if j != i]
             one = rt.observe(w["team_positions"][i], w["team_velocities"][i], w["goals"][i],
                              w["team_positions"][others], w["team_velocities"][others],
-                             w["obstacle_positions"], w["obstacle_velocities"])
+                             w["obstacle_positions"], w["obstacle_velocities"], w["obstacle_static"])
             assert torch.equal(one.own[0], obs["own"][b, i])
+            assert torch.equal(one.entity_kind[0], obs["entity_kind"][b, i])
             assert torch.equal(one.entities[0], obs["entities"][b, i])
             assert int(one.entity_count[0]) == int(obs["entity_count"][b, i])
 
@@ -152,7 +156,7 @@ def test_edge_mask_runtime_equals_masked_policy(exported: tuple[Path, LearnedPol
 def test_shield_runtime_equals_shielded_policy(exported: tuple[Path, LearnedPolicy]) -> None:
     """FormationRuntime with the edge mask and the collision shield (an ours_shield export) decides as
     LearnedPolicy with both, robot by robot, in dense worlds where the shield changes some decisions."""
-    from formation.env.masks import CollisionShield, EdgeMask
+    from formation.env.masks import CollisionShield, EdgeMask, unavailable_moves
 
     model, policy = exported
     env = _stepped_env("dense", num_envs=32, seed=9, steps=25, max_entities=K)
@@ -182,3 +186,11 @@ def test_shield_runtime_equals_shielded_policy(exported: tuple[Path, LearnedPoli
     for b in range(env.num_envs):
         rt_far.set_offsets(env.offsets[b])
         assert [c.action for c in rt_far.act_team(**_world(env, b))] == want_far[b].tolist()
+        # the masks themselves, not only the decisions: the same moves removed as in the env
+        team = rt_far.observe_team(**{k: v for k, v in _world(env, b).items()})
+        assert torch.equal(unavailable_moves(team.entities, team.entity_kind, rt_far._edge, rt_far._shield),
+                           unavailable_moves(obs["entities"][b], obs["entity_kind"][b], edge, far.shield))
+    # without obstacle_static, every obstacle is looked at as moving: it warns once
+    world = {k: v for k, v in _world(env, 0).items() if k != "obstacle_static"}
+    with pytest.warns(UserWarning, match="obstacle_static"):
+        rt_far.act_team(**world)

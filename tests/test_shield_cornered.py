@@ -8,7 +8,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_shield_cornered_counts_the_evaluators_episodes():
+def test_shield_cornered_counts_the_evaluators_episodes() -> None:
     """benchmarks/shield_cornered.py plays the same episodes as formation.evaluate (same successes and
     collisions), and a collision can only count as cornered if it is one."""
     from hydra import compose, initialize_config_dir

@@ -77,9 +77,10 @@ class CollisionShield:
     ``moving_horizon`` (off by default) looks further ahead at moving obstacles only: a move is first removed
     if it would come within the margin of a dynamic obstacle during the next ``moving_horizon`` seconds (or of
     anything during ``horizon``); only when that would leave nothing does the ``horizon`` rule above decide.
-    Every collision that the 0.5 s shield let through was preceded by steps on which every move was already
-    unsafe: an obstacle aimed at the agent is cornering it before the short horizon sees it. Static bodies
-    and agents keep the short horizon, since an agent can always stop short of them.
+    On dense validation episodes, every collision that the 0.5 s shield let through came within 10 decisions of
+    a step on which an agent of that world had no safe move left (benchmarks/shield_cornered.py): an aimed
+    obstacle corners the agent before the short horizon sees it. Static bodies and agents keep the short
+    horizon, since an agent can always stop short of them.
     """
 
     DEFAULT_HORIZON = 0.5  # s: chosen on validation episodes (docs/evaluation.md "Collision shield")

@@ -204,18 +204,28 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
 def _load_teacher(cfg: DictConfig, dc: dict, method: dict, env_cfg: Any) -> tuple[LearnedPolicy, Any, dict]:
     """The masked teacher, the env config with its K entity slots, and its checkpoint."""
     teacher_cfg = _compose(cfg, "method", str(dc["teacher"]), "distill.teacher")
+    changes = dc.get("teacher_method")
+    changes = {} if changes is None else changes
+    if not isinstance(changes, dict):
+        raise ConfigError(f"distill.teacher_method={changes!r}: a mapping of the teacher method's settings, e.g. "
+                          "+distill.teacher_method.shield_moving_horizon=1.0")
+    for key, value in changes.items():  # e.g. the shield's settings; applied before the teacher is checked
+        if key not in teacher_cfg.method or key in ("name", "kind"):
+            raise ConfigError(f"distill.teacher_method.{key}: not a setting of method {dc['teacher']} "
+                              f"(it has {', '.join(k for k in teacher_cfg.method if k not in ('name', 'kind'))})")
+        teacher_cfg.method[key] = value
     if teacher_cfg.method.get("kind") != "learned" or not (teacher_cfg.method.get("edge_mask")
                                                            or teacher_cfg.method.get("shield")):
         raise ConfigError(f"distill.teacher={dc['teacher']}: the teacher must be a learned method with action masks "
                           "(edge_mask or shield), e.g. ours_shield")
     if dc.get("teacher_checkpoint"):  # e.g. a policy trained with the masks (mode=train method=ours_shield)
         teacher_cfg.eval.checkpoint = str(dc["teacher_checkpoint"])
-    for key, value in (dc.get("teacher_method") or {}).items():  # e.g. the shield's settings
-        if key not in teacher_cfg.method or key in ("name", "kind"):
-            raise ConfigError(f"distill.teacher_method.{key}: not a setting of method {dc['teacher']} "
-                              f"(it has {', '.join(k for k in teacher_cfg.method if k not in ('name', 'kind'))})")
-        teacher_cfg.method[key] = value
-    teacher = load_learned_policy(teacher_cfg, env_cfg)
+    try:
+        teacher = load_learned_policy(teacher_cfg, env_cfg)
+    except (TypeError, ValueError) as err:
+        if not changes:
+            raise
+        raise ConfigError(f"distill.teacher_method={changes}: {err}") from None
     base = load_checkpoint(REPO_ROOT / teacher.checkpoint)  # absolute paths stay as they are
     if method.get("encoder") and method["encoder"] != base["network"]["encoder"]:
         raise ConfigError(f"method={method['name']} has the {method['encoder']} encoder, distill.teacher="
