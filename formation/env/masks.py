@@ -121,35 +121,45 @@ class CollisionShield:
         """``[M, A]``: the smallest gap to contact (m) over the horizon and the sensed agents and obstacles
         (+inf where there is none); entities ``[M, K, 4]`` (relative position, velocity; world axes). With
         ``moving_horizon``, dynamic obstacles are looked at over that horizon instead."""
+        return self._clearances(entities, kind, (moving_horizon,))[0]
+
+    def _clearances(self, entities: torch.Tensor, kind: torch.Tensor,
+                    moving_horizons: tuple[float | None, ...]) -> list[torch.Tensor]:
+        """:meth:`clearance` for each moving-obstacle horizon, sharing the closest-approach times."""
         v = self.action_table.to(entities.device)
         if entities.shape[1] == 0:  # nothing sensed (K = 0)
-            return torch.full((entities.shape[0], v.shape[0]), torch.inf, device=entities.device)
+            return [torch.full((entities.shape[0], v.shape[0]), torch.inf, device=entities.device)
+                    for _ in moving_horizons]
         p = entities[..., :2].float().unsqueeze(1)  # [M, 1, K, 2]
         w = entities[..., 2:4].float().unsqueeze(1) - v.view(1, -1, 1, 2)  # [M, A, K, 2] motion relative to the move
-        horizon: float | torch.Tensor = self.horizon
-        if moving_horizon is not None:
-            horizon = torch.where(kind == ENTITY_DYNAMIC, moving_horizon, self.horizon).unsqueeze(1).float()
-        t = (-(p * w).sum(-1) / (w * w).sum(-1).clamp_min(1e-12)).clamp_min(0.0).clamp(max=horizon)
-        gap = (p + w * t.unsqueeze(-1)).norm(dim=-1)
+        t_free = (-(p * w).sum(-1) / (w * w).sum(-1).clamp_min(1e-12)).clamp_min(0.0)  # unbounded closest approach
         contact = torch.where(kind == ENTITY_AGENT, self.agent_contact, self.obstacle_contact).unsqueeze(1)
         body = ((kind == ENTITY_AGENT) | (kind == ENTITY_DYNAMIC) | (kind == ENTITY_STATIC)).unsqueeze(1)
-        return torch.where(body, gap - contact, torch.inf).amin(-1)
+        out = []
+        for moving in moving_horizons:
+            horizon: float | torch.Tensor = self.horizon
+            if moving is not None:
+                horizon = torch.where(kind == ENTITY_DYNAMIC, moving, self.horizon).unsqueeze(1).float()
+            gap = (p + w * t_free.clamp(max=horizon).unsqueeze(-1)).norm(dim=-1)
+            out.append(torch.where(body, gap - contact, torch.inf).amin(-1))
+        return out
 
     def unavailable(self, entities: torch.Tensor, kind: torch.Tensor, also: torch.Tensor | None = None) -> torch.Tensor:
         """Bool ``[M, A]`` over world action indices: the unsafe moves, together with ``also`` (e.g. the edge
         mask's). A row where nothing would be left keeps the moves of ``also``'s complement with the largest
         clearance. With ``moving_horizon``, the moves unsafe over it are removed first where that leaves
         something."""
-        clear = self.clearance(entities, kind)
+        moving = () if self.moving_horizon is None else (self.moving_horizon,)
+        clear, *far_clear = self._clearances(entities, kind, (None, *moving))
         bad = clear < self.margin
         if also is not None:
             bad = bad | also
             clear = clear.masked_fill(also, -torch.inf)
         best = clear >= clear.amax(-1, keepdim=True)
         short = torch.where(bad.all(-1, keepdim=True), ~best, bad)
-        if self.moving_horizon is None:
+        if not far_clear:
             return short
-        far = (self.clearance(entities, kind, self.moving_horizon) < self.margin) | bad  # a longer look only adds
+        far = (far_clear[0] < self.margin) | bad  # a longer look only adds
         return torch.where(far.all(-1, keepdim=True), short, far)
 
 
