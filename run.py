@@ -16,6 +16,24 @@ from omegaconf import DictConfig
 from formation.env import ConfigError, build_env_config
 
 
+def _label(cfg: DictConfig) -> str:
+    """The name results.json and the report tables give this run: eval.label, or the method's name."""
+    label = cfg.eval.get("label")
+    if label is None:
+        return str(cfg.method.name)
+    if not isinstance(label, str) or not label.strip() or "," in label or "/" in label:
+        raise ConfigError(f"eval.label={label!r}: give a non-empty name without ',' or '/' "
+                          "(report --paired takes two labels separated by a comma)")
+    return label.strip()
+
+
+def _overrides() -> list[str]:
+    try:
+        return list(HydraConfig.get().overrides.task)
+    except ValueError:  # not under Hydra
+        return []
+
+
 def _run(cfg: DictConfig) -> None:
     torch.set_num_threads(int(cfg.threads))
     out_dir = Path(HydraConfig.get().runtime.output_dir)
@@ -24,6 +42,7 @@ def _run(cfg: DictConfig) -> None:
         from formation.evaluate import evaluate, write_results
         from formation.methods import env_for_method, make_method
 
+        label = _label(cfg)  # a bad label fails before the episodes are played
         policy = make_method(cfg, env_cfg)
         env_cfg = env_for_method(policy, env_cfg)
         live = None
@@ -38,8 +57,9 @@ def _run(cfg: DictConfig) -> None:
         finally:
             if live is not None:
                 live.close()
-        s = write_results(result, out_dir, cfg.method.name, cfg.scenario.name, int(cfg.eval.seed), env_cfg,
-                          figure=bool(cfg.eval.figure), checkpoint=getattr(policy, "checkpoint", None))
+        s = write_results(result, out_dir, label, cfg.scenario.name, int(cfg.eval.seed), env_cfg,
+                          figure=bool(cfg.eval.figure), checkpoint=getattr(policy, "checkpoint", None),
+                          extra={"base_method": str(cfg.method.name), "overrides": _overrides()})
         lo, hi = s["success_ci95"]
         t = "-" if s["mean_time_s"] is None else f"{s['mean_time_s']:.1f} s"
         print(f"{s['method']} on {s['scenario']} ({s['episodes']} episodes, seed {s['seed']}): "

@@ -180,14 +180,19 @@ def validation_score(policy: Policy, env_cfg: EnvConfig, episodes: int, seed: in
 
 
 def write_results(result: EvalResult, out_dir: Path, method: str, scenario: str, seed: int, cfg: EnvConfig,
-                  figure: bool = True, checkpoint: str | None = None) -> dict[str, Any]:
-    """results.json, episodes.csv, episodes/*.npz and trajectory.png into out_dir; returns the summary."""
+                  figure: bool = True, checkpoint: str | None = None,
+                  extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """results.json, episodes.csv, episodes/*.npz and trajectory.png into out_dir; returns the summary.
+
+    ``method`` is the run's name in the tables (run.py passes eval.label when given); ``extra`` is
+    provenance stored as given (run.py: the method config's own name and the command-line overrides)."""
     from dashboards.recording import write_recording
 
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summarize(result.episodes, method, scenario, seed) | {"wall_time_s": round(result.wall_time_s, 3)}
     if checkpoint:
         summary["checkpoint"] = checkpoint
+    summary |= extra or {}
     (out_dir / "results.json").write_text(json.dumps(summary, indent=2))
     result.episodes.to_csv(out_dir / "episodes.csv")
     rec_dir = out_dir / "episodes"

@@ -453,6 +453,11 @@ def train(cfg: DictConfig) -> Path:
         alg._raw_actor.load_state_dict(actor_state)
         alg._raw_critic.load_state_dict(st["init"]["critic_state_dict"])
         print(f"initialised from {tc['init_from']} (its iteration {int(st['init']['iteration'])})")
+    anchor_kl, anchor_state = _anchor(st)
+    if anchor_state is not None:
+        reference = copy.deepcopy(alg._raw_actor)
+        reference.load_state_dict(anchor_state)
+        alg.set_anchor(reference, anchor_kl)
 
     meta = {
         "method": str(method.get("name", "learned")),
@@ -483,6 +488,7 @@ def train(cfg: DictConfig) -> Path:
                 "seed": tc["seed"],
                 "stages": [list(x) for x in stages],
                 "command": " ".join(sys.argv),
+                **({"anchor_kl": anchor_kl, "anchor_actor_state_dict": anchor_state} if anchor_state else {}),
             },
         )
 
@@ -541,6 +547,35 @@ def train(cfg: DictConfig) -> Path:
         path = save(runner.current_learning_iteration, "last.pt")
     print(f"checkpoint: {path} (iteration {runner.current_learning_iteration})")
     return path
+
+
+def _anchor(st: dict[str, Any]) -> tuple[float, dict[str, torch.Tensor] | None]:
+    """The KL anchor's coefficient and reference actor weights (None when off), checked in one line each."""
+    tc, ckpt, resume = st["tc"], st["ckpt"], st["resume"]
+    raw = _get(tc, "anchor_kl", 0.0)
+    try:
+        coef = float(raw)
+    except (TypeError, ValueError):
+        coef = math.nan
+    if not (math.isfinite(coef) and coef >= 0):
+        raise ConfigError(f"train.anchor_kl={raw}: must be a number >= 0 (0 = no anchor)")
+    saved = float(ckpt.get("anchor_kl", 0.0)) if ckpt is not None else None
+    if saved is not None and saved != coef:
+        raise ConfigError(f"checkpoint {resume} was trained with train.anchor_kl={saved:g}, the config gives "
+                          f"{coef:g}: pass train.anchor_kl={saved:g} to resume it")
+    if coef == 0:
+        return 0.0, None
+    if ckpt is not None:  # the run's own reference, whatever anchor_checkpoint says now
+        return coef, ckpt["anchor_actor_state_dict"]
+    path = tc.get("anchor_checkpoint")
+    if path:
+        anchor = load_checkpoint(path)
+        check_network(anchor, st["spec"], path)
+        return coef, anchor["actor_state_dict"]
+    if st["init"] is None:
+        raise ConfigError(f"train.anchor_kl={coef:g} needs a policy to stay near: give train.init_from or "
+                          "train.anchor_checkpoint")
+    return coef, copy.deepcopy(st["runner"].alg._raw_actor.state_dict())  # init_from's actor, as loaded
 
 
 def _warm_start(st: dict[str, Any], bc: dict[str, Any], writer: Any, save: Callable[[int, str], Path]) -> int:

@@ -7,6 +7,7 @@ import json
 import math
 import os
 import runpy
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -229,18 +230,24 @@ def test_module_entry_point_exit_code(tmp_path: Path, capsys: pytest.CaptureFixt
     assert out.out == "" and out.err.startswith(f"error: {bad}: not valid JSON (") and out.err.count("\n") == 1
 
 
+COMMON = ["eval.episodes=5", "eval.record=1", "eval.num_envs=5"]
+
+
 @pytest.fixture(scope="module")
 def multiruns(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Two real multiruns, started together: submitit's local executor (the cluster code path without a
     cluster) and the basic launcher driven by the Table II sweep file (joblib: docs/evaluation.md)."""
     base = tmp_path_factory.mktemp("multirun")
-    common = ["eval.episodes=5", "eval.record=1", "eval.num_envs=5"]
+    common = COMMON
     runs = {
         "submitit": ["run.py", "-m", "method=straight", "scenario=sparse,empty", *common,
                      "hydra/launcher=submitit_local", f"hydra.sweep.dir={base / 'submitit'}"],
         # The sweep file's methods are overridden by the command line: straight on sparse, medium, dense.
         "table2": ["run.py", "-m", "+sweep=table2", "method=straight", *common, "eval.figure=false",
                    f"hydra.sweep.dir={base / 'table2'}"],
+        # one plain run under its own label: a variant of a method, named apart for report --paired
+        "labelled": ["run.py", "method=straight", "scenario=sparse", *common, "eval.figure=false",
+                     "eval.label=straight_again", f"hydra.run.dir={base / 'labelled'}"],
     }
     env = os.environ | {"PYTHONWARNINGS": "ignore"}
     procs = {k: subprocess.Popen([sys.executable, *a], cwd=ROOT, env=env, stdout=subprocess.PIPE,
@@ -279,6 +286,32 @@ def test_sweep_file_multirun_then_report(multiruns: dict[str, Path]):
     a = json.loads((folder / "0_straight_sparse" / "results.json").read_text())
     b = json.loads((multiruns["submitit"] / "0_straight_sparse" / "results.json").read_text())
     a.pop("wall_time_s"), b.pop("wall_time_s")
-    assert a == b
+    # each run's own overrides (Hydra's task overrides of the job: the sweep's values, launcher settings not)
+    assert a.pop("overrides") == ["method=straight", "scenario=sparse", "+sweep=table2", *COMMON,
+                                  "eval.figure=False"]
+    assert b.pop("overrides") == ["method=straight", "scenario=sparse", *COMMON]
+    assert a == b and a["base_method"] == "straight"
     assert (folder / "0_straight_sparse" / "episodes.csv").read_bytes() == (
         multiruns["submitit"] / "0_straight_sparse" / "episodes.csv").read_bytes()
+
+
+def test_labelled_run_pairs_with_its_method(multiruns: dict[str, Path], tmp_path: Path) -> None:
+    rec = json.loads((multiruns["labelled"] / "results.json").read_text())
+    assert rec["method"] == "straight_again" and rec["base_method"] == "straight"
+    assert "eval.label=straight_again" in rec["overrides"]
+    both = tmp_path / "both"
+    shutil.copytree(multiruns["table2"] / "0_straight_sparse", both / "a")
+    shutil.copytree(multiruns["labelled"], both / "b")
+    rep = report(both, pair=("straight", "straight_again"))
+    assert set(rep.table["method"]) == {"straight", "straight_again"} and not rep.notes
+    row = rep.paired.iloc[0]
+    assert (row["episodes"], row["only_a"], row["only_b"], row["p_value"]) == (5, 0, 0, 1.0)
+
+
+@pytest.mark.parametrize("label", ["a,b", "x/y", "  "])
+def test_bad_eval_label_is_one_line(label: str) -> None:
+    proc = subprocess.run([sys.executable, "run.py", "method=straight", "scenario=empty", "eval.episodes=1",
+                           f"eval.label='{label}'", "hydra.run.dir=/tmp/formation_bad_label"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "eval.label=" in proc.stdout + proc.stderr and "Traceback" not in proc.stdout + proc.stderr

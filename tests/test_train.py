@@ -134,6 +134,42 @@ def test_critic_warmup_keeps_the_initial_actor(tmp_path: Path) -> None:
         train(_cfg(tmp_path / "bad", "train.iterations=1", "train.critic_warmup=-1"))
 
 
+def test_kl_anchor_keeps_a_fine_tune_near_its_start(tmp_path: Path) -> None:
+    train(_cfg(tmp_path / "source", "train.iterations=1"))
+    init = f"train.init_from={tmp_path / 'source' / 'last.pt'}"
+    fast = "train.ppo.learning_rate=3e-3"  # big steps, so that drift shows within three iterations
+    # a vanishing coefficient only measures KL(start || actor); a large one must hold it down
+    for name, coef in (("free", "1e-9"), ("held", "10")):
+        torch.manual_seed(0)
+        train(_cfg(tmp_path / name, "train.iterations=3", init, fast, f"train.anchor_kl={coef}"))
+    free, held = _metrics(tmp_path / "free"), _metrics(tmp_path / "held")
+    assert free[0]["Loss/anchor_kl"] < free[-1]["Loss/anchor_kl"]  # drift grows from the reference itself
+    assert free[-1]["Loss/anchor_kl"] > 0.01, free[-1]["Loss/anchor_kl"]
+    assert held[-1]["Loss/anchor_kl"] < 0.5 * free[-1]["Loss/anchor_kl"], (held[-1], free[-1])
+    assert "Loss/symmetry" not in held[-1]
+    # the checkpoint carries the reference: a resume anchors to the same weights, with the same coefficient
+    saved = load_checkpoint(tmp_path / "held" / "last.pt")
+    source = load_checkpoint(tmp_path / "source" / "last.pt")
+    assert saved["anchor_kl"] == 10.0
+    for k, t in source["actor_state_dict"].items():
+        assert torch.equal(t, saved["anchor_actor_state_dict"][k]), k
+    resumed = load_checkpoint(train(_cfg(tmp_path / "held", "train.iterations=4", "train.anchor_kl=10",
+                                         f"train.resume={tmp_path / 'held' / 'last.pt'}")))
+    assert resumed["iteration"] == 4
+    for k, t in source["actor_state_dict"].items():
+        assert torch.equal(t, resumed["anchor_actor_state_dict"][k]), k
+    with pytest.raises(ConfigError, match=r"trained with train.anchor_kl=10, the config gives 0"):
+        train(_cfg(tmp_path / "held", "train.iterations=5", f"train.resume={tmp_path / 'held' / 'last.pt'}"))
+    with pytest.raises(ConfigError, match="train.anchor_kl=-1"):
+        train(_cfg(tmp_path / "bad", "train.anchor_kl=-1", init))
+    with pytest.raises(ConfigError, match="needs a policy to stay near"):
+        train(_cfg(tmp_path / "bad", "train.anchor_kl=1"))
+    # an explicit anchor checkpoint from another network is refused in one line
+    with pytest.raises(CheckpointMismatchError, match="encoder_hidden=32"):
+        train(_cfg(tmp_path / "bad", "train.anchor_kl=1", "network.encoder_hidden=16",
+                   f"train.anchor_checkpoint={tmp_path / 'source' / 'last.pt'}"))
+
+
 def test_network_mismatch_is_one_clear_line(tmp_path: Path) -> None:
     path = train(_cfg(tmp_path, "train.iterations=1"))
     with pytest.raises(CheckpointMismatchError) as err:

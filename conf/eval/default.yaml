@@ -6,3 +6,5 @@ record: 5            # episodes 0..record-1 are saved as .npz recordings for the
 figure: true         # trajectory PNG of the first recorded episode
 greedy: true         # learned policies act by argmax
 checkpoint: null     # a learned method's checkpoint; null = the shipped policy
+label: null          # the run's name in results.json and report tables (null = method.name); name variants
+                     # of one method apart, e.g. eval.label=ours_shield_h1, to compare them with report --paired

@@ -13,6 +13,8 @@ save_interval: 5          # iterations between atomic writes of last.pt
 resume: null              # path of a checkpoint (last.pt) to continue a killed run in its folder
 init_from: null           # a checkpoint whose weights start a new run (fine-tuning; fresh optimiser and count)
 critic_warmup: 0          # first iterations update only the critic (for init_from: its critic knew another policy)
+anchor_kl: 0.0            # > 0: PPO's loss gains this x KL(anchor || actor), keeping a fine-tune near its start
+anchor_checkpoint: null   # the anchor policy's weights; null = train.init_from's (a resume keeps its own)
 out_dir: null             # null = the Hydra run folder
 progress: true            # tqdm bar (false: one summary line every log_every iterations)
 log_every: 10
