@@ -331,8 +331,14 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         raise ConfigError("train.init_from and train.resume are exclusive: resume continues a run, init_from "
                           "starts a new one from another run's weights")
     init = load_checkpoint(init_from) if init_from else None
-    if int(_get(tc, "critic_warmup", 0) or 0) < 0:
+    warmup = int(_get(tc, "critic_warmup", 0) or 0)
+    if warmup < 0:
         raise ConfigError(f"train.critic_warmup={tc['critic_warmup']}: must be >= 0 iterations")
+    if ckpt is not None and "critic_warmup" in ckpt and int(ckpt["critic_warmup"]) != warmup:
+        # the warm-up counts from the run's iteration 0: another value would freeze or free the actor mid-run
+        raise ConfigError(f"checkpoint {resume} was trained with train.critic_warmup={int(ckpt['critic_warmup'])}, "
+                          f"the config gives {warmup}: pass train.critic_warmup={int(ckpt['critic_warmup'])} to "
+                          "resume it")
 
     stages = _stages(tc, cfg.scenario)
     overrides: dict[str, Any] = {
@@ -488,6 +494,7 @@ def train(cfg: DictConfig) -> Path:
                 "seed": tc["seed"],
                 "stages": [list(x) for x in stages],
                 "command": " ".join(sys.argv),
+                "critic_warmup": int(_get(tc, "critic_warmup", 0) or 0),
                 **({"anchor_kl": anchor_kl, "anchor_actor_state_dict": anchor_state} if anchor_state else {}),
             },
         )

@@ -132,6 +132,9 @@ def test_critic_warmup_keeps_the_initial_actor(tmp_path: Path) -> None:
     assert any(not torch.equal(t, moved["actor_state_dict"][k]) for k, t in source["actor_state_dict"].items())
     with pytest.raises(ConfigError, match="train.critic_warmup=-1"):
         train(_cfg(tmp_path / "bad", "train.iterations=1", "train.critic_warmup=-1"))
+    # the checkpoint keeps the warm-up: a resume that forgets it is refused in one line
+    with pytest.raises(ConfigError, match="trained with train.critic_warmup=3, the config gives 0"):
+        train(_cfg(tmp_path / "short", "train.iterations=3", f"train.resume={tmp_path / 'short' / 'last.pt'}"))
 
 
 def test_kl_anchor_keeps_a_fine_tune_near_its_start(tmp_path: Path) -> None:
