@@ -15,7 +15,9 @@ subfolder per run), but any folder works: results.json files are found recursive
 sees the same episode k of a seed): the episodes only A solved, only B solved, and the exact McNemar test
 on them (a two-sided binomial test of the discordant pairs), which is far more sensitive than comparing two
 intervals; a section of results.md and ``paired.csv``.
-Two results for the same (method, scenario) cell: the newest results.json (modification time) is kept and
+A cell is one (scenario, method, evaluation seed); where a folder holds several seeds, the tables get a seed
+column and ``--paired`` adds a pooled row per scenario (the discordant episodes of every seed together).
+Two results for the same cell: the newest results.json (modification time) is kept and
 the others are named in a note. Bad input (no results.json, an unreadable or incomplete one) is one line
 on stderr naming the file, and exit code 2.
 """
@@ -143,10 +145,11 @@ def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
     cells: dict[tuple[str, str], list[tuple[int, Path, dict[str, Any]]]] = {}
     for path in find_results(folder):
         rec = load_result(path)
-        cells.setdefault((rec["scenario"], rec["method"]), []).append((path.stat().st_mtime_ns, path, rec))
+        key = (rec["scenario"], rec["method"], rec["seed"])
+        cells.setdefault(key, []).append((path.stat().st_mtime_ns, path, rec))
     notes: list[str] = []
     rows = []
-    for (scenario, method), found in cells.items():
+    for (scenario, method, _), found in cells.items():
         found.sort(key=lambda t: (t[0], str(t[1])))
         _, path, rec = found[-1]
         if len(found) > 1:
@@ -164,7 +167,7 @@ def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
                ("out_of_bounds_rate", "distance_error_m", "path_length_m", "min_separation_m")},
             "source": str(path.relative_to(folder)),
         })
-    rows.sort(key=lambda r: (_rank(r["scenario"], SCENARIO_ORDER), _rank(r["method"], METHOD_ORDER)))
+    rows.sort(key=lambda r: (_rank(r["scenario"], SCENARIO_ORDER), _rank(r["method"], METHOD_ORDER), r["seed"]))
     table = pd.DataFrame(rows, columns=list(CSV_COLUMNS))
     protocols = sorted({(int(r["episodes"]), int(r["seed"])) for r in rows})
     if len(protocols) > 1:
@@ -206,9 +209,11 @@ def _md(df: pd.DataFrame, names: int = 2) -> str:
 
 def main_table(table: pd.DataFrame) -> str:
     """The Markdown table of every cell: success [CI], mean time, formation error, failure rates."""
+    several = table["seed"].nunique() > 1
     main = pd.DataFrame({
         "scenario": table["scenario"],
         "method": [_label(m) for m in table["method"]],
+        **({"seed": table["seed"].astype(str)} if several else {}),
         "episodes": table["episodes"],
         "success [95 % CI]": [f"{_pct(p)} [{100 * lo:.1f}, {100 * hi:.1f}]" for p, lo, hi in
                               zip(table["success_rate"], table["success_ci_low"], table["success_ci_high"],
@@ -219,7 +224,7 @@ def main_table(table: pd.DataFrame) -> str:
         "timeout": [_pct(x) for x in table["timeout_rate"]],
         "out of bounds": [_pct(x) for x in table["out_of_bounds_rate"]],
     })
-    return _md(main)
+    return _md(main, names=3 if several else 2)
 
 
 def markdown(table: pd.DataFrame, notes: Sequence[str] = (), compare_to_paper: bool = False) -> str:
@@ -273,35 +278,53 @@ def _episodes(folder: Path, source: str) -> pd.Series:
     return success
 
 
-def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFrame, list[str]]:
-    """Per scenario where both ``a`` and ``b`` have a cell on the same episodes: the paired success counts and
-    the exact McNemar p-value (a two-sided binomial test of the episodes only one of the two solved)."""
+def _paired_row(scenario: str, seed: int | str, a: str, b: str, sa: pd.Series, sb: pd.Series) -> dict[str, Any]:
     from scipy.stats import binomtest
 
+    only_a, only_b = int((sa & ~sb).sum()), int((~sa & sb).sum())
+    n = len(sa)
+    return {"scenario": scenario, "seed": seed, "episodes": n, "a": a, "b": b,
+            "a_success": int(sa.sum()), "b_success": int(sb.sum()), "only_a": only_a, "only_b": only_b,
+            "difference": (only_a - only_b) / n,
+            "p_value": binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0}
+
+
+def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFrame, list[str]]:
+    """Per scenario and seed where both ``a`` and ``b`` have a cell on the same episodes: the paired success
+    counts and the exact McNemar p-value (a two-sided binomial test of the episodes only one of the two
+    solved); where a scenario has several such seeds, a row ``seed = "pooled"`` tests them together."""
     for m in (a, b):
         if m not in set(table["method"]):
             raise ReportError(f"--paired {a},{b}: no cell of method {m!r} below {folder}")
     rows, notes = [], []
     for scenario in table["scenario"].drop_duplicates():
-        cell = table[table["scenario"] == scenario].set_index("method")
-        if a not in cell.index or b not in cell.index:
+        here = table[table["scenario"] == scenario]
+        cells_a = here[here["method"] == a].set_index("seed")
+        cells_b = here[here["method"] == b].set_index("seed")
+        if cells_a.empty or cells_b.empty:
             continue
-        ca, cb = cell.loc[a], cell.loc[b]
-        if (ca["seed"], ca["episodes"]) != (cb["seed"], cb["episodes"]):
-            notes.append(f"paired {a},{b} in {scenario}: not the same episodes (seed {ca['seed']} x {ca['episodes']} "
-                         f"against seed {cb['seed']} x {cb['episodes']}), skipped")
+        seeds = [x for x in cells_a.index if x in cells_b.index]
+        if not seeds:
+            notes.append(f"paired {a},{b} in {scenario}: not the same episodes (seeds "
+                         f"{', '.join(map(str, cells_a.index))} against {', '.join(map(str, cells_b.index))}), skipped")
             continue
-        sa, sb = _episodes(folder, ca["source"]), _episodes(folder, cb["source"])
-        if not sa.index.equals(sb.index) or len(sa) != int(ca["episodes"]):
-            notes.append(f"paired {a},{b} in {scenario}: the episodes.csv files do not hold the same "
-                         f"{int(ca['episodes'])} episodes, skipped")
-            continue
-        only_a, only_b = int((sa & ~sb).sum()), int((~sa & sb).sum())
-        n = len(sa)
-        rows.append({"scenario": scenario, "seed": int(ca["seed"]), "episodes": n, "a": a, "b": b,
-                     "a_success": int(sa.sum()), "b_success": int(sb.sum()), "only_a": only_a, "only_b": only_b,
-                     "difference": (only_a - only_b) / n,
-                     "p_value": binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0})
+        pool_a, pool_b = [], []
+        for seed in seeds:
+            ca, cb = cells_a.loc[seed], cells_b.loc[seed]
+            if ca["episodes"] != cb["episodes"]:
+                notes.append(f"paired {a},{b} in {scenario}: not the same episodes (seed {seed}: {ca['episodes']} "
+                             f"against {cb['episodes']}), skipped")
+                continue
+            sa, sb = _episodes(folder, ca["source"]), _episodes(folder, cb["source"])
+            if not sa.index.equals(sb.index) or len(sa) != int(ca["episodes"]):
+                notes.append(f"paired {a},{b} in {scenario}: the episodes.csv files do not hold the same "
+                             f"{int(ca['episodes'])} episodes (seed {seed}), skipped")
+                continue
+            rows.append(_paired_row(scenario, int(seed), a, b, sa, sb))
+            pool_a.append(sa.reset_index(drop=True))
+            pool_b.append(sb.reset_index(drop=True))
+        if len(pool_a) > 1:
+            rows.append(_paired_row(scenario, "pooled", a, b, pd.concat(pool_a), pd.concat(pool_b)))
     if not rows:
         raise ReportError(f"--paired {a},{b}: no scenario where both ran the same episodes below {folder}")
     return pd.DataFrame(rows), notes
@@ -310,7 +333,7 @@ def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFr
 def paired_markdown(pairs: pd.DataFrame) -> str:
     a, b = pairs["a"].iloc[0], pairs["b"].iloc[0]
     t = pd.DataFrame({
-        "scenario": pairs["scenario"], "episodes": pairs["episodes"],
+        "scenario": pairs["scenario"], "seed": pairs["seed"].astype(str), "episodes": pairs["episodes"],
         f"{_label(a)} success": [f"{k} ({_pct(k / n)})" for k, n in zip(pairs["a_success"], pairs["episodes"],
                                                                         strict=True)],
         f"{_label(b)} success": [f"{k} ({_pct(k / n)})" for k, n in zip(pairs["b_success"], pairs["episodes"],
@@ -321,7 +344,8 @@ def paired_markdown(pairs: pd.DataFrame) -> str:
     })
     return "\n".join([f"## Paired: {_label(a)} against {_label(b)}", "",
                       "The same episodes for both; p is the exact McNemar test (two-sided binomial test of the "
-                      "episodes only one of the two solved).", "", _md(t, names=1), ""])
+                      "episodes only one of the two solved); a pooled row tests the seeds above it together.", "",
+                      _md(t, names=2), ""])
 
 
 def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -> Path:
@@ -332,8 +356,12 @@ def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -
     import matplotlib.pyplot as plt
 
     scenarios = list(dict.fromkeys(table["scenario"]))
+    several = table["seed"].nunique() > 1  # then one bar per (method, seed)
+    table = table.assign(method=[f"{_label(m)} (seed {s})" if several else m
+                                 for m, s in zip(table["method"], table["seed"], strict=True)])
     methods = list(dict.fromkeys(table["method"]))
-    methods.sort(key=lambda m: _rank(m, METHOD_ORDER))
+    if not several:
+        methods.sort(key=lambda m: _rank(m, METHOD_ORDER))
     width = 0.8 / len(methods)
     fig, ax = plt.subplots(figsize=(max(4.5, 1.1 * len(scenarios) * max(1, len(methods)) ** 0.5 + 2), 4),
                            dpi=120)

@@ -197,6 +197,30 @@ def test_paired_comparison_counts_the_discordant_episodes(tmp_path: Path, capsys
     assert (tmp_path / "paired.csv").read_text() == "mine\n"
 
 
+def test_several_seeds_are_cells_of_their_own_and_pool(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """Seeds 0 and 1000 of two methods: a row per seed in every table, and a pooled McNemar row."""
+    from scipy.stats import binomtest
+
+    a0, b0 = [True] * 8 + [False] * 2, [True] * 5 + [False] * 5          # A alone 3, B alone 0
+    a1, b1 = [True] * 6 + [False] * 4, [True] * 5 + [True] * 3 + [False] * 2  # A alone 0, B alone 2
+    for name, k, success, seed in (("a0", 8, a0, 0), ("b0", 5, b0, 0), ("a1", 6, a1, 1000), ("b1", 8, b1, 1000)):
+        method = "ours" if name[0] == "a" else "orca_f"
+        _episodes_csv(put(tmp_path / name, method, "dense", k, n=10, seed=seed), success)
+    assert main([str(tmp_path), "--paired", "ours,orca_f"]) == 0
+    out = capsys.readouterr().out
+    t = pd.read_csv(tmp_path / "results.csv")
+    assert list(zip(t["method"], t["seed"], strict=True)) == [("ours", 0), ("ours", 1000), ("orca_f", 0),
+                                                              ("orca_f", 1000)]
+    assert "| seed " in out.split("## Paired")[0]  # the main table names the seed of each row
+    pairs = pd.read_csv(tmp_path / "paired.csv")
+    assert list(pairs["seed"].astype(str)) == ["0", "1000", "pooled"]
+    pooled = pairs.iloc[2]
+    assert (pooled["episodes"], pooled["a_success"], pooled["b_success"], pooled["only_a"], pooled["only_b"]) == (
+        20, 14, 13, 3, 2)
+    assert pooled["p_value"] == pytest.approx(binomtest(3, 5).pvalue)
+    assert "| dense      | pooled |" in out
+
+
 @pytest.mark.parametrize(("arg", "expected"), [
     ("ours", "name two different methods"),
     ("ours,ours", "name two different methods"),
