@@ -24,7 +24,13 @@ def _label(cfg: DictConfig) -> str:
     if not isinstance(label, str) or not label.strip() or "," in label or "/" in label:
         raise ConfigError(f"eval.label={label!r}: give a non-empty name without ',' or '/' "
                           "(report --paired takes two labels separated by a comma)")
-    return label.strip()
+    label = label.strip()
+    from formation.env.config import CONF_DIR
+
+    if label != cfg.method.name and (CONF_DIR / "method" / f"{label}.yaml").is_file():
+        raise ConfigError(f"eval.label={label!r} is another method's name: the tables (and --compare-to-paper) "
+                          f"would take this {cfg.method.name} run for {label}; choose a new name")
+    return label
 
 
 def _overrides() -> list[str]:

@@ -70,10 +70,10 @@ class ReportError(Exception):
 
 @dataclass
 class Report:
-    table: pd.DataFrame  # one row per (scenario, method), in paper order; columns CSV_COLUMNS (+ paper_*)
+    table: pd.DataFrame  # one row per (scenario, method, seed), in paper order; columns CSV_COLUMNS (+ paper_*)
     notes: list[str] = field(default_factory=list)
     paths: dict[str, Path] = field(default_factory=dict)
-    paired: pd.DataFrame | None = None  # --paired A,B: one row per scenario (see :func:`paired`)
+    paired: pd.DataFrame | None = None  # --paired A,B: a row per scenario and seed, + pooled (see :func:`paired`)
 
 
 # ----------------------------------------------------------------------------------------------- reading
@@ -141,7 +141,7 @@ def _rank(name: str, order: Sequence[str]) -> tuple[int, str]:
 
 
 def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
-    """All results below folder, one row per (scenario, method) cell in paper order, and notes."""
+    """All results below folder, one row per (scenario, method, seed) cell in paper order, and notes."""
     cells: dict[tuple[str, str], list[tuple[int, Path, dict[str, Any]]]] = {}
     for path in find_results(folder):
         rec = load_result(path)
@@ -170,7 +170,7 @@ def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
     rows.sort(key=lambda r: (_rank(r["scenario"], SCENARIO_ORDER), _rank(r["method"], METHOD_ORDER), r["seed"]))
     table = pd.DataFrame(rows, columns=list(CSV_COLUMNS))
     protocols = sorted({(int(r["episodes"]), int(r["seed"])) for r in rows})
-    if len(protocols) > 1:
+    if len({e for e, _ in protocols}) > 1:  # several seeds of one length are a protocol, not a mismatch
         notes.append("cells differ in protocol (episodes, seed): "
                      + ", ".join(f"({e}, {s})" for e, s in protocols) + "; compare only like with like")
     return table, notes
@@ -240,8 +240,10 @@ def markdown(table: pd.DataFrame, notes: Sequence[str] = (), compare_to_paper: b
         t = t[t["paper_success_rate"].notna()]
         parts += ["## Beside the paper (SPEC 10, Tables II and III)", ""]
         if len(t):
+            several = table["seed"].nunique() > 1
             cmp = pd.DataFrame({
                 "scenario": t["scenario"], "method": [_label(m) for m in t["method"]],
+                **({"seed": t["seed"].astype(str)} if several else {}),
                 "success (ours) [95 % CI]": [f"{_pct(p)} [{100 * lo:.1f}, {100 * hi:.1f}]" for p, lo, hi in
                                              zip(t["success_rate"], t["success_ci_low"], t["success_ci_high"],
                                                  strict=True)],
@@ -250,7 +252,7 @@ def markdown(table: pd.DataFrame, notes: Sequence[str] = (), compare_to_paper: b
                 "time s (ours)": [_sec(x) for x in t["mean_time_s"]],
                 "time s (paper)": [_sec(x) for x in t["paper_mean_time_s"]],
             })
-            parts += [_md(cmp), "",
+            parts += [_md(cmp, names=3 if several else 2), "",
                       "The paper gives no error bars, seeds or obstacle counts and used its own baseline "
                       "implementations; ours are measured on our scenarios, so the numbers may differ.", ""]
         else:
@@ -308,6 +310,9 @@ def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFr
             notes.append(f"paired {a},{b} in {scenario}: not the same episodes (seeds "
                          f"{', '.join(map(str, cells_a.index))} against {', '.join(map(str, cells_b.index))}), skipped")
             continue
+        alone = [f"{m} seed {x}" for m, cells in ((a, cells_a), (b, cells_b)) for x in cells.index if x not in seeds]
+        if alone:
+            notes.append(f"paired {a},{b} in {scenario}: no partner for {', '.join(alone)}, skipped")
         pool_a, pool_b = [], []
         for seed in seeds:
             ca, cb = cells_a.loc[seed], cells_b.loc[seed]
@@ -357,15 +362,16 @@ def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -
 
     scenarios = list(dict.fromkeys(table["scenario"]))
     several = table["seed"].nunique() > 1  # then one bar per (method, seed)
-    table = table.assign(method=[f"{_label(m)} (seed {s})" if several else m
+    table = table.assign(series=[f"{_label(m)} (seed {s})" if several else m
                                  for m, s in zip(table["method"], table["seed"], strict=True)])
-    methods = list(dict.fromkeys(table["method"]))
+    methods = list(dict.fromkeys(table["series"]))
     if not several:
         methods.sort(key=lambda m: _rank(m, METHOD_ORDER))
+    base = dict(zip(table["series"], table["method"], strict=True))  # the method itself, for SPEC 10's ticks
     width = 0.8 / len(methods)
     fig, ax = plt.subplots(figsize=(max(4.5, 1.1 * len(scenarios) * max(1, len(methods)) ** 0.5 + 2), 4),
                            dpi=120)
-    cells = {(r.scenario, r.method): r for r in table.itertuples(index=False)}
+    cells = {(r.scenario, r.series): r for r in table.itertuples(index=False)}
     paper_x: list[float] = []
     paper_y: list[float] = []
     for j, method in enumerate(methods):
@@ -379,9 +385,9 @@ def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -
             ys.append(100 * r.success_rate)
             lo.append(100 * (r.success_rate - r.success_ci_low))
             hi.append(100 * (r.success_ci_high - r.success_rate))
-            if compare_to_paper and (scenario, method) in PAPER:
+            if compare_to_paper and (scenario, base[method]) in PAPER:
                 paper_x.append(x)
-                paper_y.append(100 * PAPER[(scenario, method)][0])
+                paper_y.append(100 * PAPER[(scenario, base[method])][0])
         ax.bar(xs, ys, width * 0.92, yerr=[lo, hi], capsize=3, label=_label(method), color=f"C{j}",
                error_kw={"lw": 1})
     if paper_x:

@@ -477,6 +477,14 @@ def train(cfg: DictConfig) -> Path:
     (out_dir / "train_config.json").write_text(json.dumps(meta, indent=2, default=str))
     wall0 = time.time()
 
+    # A fine-tune's critic was fitted to another policy's returns: its first advantages would be noise that
+    # PPO turns into actor steps. Warm-up iterations fit the critic to the new policy first (counted from the
+    # run's iteration 0, so a resume inside the warm-up keeps the actor frozen for the rest of it; the
+    # checkpoint keeps the length in force, which a behaviour-cloning warm start may have raised).
+    frozen = {"until": int(_get(tc, "critic_warmup", 0) or 0)}
+    if ckpt is not None:
+        frozen["until"] = int(ckpt.get("actor_frozen_until", frozen["until"]))
+
     def save(iteration: int, name: str) -> Path:
         return save_checkpoint(
             out_dir / name,
@@ -495,6 +503,7 @@ def train(cfg: DictConfig) -> Path:
                 "stages": [list(x) for x in stages],
                 "command": " ".join(sys.argv),
                 "critic_warmup": int(_get(tc, "critic_warmup", 0) or 0),
+                "actor_frozen_until": frozen["until"],
                 **({"anchor_kl": anchor_kl, "anchor_actor_state_dict": anchor_state} if anchor_state else {}),
             },
         )
@@ -503,13 +512,10 @@ def train(cfg: DictConfig) -> Path:
 
     writer = SummaryWriter(log_dir=str(out_dir), flush_secs=30)
     bc = tc.get("bc") or {}
-    # A fine-tune's critic was fitted to another policy's returns: its first advantages would be noise that
-    # PPO turns into actor steps. Warm-up iterations fit the critic to the new policy first (counted from the
-    # run's iteration 0, so a resume inside the warm-up keeps the actor frozen for the rest of it).
-    frozen_until = int(_get(tc, "critic_warmup", 0) or 0)
     if bc.get("enabled") and ckpt is None:
         t_bc = time.time()
-        frozen_until = max(frozen_until, _warm_start(st, bc, writer, save))
+        frozen["until"] = max(frozen["until"], int(_get(bc, "critic_warmup", 10)))  # before bc.pt is written
+        _warm_start(st, bc, writer, save)
         elapsed_before += time.time() - t_bc  # wall-clock figures include the warm start
         wall0 += time.time() - t_bc
     stop_flag = [False]
@@ -540,7 +546,7 @@ def train(cfg: DictConfig) -> Path:
             desc=meta["method"],
             stop_flag=stop_flag,
             elapsed_before=elapsed_before,
-            actor_frozen_until=frozen_until,
+            actor_frozen_until=frozen["until"],
             live=live,
         )
     finally:
@@ -585,8 +591,8 @@ def _anchor(st: dict[str, Any]) -> tuple[float, dict[str, torch.Tensor] | None]:
     return coef, copy.deepcopy(st["runner"].alg._raw_actor.state_dict())  # init_from's actor, as loaded
 
 
-def _warm_start(st: dict[str, Any], bc: dict[str, Any], writer: Any, save: Callable[[int, str], Path]) -> int:
-    """Behaviour-clone the actor on expert demonstrations (bc.py); returns the critic warm-up length."""
+def _warm_start(st: dict[str, Any], bc: dict[str, Any], writer: Any, save: Callable[[int, str], Path]) -> None:
+    """Behaviour-clone the actor on expert demonstrations (bc.py) and write bc.pt."""
     from formation.baselines import make_baseline
     from formation.env.config import CONF_DIR
     from formation.policies.bc import behaviour_clone, collect_demonstrations
@@ -621,7 +627,6 @@ def _warm_start(st: dict[str, Any], bc: dict[str, Any], writer: Any, save: Calla
     )
     (st["out_dir"] / "bc_metrics.json").write_text(json.dumps(metrics, indent=2))
     save(0, "bc.pt")
-    return int(_get(bc, "critic_warmup", 10))
 
 
 def _main_thread() -> bool:

@@ -219,6 +219,26 @@ def test_several_seeds_are_cells_of_their_own_and_pool(tmp_path: Path, capsys: p
         20, 14, 13, 3, 2)
     assert pooled["p_value"] == pytest.approx(binomtest(3, 5).pvalue)
     assert "| dense      | pooled |" in out
+    # a seed only one of the two ran is named in a note; the paper comparison keeps its seed column and ticks
+    _episodes_csv(put(tmp_path / "a2", "ours", "dense", 9, n=10, seed=2000), [True] * 9 + [False])
+    rep = report(tmp_path, compare_to_paper=True, pair=("ours", "orca_f"))
+    assert any("no partner for ours seed 2000" in n for n in rep.notes), rep.notes
+    assert not any("differ in protocol" in n for n in rep.notes)  # one length, three seeds: one protocol
+    md = (tmp_path / "results.md").read_text()
+    assert "| dense      | ours (LSTM) | 2000   |" in md.split("## Beside the paper")[1]
+
+
+def test_chart_keeps_the_paper_ticks_with_several_seeds(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    import matplotlib.axes
+
+    ticks = []
+    real = matplotlib.axes.Axes.plot
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", lambda self, x, y, *a, **k: ticks.append(list(y)) or
+                        real(self, x, y, *a, **k))
+    put(tmp_path / "a", "ours", "dense", 90, seed=0)
+    put(tmp_path / "b", "ours", "dense", 80, seed=1000)
+    report(tmp_path, compare_to_paper=True)
+    assert ticks == [[97.0, 97.0]]  # SPEC 10's dense 97 % beside each seed's bar
 
 
 @pytest.mark.parametrize(("arg", "expected"), [
@@ -332,7 +352,7 @@ def test_labelled_run_pairs_with_its_method(multiruns: dict[str, Path], tmp_path
     assert (row["episodes"], row["only_a"], row["only_b"], row["p_value"]) == (5, 0, 0, 1.0)
 
 
-@pytest.mark.parametrize("label", ["a,b", "x/y", "  "])
+@pytest.mark.parametrize("label", ["a,b", "x/y", "  ", "orca_f"])
 def test_bad_eval_label_is_one_line(label: str) -> None:
     proc = subprocess.run([sys.executable, "run.py", "method=straight", "scenario=empty", "eval.episodes=1",
                            f"eval.label='{label}'", "hydra.run.dir=/tmp/formation_bad_label"], cwd=ROOT,

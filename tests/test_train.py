@@ -232,6 +232,20 @@ def test_warm_start_from_orca_demonstrations(tmp_path: Path) -> None:
     assert changed
 
 
+def test_resume_inside_a_warm_start_keeps_its_critic_warmup(tmp_path: Path) -> None:
+    """bc.critic_warmup is not train.critic_warmup: the checkpoint keeps the length in force for a resume."""
+    pytest.importorskip("formation.baselines.orca_f")
+    bc_args = ("train.bc.enabled=true", "train.bc.num_envs=16", "train.bc.steps=40", "train.bc.epochs=1",
+               "train.bc.critic_warmup=3")
+    first = load_checkpoint(train(_cfg(tmp_path, "train.iterations=1", *bc_args)))
+    assert first["actor_frozen_until"] == 3 and first["critic_warmup"] == 0
+    resumed = load_checkpoint(train(_cfg(tmp_path, "train.iterations=2", *bc_args,
+                                         f"train.resume={tmp_path / 'last.pt'}")))
+    cloned = load_checkpoint(tmp_path / "bc.pt")["actor_state_dict"]
+    for k, t in cloned.items():  # iteration 2 is still warm-up: the cloned actor stays
+        assert torch.equal(t, resumed["actor_state_dict"][k]), k
+
+
 def test_training_with_live_view_and_no_browser(tmp_path):
     """viewer.live=true must not crash or block training when nobody is watching."""
     import socket

@@ -278,13 +278,18 @@ class EntityActor(MLPModel):
         action masks), those logits are pushed to MASKED_LOGIT before sampling, log-probabilities and entropy."""
         if masks is not None:  # as MLPModel.forward: padded trajectories, but this actor is not recurrent
             obs = unpad_trajectories(obs, masks)
-        logits = self.mlp(self.get_latent(obs, masks, hidden_state))
-        if "unavailable" in obs.keys():
-            logits = logits.masked_fill(obs["unavailable"], MASKED_LOGIT)
+        logits = self.masked_logits(obs)
         if stochastic_output:
             self.distribution.update(logits)
             return self.distribution.sample()
         return self.distribution.deterministic_output(logits)
+
+    def masked_logits(self, obs: TensorDict) -> torch.Tensor:
+        """The 40 logits of each row, unavailable actions (if the observation marks them) at MASKED_LOGIT."""
+        logits = self.mlp(self.get_latent(obs))
+        if "unavailable" in obs.keys():
+            logits = logits.masked_fill(obs["unavailable"], MASKED_LOGIT)
+        return logits
 
     def logits(self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
         """Raw 40 logits for rows of (own ``[M, 6]``, entities ``[M, K, 4]``, count ``[M]``)."""

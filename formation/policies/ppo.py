@@ -45,9 +45,9 @@ class ReferenceKL:
     def compute_loss(self, actor: nn.Module, batch: object, original_batch_size: int) -> torch.Tensor:
         # The actor's distribution holds this minibatch's log-probabilities (PPO.update just ran it).
         new = tuple(p[:original_batch_size] for p in actor.output_distribution_params)  # type: ignore[attr-defined]
-        with torch.no_grad():
-            self.reference(batch.observations, stochastic_output=True)  # type: ignore[attr-defined]
-            old = tuple(p[:original_batch_size] for p in self.reference.output_distribution_params)  # type: ignore[attr-defined]
+        with torch.no_grad():  # logits, not a forward pass: that would draw a sample and move the RNG stream
+            logits = self.reference.masked_logits(batch.observations)  # type: ignore[attr-defined,operator]
+            old = (torch.log_softmax(logits.float(), dim=-1)[:original_batch_size],)
         return actor.get_kl_divergence(old, new).mean()  # type: ignore[attr-defined]
 
 
