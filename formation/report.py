@@ -142,7 +142,7 @@ def _rank(name: str, order: Sequence[str]) -> tuple[int, str]:
 
 def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
     """All results below folder, one row per (scenario, method, seed) cell in paper order, and notes."""
-    cells: dict[tuple[str, str], list[tuple[int, Path, dict[str, Any]]]] = {}
+    cells: dict[tuple[str, str, int], list[tuple[int, Path, dict[str, Any]]]] = {}
     for path in find_results(folder):
         rec = load_result(path)
         key = (rec["scenario"], rec["method"], rec["seed"])
@@ -207,9 +207,14 @@ def _md(df: pd.DataFrame, names: int = 2) -> str:
     return df.to_markdown(index=False, disable_numparse=True, colalign=align)
 
 
+def _several_seeds(table: pd.DataFrame) -> bool:
+    """Whether the cells span several evaluation seeds (then tables name each row's seed, the chart a bar each)."""
+    return table["seed"].nunique() > 1
+
+
 def main_table(table: pd.DataFrame) -> str:
     """The Markdown table of every cell: success [CI], mean time, formation error, failure rates."""
-    several = table["seed"].nunique() > 1
+    several = _several_seeds(table)
     main = pd.DataFrame({
         "scenario": table["scenario"],
         "method": [_label(m) for m in table["method"]],
@@ -240,7 +245,7 @@ def markdown(table: pd.DataFrame, notes: Sequence[str] = (), compare_to_paper: b
         t = t[t["paper_success_rate"].notna()]
         parts += ["## Beside the paper (SPEC 10, Tables II and III)", ""]
         if len(t):
-            several = table["seed"].nunique() > 1
+            several = _several_seeds(table)
             cmp = pd.DataFrame({
                 "scenario": t["scenario"], "method": [_label(m) for m in t["method"]],
                 **({"seed": t["seed"].astype(str)} if several else {}),
@@ -361,7 +366,7 @@ def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -
     import matplotlib.pyplot as plt
 
     scenarios = list(dict.fromkeys(table["scenario"]))
-    several = table["seed"].nunique() > 1  # then one bar per (method, seed)
+    several = _several_seeds(table)  # then one bar per (method, seed)
     table = table.assign(series=[f"{_label(m)} (seed {s})" if several else m
                                  for m, s in zip(table["method"], table["seed"], strict=True)])
     methods = list(dict.fromkeys(table["series"]))

@@ -420,6 +420,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         "vec": vec,
         "runner": runner,
         "saved_cfg": saved_cfg,
+        "critic_warmup": warmup,
     }
 
 
@@ -481,7 +482,7 @@ def train(cfg: DictConfig) -> Path:
     # PPO turns into actor steps. Warm-up iterations fit the critic to the new policy first (counted from the
     # run's iteration 0, so a resume inside the warm-up keeps the actor frozen for the rest of it; the
     # checkpoint keeps the length in force, which a behaviour-cloning warm start may have raised).
-    frozen = {"until": int(_get(tc, "critic_warmup", 0) or 0)}
+    frozen = {"until": st["critic_warmup"]}
     if ckpt is not None:
         frozen["until"] = int(ckpt.get("actor_frozen_until", frozen["until"]))
 
@@ -502,7 +503,7 @@ def train(cfg: DictConfig) -> Path:
                 "seed": tc["seed"],
                 "stages": [list(x) for x in stages],
                 "command": " ".join(sys.argv),
-                "critic_warmup": int(_get(tc, "critic_warmup", 0) or 0),
+                "critic_warmup": st["critic_warmup"],
                 "actor_frozen_until": frozen["until"],
                 **({"anchor_kl": anchor_kl, "anchor_actor_state_dict": anchor_state} if anchor_state else {}),
             },
