@@ -159,6 +159,29 @@ def test_failure_penalty_once_per_episode():
     assert not bool(term[0]) and float(info["reward_terms"]["avoid"][0]) == 0.0
 
 
+def test_time_penalty_every_step_of_a_running_episode():
+    """The option costs time_penalty (r_avoid's units) per step, whatever the agents do; 0 is the paper."""
+    plain, timed = blank(), blank(time_penalty=0.08)
+    for env in (plain, timed):
+        place(env, [[0.0, 4.0], [0.0, 0.0], [0.0, -4.0]])  # far apart and from the edges: no danger terms
+    for _ in range(3):
+        avoid = [float(env.step(still(env))[4]["reward_terms"]["avoid"][0]) for env in (plain, timed)]
+        assert avoid[0] == 0.0 and avoid[1] == pytest.approx(-50.0 * 0.08)
+    with pytest.raises(ConfigError, match=r"reward.time_penalty=-1.0: must be >= 0"):
+        blank(time_penalty=-1.0)
+    # a run folder's config from before the option (no time_penalty key) still builds, as the paper's reward
+    from omegaconf import OmegaConf
+
+    from formation import build_env_config, group_file
+    old = OmegaConf.load(group_file("reward", "paper"))
+    del old["time_penalty"]
+    args = [OmegaConf.load(group_file(g, n)) for g, n in (("env", "default"), ("scenario", "empty"))]
+    assert build_env_config(*args, old).reward.time_penalty == 0.0
+    del old["goal_bonus"]
+    with pytest.raises(ConfigError, match=r"reward: missing key\(s\) \['goal_bonus'\]"):
+        build_env_config(*args, old)
+
+
 def test_wall_danger_treats_the_edge_as_a_body():
     """0.3 m from the x edge (danger zone 0.5 m) the term is r_danger(0.3); in a corner both edges count."""
     from formation.env.geometry import danger_penalty

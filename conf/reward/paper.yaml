@@ -14,3 +14,5 @@ failure_penalty: 0.0      # beyond the paper (0 = SPEC 6): r_avoid also loses th
                           # so without it a failure can cost less than enduring a crowd (docs/training.md, Session 10)
 wall_danger: 0.0          # beyond the paper (0 = SPEC 6): weight of the danger term between each agent's centre and
                           # the field's edge lines, as if the edge were a body (without it, ground by the edge is free)
+time_penalty: 0.0         # beyond the paper (0 = SPEC 6): r_avoid also loses this every step, so arriving early pays
+                          # (the progress reward's total does not depend on the time taken)

@@ -44,6 +44,7 @@ class RewardConfig:
     out_of_bounds_penalty: float = 0.0  # per agent out of the field, in r_avoid's units (0: the paper)
     failure_penalty: float = 0.0  # once per episode, on its first collision or exit, in r_avoid's units (0: the paper)
     wall_danger: float = 0.0  # weight of the danger term between each agent and the field's edge (0: the paper)
+    time_penalty: float = 0.0  # every step of a running episode, in r_avoid's units (0: the paper)
 
 
 @dataclass(frozen=True)
@@ -192,8 +193,9 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, **
     bad = set(rew_d) - rew_fields
     if bad:
         raise ConfigError(f"reward: unknown key(s) {sorted(bad)}")
-    if rew_fields - set(rew_d):
-        raise ConfigError(f"reward: missing key(s) {sorted(rew_fields - set(rew_d))}")
+    required = {f.name for f in dataclasses.fields(RewardConfig) if f.default is dataclasses.MISSING}
+    if required - set(rew_d):  # the later options have defaults, so older run folders' configs still load
+        raise ConfigError(f"reward: missing key(s) {sorted(required - set(rew_d))}")
 
     cfg = EnvConfig(
         robot=_as_dict(robot) or None,
@@ -257,3 +259,5 @@ def validate(cfg: EnvConfig) -> None:
         raise ConfigError(f"env.action_delay={cfg.action_delay!r}: must be an integer >= 0")
     if cfg.reward.danger_distance <= 0 or cfg.reward.danger_c <= 0:
         raise ConfigError("reward.danger_distance and reward.danger_c must be > 0")
+    if cfg.reward.time_penalty < 0:
+        raise ConfigError(f"reward.time_penalty={cfg.reward.time_penalty}: must be >= 0 (a cost per step)")
