@@ -364,6 +364,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         # A policy trained without the closest-approach features may start one that has them (zero columns)
         widen = spec["approach_features"] and not init.get("network", {}).get("approach_features", False)
         check_network(init, {**spec, "approach_features": False} if widen else spec, init_from)
+    anchor_kl, anchor_state = _check_anchor(tc, ckpt, resume, init, spec)
 
     out_dir = _out_dir(cfg, tc, resume)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -421,6 +422,8 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         "runner": runner,
         "saved_cfg": saved_cfg,
         "critic_warmup": warmup,
+        "anchor_kl": anchor_kl,
+        "anchor_state": anchor_state,
     }
 
 
@@ -563,9 +566,11 @@ def train(cfg: DictConfig) -> Path:
     return path
 
 
-def _anchor(st: dict[str, Any]) -> tuple[float, dict[str, torch.Tensor] | None]:
-    """The KL anchor's coefficient and reference actor weights (None when off), checked in one line each."""
-    tc, ckpt, resume = st["tc"], st["ckpt"], st["resume"]
+def _check_anchor(tc: Any, ckpt: dict | None, resume: str | None, init: dict | None,
+                  spec: dict[str, Any]) -> tuple[float, dict[str, torch.Tensor] | None]:
+    """The KL anchor's coefficient and, when it names one, the reference actor's weights; every check in one
+    line, before the env is built. The reference is then the checkpoint's own on a resume, else
+    train.anchor_checkpoint's, else init_from's actor as loaded (:func:`_anchor`)."""
     raw = _get(tc, "anchor_kl", 0.0)
     try:
         coef = float(raw)
@@ -577,18 +582,31 @@ def _anchor(st: dict[str, Any]) -> tuple[float, dict[str, torch.Tensor] | None]:
     if saved is not None and saved != coef:
         raise ConfigError(f"checkpoint {resume} was trained with train.anchor_kl={saved:g}, the config gives "
                           f"{coef:g}: pass train.anchor_kl={saved:g} to resume it")
-    if coef == 0:
-        return 0.0, None
-    if ckpt is not None:  # the run's own reference, whatever anchor_checkpoint says now
-        return coef, ckpt["anchor_actor_state_dict"]
     path = tc.get("anchor_checkpoint")
+    if path and coef == 0:
+        raise ConfigError(f"train.anchor_checkpoint={path} is given but train.anchor_kl=0 turns the anchor off: "
+                          "set train.anchor_kl > 0, or drop the checkpoint")
+    if coef == 0 or ckpt is not None:  # a resume anchors to the run's own reference, whatever the path says now
+        return coef, None
     if path:
         anchor = load_checkpoint(path)
-        check_network(anchor, st["spec"], path)
+        check_network(anchor, spec, path)
         return coef, anchor["actor_state_dict"]
-    if st["init"] is None:
+    if init is None:
         raise ConfigError(f"train.anchor_kl={coef:g} needs a policy to stay near: give train.init_from or "
                           "train.anchor_checkpoint")
+    return coef, None
+
+
+def _anchor(st: dict[str, Any]) -> tuple[float, dict[str, torch.Tensor] | None]:
+    """The checked anchor coefficient and the reference actor's weights (None when off)."""
+    coef, ckpt = st["anchor_kl"], st["ckpt"]
+    if coef == 0:
+        return 0.0, None
+    if ckpt is not None:
+        return coef, ckpt["anchor_actor_state_dict"]
+    if st["anchor_state"] is not None:
+        return coef, st["anchor_state"]
     return coef, copy.deepcopy(st["runner"].alg._raw_actor.state_dict())  # init_from's actor, as loaded
 
 

@@ -167,6 +167,9 @@ def test_kl_anchor_keeps_a_fine_tune_near_its_start(tmp_path: Path) -> None:
         train(_cfg(tmp_path / "bad", "train.anchor_kl=-1", init))
     with pytest.raises(ConfigError, match="needs a policy to stay near"):
         train(_cfg(tmp_path / "bad", "train.anchor_kl=1"))
+    # an anchor checkpoint with the anchor off would be ignored: refused instead
+    with pytest.raises(ConfigError, match=r"train.anchor_checkpoint=\S+ is given but train.anchor_kl=0"):
+        train(_cfg(tmp_path / "bad", init, f"train.anchor_checkpoint={tmp_path / 'source' / 'last.pt'}"))
     # an explicit anchor checkpoint from another network is refused in one line
     with pytest.raises(CheckpointMismatchError, match="encoder_hidden=32"):
         train(_cfg(tmp_path / "bad", "train.anchor_kl=1", "network.encoder_hidden=16",
