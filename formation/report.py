@@ -149,12 +149,12 @@ def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
         cells.setdefault(key, []).append((path.stat().st_mtime_ns, path, rec))
     notes: list[str] = []
     rows = []
-    for (scenario, method, _), found in cells.items():
+    for (scenario, method, seed), found in cells.items():
         found.sort(key=lambda t: (t[0], str(t[1])))
         _, path, rec = found[-1]
         if len(found) > 1:
             older = ", ".join(str(p.relative_to(folder)) for _, p, _ in found[:-1])
-            notes.append(f"duplicate cell ({method}, {scenario}): kept the newest "
+            notes.append(f"duplicate cell ({method}, {scenario}, seed {seed}): kept the newest "
                          f"{path.relative_to(folder)}, ignored {older}")
         lo, hi = rec["success_ci95"]
         rows.append({

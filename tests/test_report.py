@@ -78,9 +78,9 @@ def test_duplicates_keep_the_newest(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert len(t) == 2 and t.iloc[0]["success_rate"] == 0.9
     assert t.iloc[0]["source"] == "run2/0_ours_dense/results.json"
     err = capsys.readouterr().err
-    assert "duplicate cell (ours, dense): kept the newest run2/0_ours_dense/results.json" in err
+    assert "duplicate cell (ours, dense, seed 0): kept the newest run2/0_ours_dense/results.json" in err
     assert "ignored run1/0_ours_dense/results.json" in err
-    assert "duplicate cell (ours, dense)" in (tmp_path / "results.md").read_text()
+    assert "duplicate cell (ours, dense, seed 0)" in (tmp_path / "results.md").read_text()
     # The other way round: touching run1 makes it the newest.
     os.utime(old, (new.stat().st_mtime + 10,) * 2)
     assert report(tmp_path).table.iloc[0]["success_rate"] == 0.5
