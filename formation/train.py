@@ -187,6 +187,7 @@ class FormationRunner(OnPolicyRunner):
         metrics_path: Path,
         max_seconds: float = 0.0,
         save_interval: int = 10,
+        keep_every: int = 0,
         progress: bool = True,
         log_every: int = 10,
         desc: str = "train",
@@ -298,6 +299,8 @@ class FormationRunner(OnPolicyRunner):
                 stopping = bool(stop_flag and stop_flag[0])
                 if (it + 1) % save_interval == 0 or last or out_of_time or stopping:
                     save(it + 1, "last.pt")
+                if keep_every and (it + 1) % keep_every == 0:  # snapshots to validate along the run
+                    save(it + 1, f"it{it + 1:04d}.pt")
                 if out_of_time or stopping:
                     tqdm.write(
                         f"stopping after iteration {it + 1}: "
@@ -331,6 +334,9 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         raise ConfigError("train.init_from and train.resume are exclusive: resume continues a run, init_from "
                           "starts a new one from another run's weights")
     init = load_checkpoint(init_from) if init_from else None
+    keep_every = _get(tc, "keep_every", 0) or 0
+    if not isinstance(keep_every, int) or keep_every < 0:
+        raise ConfigError(f"train.keep_every={keep_every!r}: must be a whole number of iterations >= 0 (0 = none)")
     warmup = int(_get(tc, "critic_warmup", 0) or 0)
     if warmup < 0:
         raise ConfigError(f"train.critic_warmup={tc['critic_warmup']}: must be >= 0 iterations")
@@ -422,6 +428,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         "runner": runner,
         "saved_cfg": saved_cfg,
         "critic_warmup": warmup,
+        "keep_every": keep_every,
         "anchor_kl": anchor_kl,
         "anchor_state": anchor_state,
     }
@@ -545,6 +552,7 @@ def train(cfg: DictConfig) -> Path:
             out_dir / "metrics.jsonl",
             max_seconds=float(_get(tc, "max_minutes", 0)) * 60.0,
             save_interval=int(tc["save_interval"]),
+            keep_every=st["keep_every"],
             progress=bool(_get(tc, "progress", True)),
             log_every=int(_get(tc, "log_every", 10)),
             desc=meta["method"],

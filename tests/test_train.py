@@ -176,6 +176,15 @@ def test_kl_anchor_keeps_a_fine_tune_near_its_start(tmp_path: Path) -> None:
                    f"train.anchor_checkpoint={tmp_path / 'source' / 'last.pt'}"))
 
 
+def test_keep_every_writes_snapshots_to_validate_along_the_run(tmp_path: Path) -> None:
+    train(_cfg(tmp_path / "run", "train.iterations=4", "train.keep_every=2"))
+    kept = sorted(p.name for p in (tmp_path / "run").glob("it*.pt"))
+    assert kept == ["it0002.pt", "it0004.pt"]
+    assert [load_checkpoint(tmp_path / "run" / k)["iteration"] for k in kept] == [2, 4]
+    with pytest.raises(ConfigError, match=r"train.keep_every=-1: must be a whole number"):
+        train(_cfg(tmp_path / "bad", "train.keep_every=-1"))
+
+
 def test_network_mismatch_is_one_clear_line(tmp_path: Path) -> None:
     path = train(_cfg(tmp_path, "train.iterations=1"))
     with pytest.raises(CheckpointMismatchError) as err:

@@ -10,6 +10,7 @@ threads: null             # null = the top-level threads (2 only on an otherwise
 device: null              # null = the top-level device
 reward_scale: 0.01        # rewards are divided by 100 before PPO (SPEC 12: avoidance dominates)
 save_interval: 5          # iterations between atomic writes of last.pt
+keep_every: 0             # > 0: also keep a snapshot it<NNNN>.pt every this many iterations (to validate later)
 resume: null              # path of a checkpoint (last.pt) to continue a killed run in its folder
 init_from: null           # a checkpoint whose weights start a new run (fine-tuning; fresh optimiser and count)
 critic_warmup: 0          # first iterations update only the critic (for init_from: its critic knew another policy)
