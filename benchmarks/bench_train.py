@@ -4,11 +4,13 @@
         python benchmarks/bench_train.py --config hidden=64,K=8,bf16=1,mb=8192 --config paper
 
 Each --config is a comma list of key=value (hidden, K, bf16, mb (rows per minibatch), worlds, steps,
-epochs, method, threads) or the word ``paper``/``fast`` (the conf/network presets). The rollout is
+epochs, method, threads), with or without one of the words ``paper``/``fast``/``wide`` (the conf/network
+presets; ``fast`` when none is named). The rollout is
 timed on the dense scenario (every world at 15 + 4 obstacles, the most expensive stage), split into
 the environment's step and the actor/critic forward; the update is timed as one epoch of
 minibatches of the requested size and projected to the recipe's epochs x minibatches (update time
-is linear in their product, PERF-NOTES.md). Prints one JSON line per config.
+is linear in their product, PERF-NOTES.md). Prints one JSON line per config; ``lstm_bf16`` says whether the
+LSTM really ran in bf16 (CPUs without AVX-512 run it in fp32 whatever ``bf16`` asks).
 """
 
 from __future__ import annotations
@@ -24,17 +26,25 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
+from formation.policies.encoder import bf16_lstm_supported
 from formation.train import ALLOCATOR_ENV, setup
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
 
+PRESETS = ("paper", "fast", "wide")  # conf/network
+
+
 def parse(spec: str) -> dict:
-    if spec in ("paper", "fast"):
-        return {"preset": spec}
+    """``hidden=64,K=8`` or a preset word, alone or with overrides: ``wide,threads=1``."""
     out: dict = {}
     for item in spec.split(","):
-        k, v = item.split("=")
+        if item in PRESETS:
+            out["preset"] = item
+            continue
+        k, eq, v = item.partition("=")
+        if not eq or not k or not v:
+            raise SystemExit(f"--config {spec!r}: {item!r} is neither key=value nor one of {', '.join(PRESETS)}")
         out[k] = v
     return out
 
@@ -114,6 +124,7 @@ def run(spec: dict, repeat: int, threads: int) -> dict:
         "hidden": st["spec"]["encoder_hidden"],
         "K": st["spec"]["max_entities"],
         "bf16": bool(st["net"].get("bf16")),
+        "lstm_bf16": bool(st["net"].get("bf16")) and bf16_lstm_supported(torch.device(tc["device"]).type),
         "threads": torch.get_num_threads(),
         "worlds": vec.num_worlds,
         "steps": steps,
