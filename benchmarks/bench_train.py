@@ -4,13 +4,14 @@
         python benchmarks/bench_train.py --config hidden=64,K=8,bf16=1,mb=8192 --config paper
 
 Each --config is a comma list of key=value (hidden, K, bf16, mb (rows per minibatch), worlds, steps,
-epochs, method, threads), with or without one of the words ``paper``/``fast``/``wide`` (the conf/network
+epochs, minibatches, method, threads), with or without one of the words ``paper``/``fast``/``wide`` (the conf/network
 presets; ``fast`` when none is named). The rollout is
 timed on the dense scenario (every world at 15 + 4 obstacles, the most expensive stage), split into
 the environment's step and the actor/critic forward; the update is timed as one epoch of
 minibatches of the requested size and projected to the recipe's epochs x minibatches (update time
-is linear in their product, PERF-NOTES.md). Prints one JSON line per config; ``lstm_bf16`` says whether the
-LSTM really ran in bf16 (CPUs without AVX-512 run it in fp32 whatever ``bf16`` asks).
+is linear in their product: docs/training.md "Where the time goes"). Prints one JSON line per config;
+``lstm_bf16`` says whether the LSTM really ran in bf16 (CPUs without AVX-512 run it in fp32 whatever
+``bf16`` asks).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
 
 PRESETS = ("paper", "fast", "wide")  # conf/network
+KEYS = ("hidden", "K", "bf16", "mb", "worlds", "steps", "epochs", "minibatches", "method", "threads")
 
 
 def parse(spec: str) -> dict:
@@ -40,11 +42,14 @@ def parse(spec: str) -> dict:
     out: dict = {}
     for item in spec.split(","):
         if item in PRESETS:
+            if "preset" in out:
+                raise SystemExit(f"--config {spec!r}: two presets ({out['preset']}, {item}); name one")
             out["preset"] = item
             continue
         k, eq, v = item.partition("=")
-        if not eq or not k or not v:
-            raise SystemExit(f"--config {spec!r}: {item!r} is neither key=value nor one of {', '.join(PRESETS)}")
+        if not eq or not v or k not in KEYS:
+            raise SystemExit(f"--config {spec!r}: {item!r} is neither one of {', '.join(PRESETS)} nor key=value "
+                             f"with a key of {', '.join(KEYS)}")
         out[k] = v
     return out
 
@@ -124,7 +129,8 @@ def run(spec: dict, repeat: int, threads: int) -> dict:
         "hidden": st["spec"]["encoder_hidden"],
         "K": st["spec"]["max_entities"],
         "bf16": bool(st["net"].get("bf16")),
-        "lstm_bf16": bool(st["net"].get("bf16")) and bf16_lstm_supported(torch.device(tc["device"]).type),
+        "lstm_bf16": st["spec"]["encoder"] == "lstm" and bool(st["net"].get("bf16"))
+        and bf16_lstm_supported(torch.device(tc["device"]).type),
         "threads": torch.get_num_threads(),
         "worlds": vec.num_worlds,
         "steps": steps,
@@ -145,7 +151,8 @@ def run(spec: dict, repeat: int, threads: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", action="append", default=[], help="key=value,... or paper/fast")
+    ap.add_argument("--config", action="append", default=[],
+                    help="key=value,... with or without one of paper/fast/wide")
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=str, default=None, help="append JSON lines here too")

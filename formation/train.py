@@ -335,7 +335,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
                           "starts a new one from another run's weights")
     init = load_checkpoint(init_from) if init_from else None
     keep_every = _get(tc, "keep_every", 0) or 0
-    if not isinstance(keep_every, int) or keep_every < 0:
+    if not isinstance(keep_every, int) or isinstance(keep_every, bool) or keep_every < 0:
         raise ConfigError(f"train.keep_every={keep_every!r}: must be a whole number of iterations >= 0 (0 = none)")
     warmup = int(_get(tc, "critic_warmup", 0) or 0)
     if warmup < 0:

@@ -44,9 +44,11 @@ def test_compiled_nearest_matches_topk():
 
 @needs_compiler
 @needs_compiler
-def test_compiled_env_plays_the_same_episodes_as_eager():
+@pytest.mark.parametrize("reward", [{}, {"out_of_bounds_penalty": 5.0, "failure_penalty": 60.0, "wall_danger": 1.0,
+                                         "time_penalty": 0.08}], ids=["paper", "beyond_the_paper"])
+def test_compiled_env_plays_the_same_episodes_as_eager(reward):
     B, T = 48, 160
-    eager, comp = (make_env("dense", num_envs=B, seed=5, compile=c) for c in (False, True))
+    eager, comp = (make_env("dense", num_envs=B, seed=5, compile=c, **reward) for c in (False, True))
     obs_e, _ = eager.reset()
     obs_c, _ = comp.reset()
     acts = torch.randint(0, 40, (T, B, 3), generator=torch.Generator().manual_seed(0))

@@ -167,8 +167,9 @@ def test_time_penalty_every_step_of_a_running_episode():
     for _ in range(3):
         avoid = [float(env.step(still(env))[4]["reward_terms"]["avoid"][0]) for env in (plain, timed)]
         assert avoid[0] == 0.0 and avoid[1] == pytest.approx(-50.0 * 0.08)
-    with pytest.raises(ConfigError, match=r"reward.time_penalty=-1.0: must be >= 0"):
-        blank(time_penalty=-1.0)
+    for bad in (-1.0, math.nan):
+        with pytest.raises(ConfigError, match=rf"reward.time_penalty={bad}: must be a finite number >= 0"):
+            blank(time_penalty=bad)
     # a run folder's config from before the option (no time_penalty key) still builds, as the paper's reward
     from omegaconf import OmegaConf
 
@@ -177,6 +178,7 @@ def test_time_penalty_every_step_of_a_running_episode():
     del old["time_penalty"]
     args = [OmegaConf.load(group_file(g, n)) for g, n in (("env", "default"), ("scenario", "empty"))]
     assert build_env_config(*args, old).reward.time_penalty == 0.0
+    assert build_env_config(*args, old, time_penalty=0.1).reward.time_penalty == 0.1  # an override still applies
     del old["goal_bonus"]
     with pytest.raises(ConfigError, match=r"reward: missing key\(s\) \['goal_bonus'\]"):
         build_env_config(*args, old)

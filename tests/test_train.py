@@ -174,6 +174,7 @@ def test_kl_anchor_keeps_a_fine_tune_near_its_start(tmp_path: Path) -> None:
     with pytest.raises(CheckpointMismatchError, match="encoder_hidden=32"):
         train(_cfg(tmp_path / "bad", "train.anchor_kl=1", "network.encoder_hidden=16",
                    f"train.anchor_checkpoint={tmp_path / 'source' / 'last.pt'}"))
+    assert not (tmp_path / "bad").exists()  # every refusal comes before the run folder is made
 
 
 def test_keep_every_writes_snapshots_to_validate_along_the_run(tmp_path: Path) -> None:
@@ -181,8 +182,10 @@ def test_keep_every_writes_snapshots_to_validate_along_the_run(tmp_path: Path) -
     kept = sorted(p.name for p in (tmp_path / "run").glob("it*.pt"))
     assert kept == ["it0002.pt", "it0004.pt"]
     assert [load_checkpoint(tmp_path / "run" / k)["iteration"] for k in kept] == [2, 4]
-    with pytest.raises(ConfigError, match=r"train.keep_every=-1: must be a whole number"):
-        train(_cfg(tmp_path / "bad", "train.keep_every=-1"))
+    for bad in ("-1", "true", "2.5"):
+        with pytest.raises(ConfigError, match=r"train.keep_every=\S+: must be a whole number"):
+            train(_cfg(tmp_path / "bad", f"train.keep_every={bad}"))
+    assert not (tmp_path / "bad").exists()  # refused before the run folder is made
 
 
 def test_network_mismatch_is_one_clear_line(tmp_path: Path) -> None:

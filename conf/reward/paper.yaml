@@ -15,4 +15,5 @@ failure_penalty: 0.0      # beyond the paper (0 = SPEC 6): r_avoid also loses th
 wall_danger: 0.0          # beyond the paper (0 = SPEC 6): weight of the danger term between each agent's centre and
                           # the field's edge lines, as if the edge were a body (without it, ground by the edge is free)
 time_penalty: 0.0         # beyond the paper (0 = SPEC 6): r_avoid also loses this every step, so arriving early pays
-                          # (the progress reward's total does not depend on the time taken)
+                          # (the progress reward's total does not depend on the time taken); use it with
+                          # failure_penalty, or a collision or an exit, ending the episode, also ends the cost

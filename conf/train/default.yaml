@@ -15,7 +15,8 @@ resume: null              # path of a checkpoint (last.pt) to continue a killed 
 init_from: null           # a checkpoint whose weights start a new run (fine-tuning; fresh optimiser and count)
 critic_warmup: 0          # first iterations update only the critic (for init_from: its critic knew another policy)
 anchor_kl: 0.0            # > 0: PPO's loss gains this x KL(anchor || actor), keeping a fine-tune near its start
-anchor_checkpoint: null   # the anchor policy's weights; null = train.init_from's (a resume keeps its own)
+anchor_checkpoint: null   # the anchor policy's weights; null = train.init_from's (a resume keeps its own;
+                          # refused with anchor_kl=0, where it would be ignored)
 out_dir: null             # null = the Hydra run folder
 progress: true            # tqdm bar (false: one summary line every log_every iterations)
 log_every: 10

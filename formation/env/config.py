@@ -158,8 +158,8 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, **
     for key, value in overrides.items():
         if key in ("num_dynamic", "num_static"):
             counts[key] = value
-        elif key in rew_d:
-            rew_d[key] = value
+        elif key in rew_d or key in {f.name for f in dataclasses.fields(RewardConfig)}:
+            rew_d[key] = value  # also a newer option that an older run folder's reward config lacks
         elif key in env_d or key in ("max_dynamic", "max_static"):
             env_d[key] = value
         else:
@@ -259,5 +259,7 @@ def validate(cfg: EnvConfig) -> None:
         raise ConfigError(f"env.action_delay={cfg.action_delay!r}: must be an integer >= 0")
     if cfg.reward.danger_distance <= 0 or cfg.reward.danger_c <= 0:
         raise ConfigError("reward.danger_distance and reward.danger_c must be > 0")
-    if cfg.reward.time_penalty < 0:
-        raise ConfigError(f"reward.time_penalty={cfg.reward.time_penalty}: must be >= 0 (a cost per step)")
+    for key in ("out_of_bounds_penalty", "failure_penalty", "wall_danger", "time_penalty"):  # beyond the paper
+        value = getattr(cfg.reward, key)
+        if not (math.isfinite(value) and value >= 0):
+            raise ConfigError(f"reward.{key}={value}: must be a finite number >= 0 (0 = the paper)")
