@@ -1,0 +1,117 @@
+"""A terminal rule on top of a learned policy: near its slot, an agent takes the allowed move that ends nearest it.
+
+The distilled policy drives at full speed everywhere, also beside its own slot, where the 40 moves include
+slower ones that would stop on it (docs/training.md "Session 13": its timeouts end with the agents circling
+their slots). This probe asks what a classical final approach adds: within ``--radius`` m of its slot, an agent
+replaces the policy's move by the move (of the same 40, among those the policy's masks allow) whose end point
+is nearest the slot; at the slot that is standing still. Elsewhere the policy decides. Without masks nothing
+keeps the approach off an obstacle that sits on the slot, so compare with and without them. Validation
+episodes only (never the evaluation seed 0); each run is paired with the policy alone on the same episodes.
+
+    python benchmarks/terminal_rule.py [--method ours_shield] \\
+        [--checkpoint formation/policies/shipped/ours_distill.pt] [--override method.shield_moving_horizon=1.0] \\
+        [--radii 0.5,1.0] [--seeds 1000,2000,3000,5000] [--episodes 300] [--out docs/results/terminal_rule.csv]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+import pandas as pd
+import torch
+from hydra import compose, initialize_config_dir
+from scipy.stats import binomtest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from formation import build_env_config  # noqa: E402
+from formation.env.masks import unavailable_moves  # noqa: E402
+from formation.evaluate import evaluate  # noqa: E402
+from formation.methods import env_for_method, make_method  # noqa: E402
+from formation.policies.base import Policy  # noqa: E402
+from formation.policies.learned import LearnedPolicy, agent_rows  # noqa: E402
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+class TerminalRule(Policy):
+    """``inner``'s moves, except within ``radius`` of the slot: the allowed move whose end is nearest the slot."""
+
+    def __init__(self, inner: LearnedPolicy, table: torch.Tensor, dt: float, radius: float) -> None:
+        self.inner, self.table, self.dt, self.radius = inner, table.float(), dt, radius
+        self.name = f"{inner.name}+terminal{radius:g}"
+        self.max_entities = inner.max_entities
+
+    def reset(self, done_mask: torch.Tensor | None = None) -> None:
+        self.inner.reset(done_mask)
+
+    def act(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        a = self.inner.act(obs)
+        b, n = a.shape
+        to_slot = obs["own"][..., :2].reshape(b * n, 1, 2).float()  # slot - position, world frame
+        end = (to_slot - self.table.unsqueeze(0) * self.dt).norm(dim=-1)  # [M, 40] distance left after each move
+        if self.inner.edge_mask is not None or self.inner.shield is not None:
+            _, ent_rows, _ = agent_rows(obs)
+            bad = unavailable_moves(ent_rows, obs["entity_kind"].reshape(b * n, -1), self.inner.edge_mask,
+                                    self.inner.shield)
+            end = end.masked_fill(bad, torch.inf)
+        best, nearest = end.min(-1)
+        near = (to_slot.squeeze(1).norm(dim=-1) <= self.radius) & torch.isfinite(best)
+        return torch.where(near, nearest, a.reshape(-1)).view(b, n)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--method", default="ours_shield")
+    ap.add_argument("--checkpoint", default="formation/policies/shipped/ours_distill.pt")
+    ap.add_argument("--override", action="append", default=[], help="a Hydra override, e.g. of the method "
+                    "(repeatable)")
+    ap.add_argument("--scenario", default="dense")
+    ap.add_argument("--radii", default="0.5,1.0")
+    ap.add_argument("--seeds", default="1000,2000,3000,5000")
+    ap.add_argument("--episodes", type=int, default=300)
+    ap.add_argument("--out", default=None, help="CSV of the table")
+    args = ap.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")]
+    if 0 in seeds:
+        raise SystemExit("--seeds: 0 is the evaluation seed; probe on validation seeds")
+    overrides = [f"method={args.method}", f"eval.checkpoint={args.checkpoint}", f"scenario={args.scenario}",
+                 *args.override]
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
+    policy = make_method(cfg, env_cfg)
+    if not isinstance(policy, LearnedPolicy):
+        raise SystemExit(f"--method {args.method}: a learned method is needed")
+    env_cfg = env_for_method(policy, env_cfg)
+    rows = []
+    for seed in seeds:
+        alone = evaluate(policy, env_cfg, episodes=args.episodes, seed=seed, progress=False).episodes
+        base = alone["success"]
+        for radius in (0.0, *(float(r) for r in args.radii.split(","))):  # radius 0: the policy alone
+            rule = TerminalRule(policy, env_cfg.action_table(), env_cfg.dt, radius) if radius else None
+            df = evaluate(rule, env_cfg, episodes=args.episodes, seed=seed, progress=False).episodes if rule else alone
+            gain, loss = int((df["success"] & ~base).sum()), int((~df["success"] & base).sum())
+            rows.append({"seed": seed, "radius": radius, "success": df["success"].mean(), "only_rule": gain,
+                         "only_policy": loss, "p": binomtest(gain, gain + loss).pvalue if gain + loss else 1.0,
+                         "collision": df["collision"].mean(), "timeout": df["timeout"].mean(),
+                         "time_s": df["time_s"].mean()})
+            print(rows[-1], flush=True)
+    table = pd.DataFrame(rows)
+    pooled = table[table.radius > 0].groupby("radius")[["only_rule", "only_policy"]].sum()
+    pooled["p"] = [binomtest(g, g + lo).pvalue if g + lo else 1.0 for g, lo in zip(pooled.only_rule,
+                                                                                  pooled.only_policy, strict=True)]
+    shown = table.astype(str).assign(**{k: table[k].map(f"{{:.{d}f}}".format) for k, d in
+                                        (("radius", 1), ("success", 3), ("p", 3), ("collision", 3),
+                                         ("timeout", 3), ("time_s", 1))})
+    print(shown.to_markdown(index=False, disable_numparse=True))
+    pooled["p"] = pooled["p"].map("{:.3f}".format)
+    print("pooled over the seeds:\n" + pooled.astype(str).to_markdown(disable_numparse=True))
+    if args.out:
+        table.to_csv(args.out, index=False)
+
+
+if __name__ == "__main__":
+    main()
