@@ -51,7 +51,8 @@ class TerminalRule(Policy):
         a = self.inner.act(obs)
         b, n = a.shape
         to_slot = obs["own"][..., :2].reshape(b * n, 1, 2).float()  # slot - position, world frame
-        end = (to_slot - self.table.unsqueeze(0) * self.dt).norm(dim=-1)  # [M, 40] distance left after each move
+        table = self.table.to(to_slot.device)
+        end = (to_slot - table.unsqueeze(0) * self.dt).norm(dim=-1)  # [M, 40] distance left after each move
         if self.inner.edge_mask is not None or self.inner.shield is not None:
             _, ent_rows, _ = agent_rows(obs)
             bad = unavailable_moves(ent_rows, obs["entity_kind"].reshape(b * n, -1), self.inner.edge_mask,
@@ -77,6 +78,8 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     if 0 in seeds:
         raise SystemExit("--seeds: 0 is the evaluation seed; probe on validation seeds")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # before the evaluations, not after
     overrides = [f"method={args.method}", f"eval.checkpoint={args.checkpoint}", f"scenario={args.scenario}",
                  *args.override]
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
@@ -94,19 +97,25 @@ def main() -> None:
             rule = TerminalRule(policy, env_cfg.action_table(), env_cfg.dt, radius) if radius else None
             df = evaluate(rule, env_cfg, episodes=args.episodes, seed=seed, progress=False).episodes if rule else alone
             gain, loss = int((df["success"] & ~base).sum()), int((~df["success"] & base).sum())
-            rows.append({"seed": seed, "radius": radius, "success": df["success"].mean(), "only_rule": gain,
-                         "only_policy": loss, "p": binomtest(gain, gain + loss).pvalue if gain + loss else 1.0,
+            causes = df["cause"].value_counts()
+            rows.append({"method": args.method, "seed": seed, "radius": radius, "success": df["success"].mean(),
+                         "only_rule": gain, "only_policy": loss,
+                         "p": binomtest(gain, gain + loss).pvalue if gain + loss else 1.0,
                          "collision": df["collision"].mean(), "timeout": df["timeout"].mean(),
-                         "time_s": df["time_s"].mean()})
+                         "time_s": df["time_s"].mean(),
+                         **{f"n_{c}": int(causes.get(c, 0)) for c in ("collision_dynamic", "collision_static",
+                                                                      "collision_agent", "out_of_bounds")}})
             print(rows[-1], flush=True)
     table = pd.DataFrame(rows)
     pooled = table[table.radius > 0].groupby("radius")[["only_rule", "only_policy"]].sum()
+    table.insert(2, "checkpoint", args.checkpoint)
+    table.insert(3, "overrides", " ".join(args.override))
     pooled["p"] = [binomtest(g, g + lo).pvalue if g + lo else 1.0 for g, lo in zip(pooled.only_rule,
                                                                                   pooled.only_policy, strict=True)]
     shown = table.astype(str).assign(**{k: table[k].map(f"{{:.{d}f}}".format) for k, d in
                                         (("radius", 1), ("success", 3), ("p", 3), ("collision", 3),
                                          ("timeout", 3), ("time_s", 1))})
-    print(shown.to_markdown(index=False, disable_numparse=True))
+    print(shown.drop(columns=["method", "checkpoint", "overrides"]).to_markdown(index=False, disable_numparse=True))
     pooled["p"] = pooled["p"].map("{:.3f}".format)
     print("pooled over the seeds:\n" + pooled.astype(str).to_markdown(disable_numparse=True))
     if args.out:
