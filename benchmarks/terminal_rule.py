@@ -50,17 +50,22 @@ class TerminalRule(Policy):
     def act(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         a = self.inner.act(obs)
         b, n = a.shape
-        to_slot = obs["own"][..., :2].reshape(b * n, 1, 2).float()  # slot - position, world frame
+        to_slot = obs["own"][..., :2].reshape(b * n, 2).float()  # slot - position, world frame
+        rows = (to_slot.norm(dim=-1) <= self.radius).nonzero().squeeze(-1)
+        if rows.numel() == 0:
+            return a
+        # only the rows near their slots: the policy's own masks were already computed once, inside act
         table = self.table.to(to_slot.device)
-        end = (to_slot - table.unsqueeze(0) * self.dt).norm(dim=-1)  # [M, 40] distance left after each move
+        end = (to_slot[rows, None] - table.unsqueeze(0) * self.dt).norm(dim=-1)  # distance left after each move
         if self.inner.edge_mask is not None or self.inner.shield is not None:
             _, ent_rows, _ = agent_rows(obs)
-            bad = unavailable_moves(ent_rows, obs["entity_kind"].reshape(b * n, -1), self.inner.edge_mask,
-                                    self.inner.shield)
+            bad = unavailable_moves(ent_rows[rows], obs["entity_kind"].reshape(b * n, -1)[rows],
+                                    self.inner.edge_mask, self.inner.shield)
             end = end.masked_fill(bad, torch.inf)
         best, nearest = end.min(-1)
-        near = (to_slot.squeeze(1).norm(dim=-1) <= self.radius) & torch.isfinite(best)
-        return torch.where(near, nearest, a.reshape(-1)).view(b, n)
+        out = a.reshape(-1).clone()
+        out[rows] = torch.where(torch.isfinite(best), nearest, out[rows])
+        return out.view(b, n)
 
 
 def main() -> None:

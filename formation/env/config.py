@@ -155,10 +155,11 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, **
     env_d.update(_as_dict(scen_d.get("env")))
     rew_d = _as_dict(reward)
     counts = {"num_dynamic": scen_d.get("num_dynamic"), "num_static": scen_d.get("num_static")}
+    rew_fields = {f.name for f in dataclasses.fields(RewardConfig)}
     for key, value in overrides.items():
         if key in ("num_dynamic", "num_static"):
             counts[key] = value
-        elif key in rew_d or key in {f.name for f in dataclasses.fields(RewardConfig)}:
+        elif key in rew_fields:
             rew_d[key] = value  # also a newer option that an older run folder's reward config lacks
         elif key in env_d or key in ("max_dynamic", "max_static"):
             env_d[key] = value
@@ -189,7 +190,6 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, **
     max_sta = counts["num_static"] if max_sta is None else int(max_sta)
     for tup in ("speed_levels", "dyn_progress_range", "static_progress_range"):
         env_d[tup] = tuple(float(x) for x in env_d[tup])
-    rew_fields = {f.name for f in dataclasses.fields(RewardConfig)}
     bad = set(rew_d) - rew_fields
     if bad:
         raise ConfigError(f"reward: unknown key(s) {sorted(bad)}")

@@ -398,8 +398,9 @@ class FormationEnv(VectorEnv):
         if rw.failure_penalty:
             r_avoid = r_avoid - rw.failure_penalty * first_failure
         if rw.time_penalty:
-            # the paper's progress reward is the same total however long the way takes, so only the discount
-            # pays for arriving early; late formations find their slots taken (benchmarks/goal_blocking.py)
+            # the paper's progress reward is the same total however long the way takes, so beyond the per-step
+            # penalties only the discount pays for arriving early; late formations find their slots taken
+            # (benchmarks/goal_blocking.py)
             r_avoid = r_avoid - rw.time_penalty
         r_nav = (prev_goal_dist - goal_dist).sum(-1)
         r_goal = success.to(r_nav.dtype) * rw.goal_bonus
