@@ -2,11 +2,12 @@
 
 The distilled policy drives at full speed everywhere, also beside its own slot, where the 40 moves include
 slower ones that would stop on it (docs/training.md "Session 13": its timeouts end with the agents circling
-their slots). This probe asks what a classical final approach adds: within ``--radius`` m of its slot, an agent
+their slots). This probe asks what a classical final approach adds: within ``--radii`` m of its slot, an agent
 replaces the policy's move by the move (of the same 40, among those the policy's masks allow) whose end point
-is nearest the slot; at the slot that is standing still. Elsewhere the policy decides. Without masks nothing
-keeps the approach off an obstacle that sits on the slot, so compare with and without them. Validation
-episodes only (never the evaluation seed 0); each run is paired with the policy alone on the same episodes.
+is nearest the slot; at the slot that is standing still. Elsewhere the policy decides. The rule is the
+method option ``method.terminal_radius`` (formation.env.masks.TerminalApproach); the probe sweeps it. Without
+masks nothing keeps the approach off an obstacle that sits on the slot, so compare with and without them.
+Validation episodes only (never the evaluation seed 0); each run is paired with the policy alone on the same episodes.
 
     python benchmarks/terminal_rule.py [--method ours_shield] \\
         [--checkpoint formation/policies/shipped/ours_distill.pt] [--override method.shield_moving_horizon=1.0] \\
@@ -17,55 +18,21 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Mapping
 from pathlib import Path
 
 import pandas as pd
-import torch
 from hydra import compose, initialize_config_dir
+from hydra.errors import HydraException
 from scipy.stats import binomtest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from formation import build_env_config  # noqa: E402
-from formation.env.masks import unavailable_moves  # noqa: E402
+from formation.env.masks import TerminalApproach  # noqa: E402
 from formation.evaluate import evaluate  # noqa: E402
 from formation.methods import env_for_method, make_method  # noqa: E402
-from formation.policies.base import Policy  # noqa: E402
-from formation.policies.learned import LearnedPolicy, agent_rows  # noqa: E402
+from formation.policies.learned import LearnedPolicy  # noqa: E402
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
-
-
-class TerminalRule(Policy):
-    """``inner``'s moves, except within ``radius`` of the slot: the allowed move whose end is nearest the slot."""
-
-    def __init__(self, inner: LearnedPolicy, table: torch.Tensor, dt: float, radius: float) -> None:
-        self.inner, self.table, self.dt, self.radius = inner, table.float(), dt, radius
-        self.name = f"{inner.name}+terminal{radius:g}"
-        self.max_entities = inner.max_entities
-
-    def reset(self, done_mask: torch.Tensor | None = None) -> None:
-        self.inner.reset(done_mask)
-
-    def act(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        a = self.inner.act(obs)
-        b, n = a.shape
-        to_slot = obs["own"][..., :2].reshape(b * n, 2).float()  # slot - position, world frame
-        rows = (to_slot.norm(dim=-1) <= self.radius).nonzero().squeeze(-1)
-        if rows.numel() == 0:
-            return a
-        # only the rows near their slots: the policy's own masks were already computed once, inside act
-        table = self.table.to(to_slot.device)
-        end = (to_slot[rows, None] - table.unsqueeze(0) * self.dt).norm(dim=-1)  # distance left after each move
-        if self.inner.edge_mask is not None or self.inner.shield is not None:
-            _, ent_rows, _ = agent_rows(obs)
-            bad = unavailable_moves(ent_rows[rows], obs["entity_kind"].reshape(b * n, -1)[rows],
-                                    self.inner.edge_mask, self.inner.shield)
-            end = end.masked_fill(bad, torch.inf)
-        best, nearest = end.min(-1)
-        out = a.reshape(-1).clone()
-        out[rows] = torch.where(torch.isfinite(best), nearest, out[rows])
-        return out.view(b, n)
 
 
 def main() -> None:
@@ -88,19 +55,25 @@ def main() -> None:
     overrides = [f"method={args.method}", f"eval.checkpoint={args.checkpoint}", f"scenario={args.scenario}",
                  *args.override]
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose("config", overrides=overrides)
+        try:
+            cfg = compose("config", overrides=overrides)
+        except HydraException as err:  # a typo'd key or a bad value: Hydra's first line says which
+            raise SystemExit(f"--override: {str(err).splitlines()[0]}") from None
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
     policy = make_method(cfg, env_cfg)
     if not isinstance(policy, LearnedPolicy):
         raise SystemExit(f"--method {args.method}: a learned method is needed")
+    if policy.terminal is not None:
+        raise SystemExit("--override method.terminal_radius: the probe sets the radius itself (--radii)")
     env_cfg = env_for_method(policy, env_cfg)
     rows = []
     for seed in seeds:
         alone = evaluate(policy, env_cfg, episodes=args.episodes, seed=seed, progress=False).episodes
         base = alone["success"]
         for radius in (0.0, *(float(r) for r in args.radii.split(","))):  # radius 0: the policy alone
-            rule = TerminalRule(policy, env_cfg.action_table(), env_cfg.dt, radius) if radius else None
-            df = evaluate(rule, env_cfg, episodes=args.episodes, seed=seed, progress=False).episodes if rule else alone
+            policy.terminal = TerminalApproach.for_env(env_cfg, radius) if radius else None
+            df = evaluate(policy, env_cfg, episodes=args.episodes, seed=seed, progress=False).episodes if radius \
+                else alone
             gain, loss = int((df["success"] & ~base).sum()), int((~df["success"] & base).sum())
             causes = df["cause"].value_counts()
             rows.append({"method": args.method, "seed": seed, "radius": radius, "success": df["success"].mean(),

@@ -387,7 +387,8 @@ def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
             "shield_margin": float(OmegaConf.select(cfg, "method.shield_margin",
                                                     default=CollisionShield.DEFAULT_MARGIN)),
             "shield_moving_horizon": _optional_float(OmegaConf.select(cfg, "method.shield_moving_horizon",
-                                                                      default=None))}
+                                                                      default=None)),
+            "terminal_radius": _optional_float(OmegaConf.select(cfg, "method.terminal_radius", default=None))}
     paths = export_actor(actor, out_dir, k, meta)
     chk = json.loads(paths.meta.read_text())["check"]
     src = "random initialisation" if info["random_init"] else info["checkpoint"]

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from formation.env.config import action_table
-from formation.env.masks import CollisionShield, EdgeMask, unavailable_moves
+from formation.env.masks import CollisionShield, EdgeMask, TerminalApproach, unavailable_moves
 from formation.env.observation import Sensing, observe
 from formation.env.world import ENTITY_DYNAMIC, ENTITY_STATIC
 from formation.robot import DEFAULT_CONFIG, wheel_speeds
@@ -148,7 +148,9 @@ class FormationRuntime:
     adds omega = -yaw_gain * (heading - yaw_ref) to hold the chassis' heading against drift.
     ``edge_mask``/``shield`` (and their settings, ``shield_moving_horizon`` included; ``agent_radius``/
     ``obstacle_radius`` for the shield's contact distances) override what policy.json says; with the shield,
-    pass the obstacles' velocities.
+    pass the obstacles' velocities. ``terminal_radius`` (m; policy.json's, else off) turns on the terminal
+    approach: within it of its slot the robot takes the available move that ends nearest the slot
+    (:class:`~formation.env.masks.TerminalApproach`); its Command keeps the policy's masked logits.
     """
 
     def __init__(
@@ -180,6 +182,7 @@ class FormationRuntime:
         shield_moving_horizon: float | None = None,
         agent_radius: float | None = None,
         obstacle_radius: float | None = None,
+        terminal_radius: float | None = None,
     ) -> None:
         self.model_path = Path(model_path)
         meta_file = Path(meta_path) if meta_path else self.model_path.with_suffix(".json")
@@ -235,6 +238,10 @@ class FormationRuntime:
                 float(setting("shield_horizon", shield_horizon, CollisionShield.DEFAULT_HORIZON)),
                 float(setting("shield_margin", shield_margin, CollisionShield.DEFAULT_MARGIN)),
                 setting("shield_moving_horizon", shield_moving_horizon, None))
+        radius = setting("terminal_radius", terminal_radius, None)
+        self.terminal_radius = None if radius is None else float(radius)
+        self._terminal = None if radius is None else TerminalApproach(self.action_table, float(pick("dt", None)),
+                                                                      float(radius))
 
     def set_offsets(self, offsets: ArrayLike) -> None:
         """New formation offsets ``[N, 2]`` (world axes), e.g. for a new mission with another heading."""
@@ -327,10 +334,13 @@ class FormationRuntime:
     def decide(self, obs: Observation, headings: ArrayLike | float = 0.0) -> list[Command]:
         """Run the policy on ``obs`` and turn each row's action into velocities and wheel speeds."""
         logits, action = self.policy(obs.own.contiguous(), obs.entities.contiguous(), obs.entity_count)
+        bad = None
         if self._edge is not None or self._shield is not None:  # the exported logits are in world action order
             bad = unavailable_moves(obs.entities, obs.entity_kind, self._edge, self._shield)
             logits = np.where(bad.numpy(), -np.inf, logits).astype(np.float32)
             action = logits.argmax(-1)
+        if self._terminal is not None:  # own[:2] is slot - position, world axes
+            action = self._terminal.choose(torch.as_tensor(action).long(), obs.own[:, :2], bad).numpy()
         rows = len(action)
         yaws = np.broadcast_to(np.asarray(headings, dtype=np.float64), (rows,))
         table = self.action_table_list

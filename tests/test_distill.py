@@ -136,6 +136,11 @@ def test_the_teachers_method_settings_may_be_changed_for_distillation(tmp_path: 
         distill(_cfg("+distill.teacher_method.shield_moving_horizon=0.2"), tmp_path / "bad")
     with pytest.raises(ConfigError, match="the teacher must be a learned method with action masks"):
         distill(_cfg("+distill.teacher_method.shield=false", "+distill.teacher_method.edge_mask=false"), tmp_path / "b")
+    with pytest.raises(ConfigError, match="a teacher with method.terminal_radius is not supported"):
+        distill(_cfg("+distill.teacher_method.terminal_radius=0.5"), tmp_path / "bad")
+    with pytest.raises(ConfigError, match="method.terminal_radius=0.5: distillation fits the weights"):
+        distill(_cfg("method.terminal_radius=0.5"), tmp_path / "bad")
+    assert not (tmp_path / "bad").exists() and not (tmp_path / "b").exists()
 
 
 def test_a_wider_student_grows_from_the_teachers_weights(tmp_path: Path) -> None:

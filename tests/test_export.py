@@ -149,3 +149,8 @@ def test_masked_export_carries_the_masks_to_the_runtime(tmp_path: Path, method: 
         assert looking._shield.moving_horizon == 1.0 and looking._shield.horizon == rt._shield.horizon
     assert not FormationRuntime(paths.onnx, offsets, edge_mask=False).edge_mask
     assert not FormationRuntime(paths.onnx, offsets, shield=False).shield
+    assert meta["terminal_radius"] is None and rt.terminal_radius is None  # the terminal approach: off unless set
+    ruled = export(_cfg(method, "method.terminal_radius=0.5"), env_cfg, tmp_path / "terminal")
+    assert json.loads(ruled.meta.read_text())["terminal_radius"] == 0.5
+    assert FormationRuntime(ruled.onnx, offsets).terminal_radius == 0.5
+    assert FormationRuntime(ruled.onnx, offsets, terminal_radius=1.0)._terminal.radius == 1.0

@@ -194,3 +194,32 @@ def test_shield_runtime_equals_shielded_policy(exported: tuple[Path, LearnedPoli
     world = {k: v for k, v in _world(env, 0).items() if k != "obstacle_static"}
     with pytest.warns(UserWarning, match="obstacle_static"):
         rt_far.act_team(**world)
+
+
+def test_terminal_approach_runtime_equals_the_policy_with_it(exported: tuple[Path, LearnedPolicy]) -> None:
+    """FormationRuntime(terminal_radius=...) behind the masks decides as LearnedPolicy with the same rule, robot
+    by robot, in worlds where every agent is near its slot and the rule changes decisions."""
+    from formation.env.masks import CollisionShield, EdgeMask, TerminalApproach
+
+    model, policy = exported
+    env = _stepped_env("dense", num_envs=16, seed=4, steps=30, max_entities=K)
+    gen = torch.Generator().manual_seed(4)
+    env.agent_pos[:] = env.goal_pos + (torch.rand(env.agent_pos.shape, generator=gen) - 0.5)  # within 0.71 m
+    obs = env._observe()
+    masks = {"edge_mask": EdgeMask.for_env(env.cfg), "shield": CollisionShield.for_env(env.cfg)}
+    want = LearnedPolicy(policy.actor, terminal=TerminalApproach.for_env(env.cfg, 0.5), **masks).act(obs)
+    assert (want != LearnedPolicy(policy.actor, **masks).act(obs)).sum() >= 5
+    rt = FormationRuntime(model, env.offsets[0], index=0, edge_mask=True, shield=True, terminal_radius=0.5)
+    assert rt.terminal_radius == 0.5 and FormationRuntime(model, env.offsets[0]).terminal_radius is None
+    for b in range(env.num_envs):
+        rt.set_offsets(env.offsets[b])
+        assert [c.action for c in rt.act_team(**_world(env, b))] == want[b].tolist()
+    # one robot at a time, as on the robot itself
+    i = 1
+    one = FormationRuntime(model, env.offsets[0], index=i, edge_mask=True, shield=True, terminal_radius=0.5)
+    w = _world(env, 0)
+    others = [j for j in range(env.num_agents) if j != i]
+    cmd = one.act(w["team_positions"][i], w["team_velocities"][i], w["goals"][i], w["team_positions"][others],
+                  w["team_velocities"][others], w["obstacle_positions"], w["obstacle_velocities"],
+                  obstacle_static=w["obstacle_static"])
+    assert cmd.action == int(want[0, i])

@@ -1,5 +1,6 @@
-"""benchmarks/terminal_rule.py: near its slot an agent takes the allowed move that ends nearest it; elsewhere,
-and where every move is masked, the policy decides."""
+"""The terminal approach (method.terminal_radius, formation.env.masks.TerminalApproach): near its slot an agent
+takes the available move that ends nearest it; elsewhere, and where every move is masked, the policy decides.
+And benchmarks/terminal_rule.py, which sweeps its radius."""
 
 from __future__ import annotations
 
@@ -8,60 +9,105 @@ from pathlib import Path
 
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 
+from formation import load_env_config, make_env
+from formation.env import FormationEnv
 from formation.env.config import action_table
+from formation.env.masks import CollisionShield, EdgeMask, TerminalApproach, unavailable_moves
+from formation.export import random_actor
+from formation.methods import make_method
+from formation.policies.learned import LearnedPolicy, agent_rows, terminal_for_method
+from formation.policies.models import network_spec
 
 ROOT = Path(__file__).resolve().parents[1]
+CONF = str(ROOT / "conf")
 _spec = importlib.util.spec_from_file_location("terminal_rule", ROOT / "benchmarks" / "terminal_rule.py")
 terminal_rule = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(terminal_rule)
 
 
-class Stub:
-    name, max_entities, edge_mask, shield = "stub", 8, None, None
-
-    def act(self, obs):
-        return torch.full(obs["own"].shape[:2], 39)  # the policy's own choice: full speed, 315 degrees
-
-    def reset(self, done_mask=None):
-        pass
-
-
-def _obs(*worlds):
-    """Observations of len(worlds) worlds, each a list of the agents' (slot - position)."""
-    b, n = len(worlds), len(worlds[0])
-    own = torch.zeros(b, n, 6)
-    own[..., :2] = torch.tensor(worlds)
-    return {"own": own, "entities": torch.zeros(b, n, 8, 4), "entity_count": torch.zeros(b, n, dtype=torch.long),
-            "entity_kind": torch.zeros(b, n, 8, dtype=torch.long)}
-
-
-def test_near_the_slot_the_move_that_ends_on_it(monkeypatch: pytest.MonkeyPatch):
-    table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8)
-    rule = terminal_rule.TerminalRule(Stub(), table, dt=0.1, radius=0.5)
-    # 5 cm east of the slot: 0.5 m/s east (speed 2 of 5, direction 0) ends on it; at the slot: standing
-    # (speed 0, the first of its 8 equal entries); 0.5 m away (the radius counts): 1 m/s towards it; 2 m away:
-    # the policy's move. Two worlds: rows stay with their agents.
-    a = rule.act(_obs([[0.05, 0.0], [0.0, 0.0], [2.0, 0.0]], [[0.0, 0.5], [0.0, -2.0], [-0.05, 0.0]]))
-    assert a.tolist() == [[2 * 8 + 0, 0, 39], [4 * 8 + 2, 39, 2 * 8 + 4]]
-    # the masks count: with 0.5 and 0.75 m/s east unavailable, the nearest allowed end is 0.25 m/s east
+def test_near_the_slot_the_move_that_ends_on_it() -> None:
+    rule = TerminalApproach(action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8), dt=0.1, radius=0.5)
+    policy = torch.full((6,), 39)  # the policy's own choice: full speed, 315 degrees
+    # 5 cm east of the slot: 0.5 m/s east (speed 2 of 5, direction 0) ends on it; at the slot: standing (speed
+    # 0, the first of its 8 equal entries); 0.5 m away (the radius counts): 1 m/s towards it; 2 m away: the
+    # policy's move
+    to_slot = torch.tensor([[0.05, 0.0], [0.0, 0.0], [2.0, 0.0], [0.0, 0.5], [0.0, -2.0], [-0.05, 0.0]])
+    assert rule.choose(policy, to_slot).tolist() == [2 * 8 + 0, 0, 39, 4 * 8 + 2, 39, 2 * 8 + 4]
+    assert rule.near(to_slot).tolist() == [True, True, False, True, False, True]
+    # the masks count: with 0.5 and 0.75 m/s east unavailable, the nearest available end is 0.25 m/s east
     # (0.025 m left; the diagonals leave 0.037 m, standing 0.05 m); with every move unavailable, the policy's
-    stub = Stub()
-    stub.shield = object()
     bad = torch.zeros(2, 40, dtype=torch.bool)
     bad[0, [16, 24]] = True
     bad[1] = True
+    assert rule.choose(policy[:2], torch.tensor([[0.05, 0.0], [0.05, 0.0]]), bad).tolist() == [1 * 8 + 0, 39]
 
-    def unavailable(entities, kinds, edge, shield):
-        assert entities.shape == (2, 8, 4) and kinds.shape == (2, 8) and shield is stub.shield
-        return bad
 
-    monkeypatch.setattr(terminal_rule, "unavailable_moves", unavailable)
-    a = terminal_rule.TerminalRule(stub, table, dt=0.1, radius=0.5).act(_obs([[0.05, 0.0], [0.05, 0.0]]))
-    assert a.tolist() == [[1 * 8 + 0, 39]]
+@pytest.mark.parametrize("radius", [0, -0.5, float("nan"), float("inf"), True, "near"])
+def test_a_radius_that_is_no_distance_is_refused(radius: object) -> None:
+    env_cfg = load_env_config("dense")
+    with pytest.raises(ValueError, match="terminal_radius="):
+        terminal_for_method({"name": "ours_shield", "terminal_radius": radius}, env_cfg)
+    assert terminal_for_method({"name": "ours_shield", "terminal_radius": None}, env_cfg) is None
+    assert terminal_for_method({"name": "ours_shield"}, env_cfg) is None
+
+
+def _near_slots(seed: int = 3) -> tuple[FormationEnv, dict[str, torch.Tensor]]:
+    """Dense worlds a few steps in, every agent put within 0.8 m of its slot (half of them within 0.5 m)."""
+    env = make_env("dense", num_envs=32, seed=seed, max_entities=8)
+    env.reset()
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(30):
+        env.step(torch.randint(0, 40, (env.num_envs, env.num_agents), generator=gen))
+    angle = torch.rand(env.num_envs, env.num_agents, generator=gen) * 2 * torch.pi
+    dist = torch.rand(env.num_envs, env.num_agents, generator=gen) * 0.8
+    env.agent_pos[:] = env.goal_pos - dist.unsqueeze(-1) * torch.stack([angle.cos(), angle.sin()], -1)
+    return env, env._observe()
+
+
+def test_a_learned_policy_with_the_rule_behind_its_masks() -> None:
+    """method.terminal_radius: rows near their slots take the rule's move among what the masks leave, greedy or
+    sampled; the others keep the masked policy's; and make_method builds it from the config."""
+    env, obs = _near_slots()
+    actor = random_actor(network_spec({"encoder": "lstm", "encoder_hidden": 16, "hidden_dims": [32, 32],
+                                       "critic_hidden_dims": [32], "frame": "goal"}, 3, 8), seed=1)
+    edge, shield = EdgeMask.for_env(env.cfg), CollisionShield.for_env(env.cfg)
+    rule = TerminalApproach.for_env(env.cfg, 0.5)
+    masked = LearnedPolicy(actor, edge_mask=edge, shield=shield).act(obs).reshape(-1)
+    ruled = LearnedPolicy(actor, edge_mask=edge, shield=shield, terminal=rule).act(obs).reshape(-1)
+    rows, ents, _ = agent_rows(obs)
+    bad = unavailable_moves(ents, obs["entity_kind"].reshape(rows.shape[0], -1), edge, shield)
+    near = rule.near(rows[:, :2])
+    assert 10 < int(near.sum()) < near.numel() - 10
+    assert torch.equal(ruled[~near], masked[~near])
+    assert torch.equal(ruled[near], rule.choose(masked, rows[:, :2], bad)[near])
+    assert not bad.gather(1, ruled.unsqueeze(1)).any()  # never a move the masks removed
+    assert (ruled[near] != masked[near]).any()  # the rule had something to do
+    sampled = LearnedPolicy(actor, greedy=False, generator=torch.Generator().manual_seed(0), edge_mask=edge,
+                            shield=shield, terminal=rule).act(obs).reshape(-1)
+    assert torch.equal(sampled[near], ruled[near])
+    # from the config: ours_shield with method.terminal_radius (the shipped distilled weights)
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("config", overrides=["method=ours_shield", "method.terminal_radius=0.5",
+                                           "eval.checkpoint=formation/policies/shipped/ours_distill.pt"])
+    policy = make_method(cfg, env.cfg)
+    assert policy.terminal is not None and policy.terminal.radius == 0.5 and policy.shield is not None
 
 
 def test_the_evaluation_seed_is_refused(monkeypatch: pytest.MonkeyPatch):
     monkeypatch.setattr("sys.argv", ["terminal_rule.py", "--seeds", "1000,0"])
     with pytest.raises(SystemExit, match="0 is the evaluation seed"):
+        terminal_rule.main()
+
+
+def test_the_probe_sets_the_radius_itself(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("sys.argv", ["terminal_rule.py", "--seeds", "1000", "--override", "method.terminal_radius=0.5"])
+    with pytest.raises(SystemExit, match="the probe sets the radius itself"):
+        terminal_rule.main()
+
+
+def test_an_override_of_no_setting_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("sys.argv", ["terminal_rule.py", "--seeds", "1000", "--override", "method.nonexistent=1"])
+    with pytest.raises(SystemExit, match=r"--override: Could not override 'method.nonexistent'"):
         terminal_rule.main()

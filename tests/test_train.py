@@ -188,6 +188,14 @@ def test_keep_every_writes_snapshots_to_validate_along_the_run(tmp_path: Path) -
     assert not (tmp_path / "bad").exists()  # refused before the run folder is made
 
 
+def test_the_terminal_approach_is_refused_in_training(tmp_path: Path) -> None:
+    """method.terminal_radius replaces the policy's moves near the slots; PPO's ratios would be of moves the
+    policy did not choose, so training refuses it (it applies at evaluation and in the runtime)."""
+    with pytest.raises(ConfigError, match="method.terminal_radius=0.5: the terminal approach replaces"):
+        train(_cfg(tmp_path / "bad", "method.terminal_radius=0.5", method="ours_shield"))
+    assert not (tmp_path / "bad").exists()
+
+
 def test_network_mismatch_is_one_clear_line(tmp_path: Path) -> None:
     path = train(_cfg(tmp_path, "train.iterations=1"))
     with pytest.raises(CheckpointMismatchError) as err:

@@ -5,3 +5,4 @@ encoder: nearest
 checkpoint: formation/policies/shipped/mappo.pt   # shipped policy (docs/training.md); eval.checkpoint overrides
 edge_mask: false   # true: moves that would leave the field are unavailable at evaluation (docs/evaluation.md)
 shield: false      # true: moves that would run into a sensed agent or obstacle are unavailable (docs/evaluation.md)
+terminal_radius: null  # m: near its slot, the available move ending nearest it (null: off; docs/evaluation.md)

@@ -1,13 +1,15 @@
 """Available-action masks applied to a policy's logits (beyond the paper; ``method=ours_edge``,
 ``method=ours_shield`` and the exported runtime): moves that would leave the field (:class:`EdgeMask`) and
-moves that would run into a sensed agent or obstacle within a short horizon (:class:`CollisionShield`).
+moves that would run into a sensed agent or obstacle within a short horizon (:class:`CollisionShield`);
+and a classical final approach among the moves they leave (:class:`TerminalApproach`).
 
-Both read only the agent's own observation (world axes), so a masked policy stays decentralised, and both
+All read only the agent's own observation (world axes), so a masked policy stays decentralised. The masks
 return a bool ``[M, A]`` over world action indices (``True`` = unavailable) that never fills a row.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -161,6 +163,46 @@ class CollisionShield:
             return short
         far = (far_clear[0] < self.margin) | bad  # a longer look only adds
         return torch.where(far.all(-1, keepdim=True), short, far)
+
+
+class TerminalApproach:
+    """Within ``radius`` of its slot, an agent takes the available move whose end point is nearest the slot
+    (standing still once it is there); farther out, the policy's move stands.
+
+    A learned policy trained on the paper's reward drives at full speed also beside its own slot, where the
+    40 moves include slower ones that would stop on it (docs/training.md "Session 13": the distilled policy's
+    timeouts end with the agents circling their slots). The rule chooses only among the moves the masks
+    allow: without them nothing keeps the approach off an obstacle that sits on or passes the slot
+    (unmasked it lost 18 points on validation episodes), so use it with ``method=ours_shield``.
+    """
+
+    def __init__(self, action_table: torch.Tensor, dt: float, radius: float) -> None:
+        if not (math.isfinite(radius) and radius > 0):
+            raise ValueError(f"terminal_radius={radius}: must be a finite distance > 0 in m (or null: off)")
+        self.action_table = action_table.float()
+        self.dt = float(dt)
+        self.radius = float(radius)
+
+    @classmethod
+    def for_env(cls, env_cfg: Any, radius: float) -> TerminalApproach:
+        """The rule for an environment config's action table and decision step."""
+        return cls(env_cfg.action_table(), env_cfg.dt, radius)
+
+    def near(self, to_slot: torch.Tensor) -> torch.Tensor:
+        """Bool ``[M]``: the rows within ``radius`` of their slots; to_slot ``[M, 2]`` (slot - position)."""
+        return to_slot.float().norm(dim=-1) <= self.radius
+
+    def choose(self, actions: torch.Tensor, to_slot: torch.Tensor, bad: torch.Tensor | None = None) -> torch.Tensor:
+        """World action indices ``[M]``: ``actions`` with the rows near their slots replaced by the available
+        move (``bad`` ``[M, A]``: True = unavailable, None = all available) that ends nearest the slot.
+        Ties go to the lowest action index (the slower move: index = speed level x directions + direction)."""
+        table = self.action_table.to(to_slot.device)
+        end = (to_slot.float().unsqueeze(1) - table.unsqueeze(0) * self.dt).norm(dim=-1)  # [M, A] left after each
+        if bad is not None:
+            end = end.masked_fill(bad, torch.inf)
+        best, nearest = end.min(-1)
+        take = self.near(to_slot) & torch.isfinite(best)
+        return torch.where(take, nearest, actions)
 
 
 def unavailable_moves(entities: torch.Tensor, kind: torch.Tensor, edge: EdgeMask | None = None,

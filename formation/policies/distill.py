@@ -188,6 +188,9 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
     if method.get("edge_mask") or method.get("shield"):
         raise ConfigError(f"method={method.get('name')}: the student acts without masks (that is the point); "
                           "use the unmasked method, e.g. method=ours")
+    if method.get("terminal_radius") is not None:
+        raise ConfigError(f"method.terminal_radius={method['terminal_radius']}: distillation fits the weights; the "
+                          "terminal approach is a rule on top of them, so distil without it")
     counts = {k: int(dc[k]) for k in ("rounds", "steps", "num_envs", "window", "epochs", "batch_size")}
     counts["validate.every"] = int((dc.get("validate") or {}).get("every", 1))
     bad = [f"distill.{k}={v}" for k, v in counts.items() if v < 1]
@@ -218,6 +221,9 @@ def _load_teacher(cfg: DictConfig, dc: dict, method: dict, env_cfg: Any) -> tupl
                                                            or teacher_cfg.method.get("shield")):
         raise ConfigError(f"distill.teacher={dc['teacher']}: the teacher must be a learned method with action masks "
                           "(edge_mask or shield), e.g. ours_shield")
+    if teacher_cfg.method.get("terminal_radius") is not None:  # its labels are the masked logits, without the rule
+        raise ConfigError(f"distill.teacher={dc['teacher']}: a teacher with method.terminal_radius is not supported "
+                          "(its labels are its masked action distribution, which the rule does not change)")
     if dc.get("teacher_checkpoint"):  # e.g. a policy trained with the masks (mode=train method=ours_shield)
         teacher_cfg.eval.checkpoint = str(dc["teacher_checkpoint"])
     try:

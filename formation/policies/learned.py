@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from formation.env.masks import CollisionShield, EdgeMask, unavailable_moves
+from formation.env.masks import CollisionShield, EdgeMask, TerminalApproach, unavailable_moves
 from formation.policies.base import Policy
 from formation.policies.checkpoint import check_network, load_checkpoint
 from formation.policies.models import (
@@ -37,7 +37,9 @@ class LearnedPolicy(Policy):
     ``act`` returns a LongTensor ``[B, N]`` of action indices: the argmax of the logits by default
     (``greedy=True``), or a sample from the categorical distribution. With ``edge_mask`` the moves that
     would leave the field are removed first (:class:`EdgeMask`), with ``shield`` those that would run into a
-    sensed agent or obstacle within its horizon (:class:`CollisionShield`).
+    sensed agent or obstacle within its horizon (:class:`CollisionShield`). With ``terminal``, an agent
+    within its radius of the slot takes the available move that ends nearest the slot instead
+    (:class:`TerminalApproach`; greedy or not).
     """
 
     def __init__(
@@ -48,6 +50,7 @@ class LearnedPolicy(Policy):
         generator: torch.Generator | None = None,
         edge_mask: EdgeMask | None = None,
         shield: CollisionShield | None = None,
+        terminal: TerminalApproach | None = None,
     ) -> None:
         self.actor = actor.eval()
         self.greedy = greedy
@@ -55,11 +58,10 @@ class LearnedPolicy(Policy):
         self.generator = generator
         self.edge_mask = edge_mask
         self.shield = shield
+        self.terminal = terminal
 
-    @torch.inference_mode()
-    def decide(self, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """Per agent row (``[B*N]``): the actor's logits in its local action order, the local mask of the
-        unavailable moves (None without masks), and the goal octant that maps local to world (or None)."""
+    def _decide(self, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """:meth:`decide` with the mask in world action order."""
         b, n = obs["own"].shape[:2]
         own_rows, ent_rows, count_rows = agent_rows(obs)
         logits = self.actor.logits(own_rows, ent_rows, count_rows)
@@ -69,19 +71,29 @@ class LearnedPolicy(Policy):
         if "entity_kind" not in obs:
             raise KeyError("the action masks need the observation's entity_kind (which sensed entities are what)")
         world_bad = unavailable_moves(ent_rows, obs["entity_kind"].reshape(b * n, -1), self.edge_mask, self.shield)
-        return logits, to_local_mask(world_bad, q), q
+        return logits, world_bad, q
+
+    @torch.inference_mode()
+    def decide(self, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """Per agent row (``[B*N]``): the actor's logits in its local action order, the local mask of the
+        unavailable moves (None without masks), and the goal octant that maps local to world (or None)."""
+        logits, world_bad, q = self._decide(obs)
+        return logits, None if world_bad is None else to_local_mask(world_bad, q), q
 
     @torch.inference_mode()
     def act(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         b, n = obs["own"].shape[:2]
-        logits, bad, q = self.decide(obs)
-        if bad is not None:
-            logits = logits.masked_fill(bad, -torch.inf)
+        logits, world_bad, q = self._decide(obs)
+        if world_bad is not None:
+            logits = logits.masked_fill(to_local_mask(world_bad, q), -torch.inf)
         if self.greedy:
             a = logits.argmax(dim=-1)
         else:
             a = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.generator).squeeze(-1)
-        return to_world_actions(a, q).view(b, n)
+        a = to_world_actions(a, q)
+        if self.terminal is not None:  # own[:2] is slot - position, world axes
+            a = self.terminal.choose(a, obs["own"][..., :2].reshape(b * n, 2), world_bad)
+        return a.view(b, n)
 
     def reset(self, done_mask: torch.Tensor | None = None) -> None:
         """The actor is memoryless across steps: nothing to reset."""
@@ -100,6 +112,19 @@ class LearnedPolicy(Policy):
 
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def terminal_for_method(method: Mapping[str, Any], env_cfg: Any) -> TerminalApproach | None:
+    """The terminal approach a learned method's config asks for (``terminal_radius``; null or absent: off)."""
+    radius = method.get("terminal_radius")
+    if radius is None:
+        return None
+    if isinstance(radius, bool) or not isinstance(radius, int | float):
+        raise ValueError(f"method.terminal_radius={radius!r}: must be a distance in m (or null: off)")
+    if env_cfg is None:
+        raise ValueError(f"method {method.get('name')}: the terminal approach needs the environment config (action "
+                         "table, dt)")
+    return TerminalApproach.for_env(env_cfg, float(radius))
 
 
 def masks_for_method(method: Mapping[str, Any], env_cfg: Any) -> tuple[EdgeMask | None, CollisionShield | None]:
@@ -138,7 +163,7 @@ def load_learned_policy(
     """
     expect: dict[str, Any] = {}
     name = None
-    edge_mask = shield = None
+    edge_mask = shield = terminal = None
     if isinstance(source, DictConfig):
         cfg = source
         from formation.methods import scenario_params
@@ -156,6 +181,7 @@ def load_learned_policy(
         if greedy is None:
             greedy = bool(OmegaConf.select(cfg, "eval.greedy", default=True))
         edge_mask, shield = masks_for_method(method, env_cfg)
+        terminal = terminal_for_method(method, env_cfg)
         enc = OmegaConf.select(cfg, "method.encoder")
         if enc is not None:
             expect["encoder"] = str(enc)
@@ -171,7 +197,7 @@ def load_learned_policy(
     actor.to(device)
     policy = LearnedPolicy(
         actor, greedy=True if greedy is None else greedy, name=name or str(ckpt.get("method")),
-        edge_mask=edge_mask, shield=shield,
+        edge_mask=edge_mask, shield=shield, terminal=terminal,
     )
     policy.max_entities = int(spec["max_entities"])  # evaluation gives the policy the K it was trained with
     try:  # provenance for results.json and the robustness tables
