@@ -1,0 +1,16 @@
+# Beyond the paper: the best deployable combination measured here. The distilled weights (ours_distill)
+# behind ours_shield's two masks, the shield looking 1 s ahead at moving obstacles, and the terminal approach:
+# within terminal_radius of its slot an agent takes the available move that ends nearest the slot
+# (formation.env.masks.TerminalApproach). Chosen on validation seeds 1000-5000 and confirmed by a test fixed
+# in advance on seeds 6000-8000 (docs/results/session14_prereg.md; docs/evaluation.md "Terminal approach").
+# mode=export writes all of it into policy.json, and formation.runtime applies it.
+defaults:
+  - ours_shield
+  - _self_
+name: ours_distill_shield
+checkpoint: formation/policies/shipped/ours_distill.pt
+per_scenario:
+  arena:   # not distilled in the arena: the field weights there too (as ours_distill)
+    checkpoint: formation/policies/shipped/ours_distill.pt
+shield_moving_horizon: 1.0   # s: dynamic obstacles looked at 1 s ahead (docs/evaluation.md)
+terminal_radius: 0.5         # m (docs/results/session14_prereg.md)
