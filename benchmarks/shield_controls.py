@@ -90,7 +90,8 @@ def main() -> None:
         shield = CollisionShield.for_env(env_cfg, horizon, margin)
         run("plain", name, policy, None, None)
         if isinstance(policy, LearnedPolicy):
-            masked = LearnedPolicy(policy.actor, name=f"{name}+shield", edge_mask=edge, shield=shield)
+            masked = LearnedPolicy(policy.actor, name=f"{name}+shield", edge_mask=edge, shield=shield,
+                                   terminal=policy.terminal)
             masked.max_entities = policy.max_entities
         else:
             masked = SnappedShieldPolicy(policy, env_cfg.action_table(), edge, shield)

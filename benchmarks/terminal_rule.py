@@ -68,6 +68,7 @@ def main() -> None:
     env_cfg = env_for_method(policy, env_cfg)
     rows = []
     for seed in seeds:
+        policy.terminal = None  # the policy alone (the loop below leaves the last radius set)
         alone = evaluate(policy, env_cfg, episodes=args.episodes, seed=seed, progress=False).episodes
         base = alone["success"]
         for radius in (0.0, *(float(r) for r in args.radii.split(","))):  # radius 0: the policy alone

@@ -40,7 +40,7 @@ import torch.nn as nn
 from omegaconf import DictConfig, OmegaConf
 
 from formation.env import ConfigError, EnvConfig
-from formation.env.masks import CollisionShield, EdgeMask
+from formation.env.masks import CollisionShield, EdgeMask, check_terminal_radius
 from formation.policies.models import (
     NUM_ACTIONS,
     EntityActor,
@@ -374,6 +374,15 @@ def _optional_float(value: Any) -> float | None:
     return None if value is None else float(value)
 
 
+def _terminal_radius(cfg: DictConfig, env_cfg: EnvConfig) -> float | None:
+    """The method's terminal radius for env_cfg's scenario (``per_scenario`` applied), checked: also for
+    ``+export.random_init=true``, which loads no policy."""
+    from formation.methods import scenario_params
+
+    method = scenario_params(OmegaConf.to_container(cfg.method, resolve=True), env_cfg.scenario)  # type: ignore[arg-type]
+    return check_terminal_radius(method.get("terminal_radius"), "method.terminal_radius")
+
+
 def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
     """``mode=export``: the method's actor to ONNX + TorchScript + JSON in ``out_dir``, checked."""
     actor, info = load_actor(cfg, env_cfg)
@@ -388,7 +397,7 @@ def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
                                                     default=CollisionShield.DEFAULT_MARGIN)),
             "shield_moving_horizon": _optional_float(OmegaConf.select(cfg, "method.shield_moving_horizon",
                                                                       default=None)),
-            "terminal_radius": _optional_float(OmegaConf.select(cfg, "method.terminal_radius", default=None))}
+            "terminal_radius": _terminal_radius(cfg, env_cfg)}
     paths = export_actor(actor, out_dir, k, meta)
     chk = json.loads(paths.meta.read_text())["check"]
     src = "random initialisation" if info["random_init"] else info["checkpoint"]

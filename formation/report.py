@@ -40,7 +40,7 @@ METHOD_ORDER = ("ours", "ours_edge", "ours_shield", "ours_distill", "ours_distil
                 "orca_f", "apf_f", "straight")
 METHOD_LABELS = {"ours": "ours (LSTM)", "ours_edge": "ours + edge mask", "ours_shield": "ours + edge mask + shield",
                  "ours_distill": "ours, shield distilled",
-                 "ours_distill_shield": "ours distilled + shield + terminal",
+                 "ours_distill_shield": "ours distilled + edge mask + shield + terminal",
                  "mappo": "MAPPO (no LSTM)", "mappo_shield": "MAPPO + edge mask + shield",
                  "orca_f": "ORCA-F", "apf_f": "APF-F",
                  "straight": "straight"}

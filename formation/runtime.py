@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from formation.env.config import action_table
-from formation.env.masks import CollisionShield, EdgeMask, TerminalApproach, unavailable_moves
+from formation.env.masks import CollisionShield, EdgeMask, TerminalApproach, check_terminal_radius, unavailable_moves
 from formation.env.observation import Sensing, observe
 from formation.env.world import ENTITY_DYNAMIC, ENTITY_STATIC
 from formation.robot import DEFAULT_CONFIG, wheel_speeds
@@ -238,10 +238,9 @@ class FormationRuntime:
                 float(setting("shield_horizon", shield_horizon, CollisionShield.DEFAULT_HORIZON)),
                 float(setting("shield_margin", shield_margin, CollisionShield.DEFAULT_MARGIN)),
                 setting("shield_moving_horizon", shield_moving_horizon, None))
-        radius = setting("terminal_radius", terminal_radius, None)
-        self.terminal_radius = None if radius is None else float(radius)
-        self._terminal = None if radius is None else TerminalApproach(self.action_table, float(pick("dt", None)),
-                                                                      float(radius))
+        self.terminal_radius = check_terminal_radius(setting("terminal_radius", terminal_radius, None))
+        self._terminal = None if self.terminal_radius is None else TerminalApproach(
+            self.action_table, float(pick("dt", None)), self.terminal_radius)
 
     def set_offsets(self, offsets: ArrayLike) -> None:
         """New formation offsets ``[N, 2]`` (world axes), e.g. for a new mission with another heading."""

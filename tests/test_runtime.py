@@ -223,3 +223,10 @@ def test_terminal_approach_runtime_equals_the_policy_with_it(exported: tuple[Pat
                   w["team_velocities"][others], w["obstacle_positions"], w["obstacle_velocities"],
                   obstacle_static=w["obstacle_static"])
     assert cmd.action == int(want[0, i])
+
+
+@pytest.mark.parametrize("radius", [True, "0.5", [0.5], -1.0, float("nan")])
+def test_a_bad_terminal_radius_is_one_line(exported: tuple[Path, LearnedPolicy], radius: object) -> None:
+    model, _ = exported
+    with pytest.raises(ValueError, match="terminal_radius=.*must be a finite distance"):
+        FormationRuntime(model, torch.zeros(3, 2), terminal_radius=radius)

@@ -122,3 +122,24 @@ def test_the_named_method_is_the_confirmed_combination() -> None:
     assert policy.checkpoint == "formation/policies/shipped/ours_distill.pt" and policy.name == "ours_distill_shield"
     assert policy.edge_mask is not None and policy.shield is not None
     assert (policy.shield.horizon, policy.shield.moving_horizon, policy.terminal.radius) == (0.5, 1.0, 0.5)
+
+
+def test_every_seed_is_paired_with_the_policy_alone(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The probe's baseline of each seed runs without the rule (the radius loop must not leak into the next seed)."""
+    import pandas as pd
+
+    calls = []
+
+    class Result:
+        episodes = pd.DataFrame({"success": [True, False], "cause": ["success", "timeout"], "collision": [0.0, 0.0],
+                                 "timeout": [0.0, 1.0], "time_s": [10.0, 60.0]})
+
+    def fake_evaluate(policy, env_cfg, episodes, seed, progress):
+        calls.append((seed, None if policy.terminal is None else policy.terminal.radius))
+        return Result()
+
+    monkeypatch.setattr(terminal_rule, "evaluate", fake_evaluate)
+    monkeypatch.setattr("sys.argv", ["terminal_rule.py", "--seeds", "1000,2000", "--radii", "0.5,1.0",
+                                     "--episodes", "2"])
+    terminal_rule.main()
+    assert calls == [(1000, None), (1000, 0.5), (1000, 1.0), (2000, None), (2000, 0.5), (2000, 1.0)]

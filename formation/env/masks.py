@@ -165,6 +165,16 @@ class CollisionShield:
         return torch.where(far.all(-1, keepdim=True), short, far)
 
 
+def check_terminal_radius(value: Any, key: str = "terminal_radius") -> float | None:
+    """A terminal radius from a config, policy.json or a keyword: None (off) or a finite distance > 0 in m;
+    anything else is a one-line ValueError naming ``key``."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{key}={value!r}: must be a finite distance > 0 in m (or null: off)")
+    return float(value)
+
+
 class TerminalApproach:
     """Within ``radius`` of its slot, an agent takes the available move whose end point is nearest the slot
     (standing still once it is there); farther out, the policy's move stands.
@@ -177,11 +187,12 @@ class TerminalApproach:
     """
 
     def __init__(self, action_table: torch.Tensor, dt: float, radius: float) -> None:
-        if not (math.isfinite(radius) and radius > 0):
-            raise ValueError(f"terminal_radius={radius}: must be a finite distance > 0 in m (or null: off)")
+        checked = check_terminal_radius(radius)
+        if checked is None:
+            raise ValueError("terminal_radius=None: a TerminalApproach needs a radius (None means no rule at all)")
+        self.radius = checked
         self.action_table = action_table.float()
         self.dt = float(dt)
-        self.radius = float(radius)
 
     @classmethod
     def for_env(cls, env_cfg: Any, radius: float) -> TerminalApproach:

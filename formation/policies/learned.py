@@ -10,7 +10,13 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from formation.env.masks import CollisionShield, EdgeMask, TerminalApproach, unavailable_moves
+from formation.env.masks import (
+    CollisionShield,
+    EdgeMask,
+    TerminalApproach,
+    check_terminal_radius,
+    unavailable_moves,
+)
 from formation.policies.base import Policy
 from formation.policies.checkpoint import check_network, load_checkpoint
 from formation.policies.models import (
@@ -116,15 +122,13 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 def terminal_for_method(method: Mapping[str, Any], env_cfg: Any) -> TerminalApproach | None:
     """The terminal approach a learned method's config asks for (``terminal_radius``; null or absent: off)."""
-    radius = method.get("terminal_radius")
+    radius = check_terminal_radius(method.get("terminal_radius"), "method.terminal_radius")
     if radius is None:
         return None
-    if isinstance(radius, bool) or not isinstance(radius, int | float):
-        raise ValueError(f"method.terminal_radius={radius!r}: must be a distance in m (or null: off)")
     if env_cfg is None:
         raise ValueError(f"method {method.get('name')}: the terminal approach needs the environment config (action "
                          "table, dt)")
-    return TerminalApproach.for_env(env_cfg, float(radius))
+    return TerminalApproach.for_env(env_cfg, radius)
 
 
 def masks_for_method(method: Mapping[str, Any], env_cfg: Any) -> tuple[EdgeMask | None, CollisionShield | None]:
