@@ -151,6 +151,8 @@ class FormationRuntime:
     pass the obstacles' velocities. ``terminal_radius`` (m; policy.json's, else off) turns on the terminal
     approach: within it of its slot the robot takes the available move that ends nearest the slot
     (:class:`~formation.env.masks.TerminalApproach`); its Command keeps the policy's masked logits.
+    For the two optional settings, None means "as policy.json says" and False turns them off:
+    ``shield_moving_horizon=False``, ``terminal_radius=False``.
     """
 
     def __init__(
@@ -179,10 +181,10 @@ class FormationRuntime:
         shield: bool | None = None,
         shield_horizon: float | None = None,
         shield_margin: float | None = None,
-        shield_moving_horizon: float | None = None,
+        shield_moving_horizon: float | bool | None = None,
         agent_radius: float | None = None,
         obstacle_radius: float | None = None,
-        terminal_radius: float | None = None,
+        terminal_radius: float | bool | None = None,
     ) -> None:
         self.model_path = Path(model_path)
         meta_file = Path(meta_path) if meta_path else self.model_path.with_suffix(".json")
@@ -221,6 +223,9 @@ class FormationRuntime:
         def setting(key: str, given: Any, default: Any) -> Any:  # the masks' keys sit at policy.json's top level
             return self.meta.get(key, default) if given is None else given
 
+        def optional(key: str, given: Any) -> Any:  # None: as policy.json says (else off); False: off
+            return None if given is False else setting(key, given, None)
+
         # method=ours_edge / ours_shield exports say so in policy.json; the masks need only this robot's observation
         self.edge_mask = bool(setting("edge_mask", edge_mask, False))
         if self.edge_mask and not self.sense_walls:
@@ -237,8 +242,8 @@ class FormationRuntime:
                 self.action_table, *radii,
                 float(setting("shield_horizon", shield_horizon, CollisionShield.DEFAULT_HORIZON)),
                 float(setting("shield_margin", shield_margin, CollisionShield.DEFAULT_MARGIN)),
-                setting("shield_moving_horizon", shield_moving_horizon, None))
-        self.terminal_radius = check_terminal_radius(setting("terminal_radius", terminal_radius, None))
+                optional("shield_moving_horizon", shield_moving_horizon))
+        self.terminal_radius = check_terminal_radius(optional("terminal_radius", terminal_radius))
         self._terminal = None if self.terminal_radius is None else TerminalApproach(
             self.action_table, float(pick("dt", None)), self.terminal_radius)
 

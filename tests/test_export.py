@@ -147,6 +147,7 @@ def test_masked_export_carries_the_masks_to_the_runtime(tmp_path: Path, method: 
         looking = FormationRuntime(export(_cfg(method, "method.shield_moving_horizon=1.0"), env_cfg,
                                           tmp_path / "moving").onnx, offsets)
         assert looking._shield.moving_horizon == 1.0 and looking._shield.horizon == rt._shield.horizon
+        assert FormationRuntime(looking.model_path, offsets, shield_moving_horizon=False)._shield.moving_horizon is None
     assert not FormationRuntime(paths.onnx, offsets, edge_mask=False).edge_mask
     assert not FormationRuntime(paths.onnx, offsets, shield=False).shield
     assert meta["terminal_radius"] is None and rt.terminal_radius is None  # the terminal approach: off unless set
@@ -154,5 +155,6 @@ def test_masked_export_carries_the_masks_to_the_runtime(tmp_path: Path, method: 
     assert json.loads(ruled.meta.read_text())["terminal_radius"] == 0.5
     assert FormationRuntime(ruled.onnx, offsets).terminal_radius == 0.5
     assert FormationRuntime(ruled.onnx, offsets, terminal_radius=1.0)._terminal.radius == 1.0
+    assert FormationRuntime(ruled.onnx, offsets, terminal_radius=False)._terminal is None  # False: off
     with pytest.raises(ValueError, match="method.terminal_radius=-0.5: must be a finite distance"):
         export(_cfg(method, "method.terminal_radius=-0.5", "+export.random_init=true"), env_cfg, tmp_path / "bad")

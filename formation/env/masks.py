@@ -95,6 +95,8 @@ class CollisionShield:
             raise ValueError(f"shield_horizon={horizon}: must be > 0 (seconds looked ahead)")
         if not margin >= 0:
             raise ValueError(f"shield_margin={margin}: must be >= 0 (metres kept free before contact)")
+        if isinstance(moving_horizon, bool):
+            raise ValueError(f"shield_moving_horizon={moving_horizon}: a number of seconds (or null: off)")
         if moving_horizon is not None and not moving_horizon >= horizon:
             raise ValueError(f"shield_moving_horizon={moving_horizon}: must be >= shield_horizon={horizon} (or null: "
                              "off)")
