@@ -40,7 +40,7 @@ import torch.nn as nn
 from omegaconf import DictConfig, OmegaConf
 
 from formation.env import ConfigError, EnvConfig
-from formation.env.masks import CollisionShield, EdgeMask, check_terminal_radius
+from formation.env.masks import CollisionShield, EdgeMask
 from formation.policies.models import (
     NUM_ACTIONS,
     EntityActor,
@@ -374,13 +374,16 @@ def _optional_float(value: Any) -> float | None:
     return None if value is None else float(value)
 
 
-def _terminal_radius(cfg: DictConfig, env_cfg: EnvConfig) -> float | None:
-    """The method's terminal radius for env_cfg's scenario (``per_scenario`` applied), checked: also for
+def _terminal_settings(cfg: DictConfig, env_cfg: EnvConfig) -> dict[str, float | None]:
+    """The method's terminal approach for env_cfg's scenario (``per_scenario`` applied), checked: also for
     ``+export.random_init=true``, which loads no policy."""
     from formation.methods import scenario_params
+    from formation.policies.learned import terminal_for_method
 
     method = scenario_params(OmegaConf.to_container(cfg.method, resolve=True), env_cfg.scenario)  # type: ignore[arg-type]
-    return check_terminal_radius(method.get("terminal_radius"), "method.terminal_radius")
+    rule = terminal_for_method(method, env_cfg)
+    return {"terminal_radius": None if rule is None else rule.radius,
+            "terminal_consensus_max": None if rule is None else rule.consensus_max}
 
 
 def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
@@ -397,7 +400,7 @@ def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
                                                     default=CollisionShield.DEFAULT_MARGIN)),
             "shield_moving_horizon": _optional_float(OmegaConf.select(cfg, "method.shield_moving_horizon",
                                                                       default=None)),
-            "terminal_radius": _terminal_radius(cfg, env_cfg)}
+            **_terminal_settings(cfg, env_cfg)}
     paths = export_actor(actor, out_dir, k, meta)
     chk = json.loads(paths.meta.read_text())["check"]
     src = "random initialisation" if info["random_init"] else info["checkpoint"]

@@ -40,7 +40,14 @@ import numpy as np
 import torch
 
 from formation.env.config import action_table
-from formation.env.masks import CollisionShield, EdgeMask, TerminalApproach, check_terminal_radius, unavailable_moves
+from formation.env.masks import (
+    CONSENSUS_UNIT,
+    CollisionShield,
+    EdgeMask,
+    TerminalApproach,
+    check_terminal_radius,
+    unavailable_moves,
+)
 from formation.env.observation import Sensing, observe
 from formation.env.world import ENTITY_DYNAMIC, ENTITY_STATIC
 from formation.robot import DEFAULT_CONFIG, wheel_speeds
@@ -151,8 +158,10 @@ class FormationRuntime:
     pass the obstacles' velocities. ``terminal_radius`` (m; policy.json's, else off) turns on the terminal
     approach: within it of its slot the robot takes the available move that ends nearest the slot
     (:class:`~formation.env.masks.TerminalApproach`); its Command keeps the policy's masked logits.
-    For the two optional settings, None means "as policy.json says" and False turns them off:
-    ``shield_moving_horizon=False``, ``terminal_radius=False``.
+    ``terminal_consensus_max`` (m/s) lets it park only while its observed consensus velocity is at most this
+    (its partners assembled around it). For the optional settings, None means "as policy.json says" and
+    False turns them off: ``shield_moving_horizon=False``, ``terminal_radius=False``,
+    ``terminal_consensus_max=False``.
     """
 
     def __init__(
@@ -185,6 +194,7 @@ class FormationRuntime:
         agent_radius: float | None = None,
         obstacle_radius: float | None = None,
         terminal_radius: float | bool | None = None,
+        terminal_consensus_max: float | bool | None = None,
     ) -> None:
         self.model_path = Path(model_path)
         meta_file = Path(meta_path) if meta_path else self.model_path.with_suffix(".json")
@@ -244,8 +254,10 @@ class FormationRuntime:
                 float(setting("shield_margin", shield_margin, CollisionShield.DEFAULT_MARGIN)),
                 optional("shield_moving_horizon", shield_moving_horizon))
         self.terminal_radius = check_terminal_radius(optional("terminal_radius", terminal_radius))
+        self.terminal_consensus_max = check_terminal_radius(
+            optional("terminal_consensus_max", terminal_consensus_max), "terminal_consensus_max", CONSENSUS_UNIT)
         self._terminal = None if self.terminal_radius is None else TerminalApproach(
-            self.action_table, float(pick("dt", None)), self.terminal_radius)
+            self.action_table, float(pick("dt", None)), self.terminal_radius, self.terminal_consensus_max)
 
     def set_offsets(self, offsets: ArrayLike) -> None:
         """New formation offsets ``[N, 2]`` (world axes), e.g. for a new mission with another heading."""
@@ -343,8 +355,9 @@ class FormationRuntime:
             bad = unavailable_moves(obs.entities, obs.entity_kind, self._edge, self._shield)
             logits = np.where(bad.numpy(), -np.inf, logits).astype(np.float32)
             action = logits.argmax(-1)
-        if self._terminal is not None:  # own[:2] is slot - position, world axes
-            action = self._terminal.choose(torch.as_tensor(action).long(), obs.own[:, :2], bad).numpy()
+        if self._terminal is not None:  # own: slot - position, speed, heading, consensus velocity (world axes)
+            action = self._terminal.choose(torch.as_tensor(action).long(), obs.own[:, :2], bad,
+                                           obs.own[:, 4:6]).numpy()
         rows = len(action)
         yaws = np.broadcast_to(np.asarray(headings, dtype=np.float64), (rows,))
         table = self.action_table_list

@@ -317,10 +317,10 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     """Build env, curriculum, adapter and runner from the config (shared by train and the benchmark)."""
     s = resolve_settings(cfg)
     tc, net, method = s["train"], s["network"], s["method"]
-    if method.get("terminal_radius") is not None:
-        raise ConfigError(f"method.terminal_radius={method['terminal_radius']}: the terminal approach replaces the "
-                          "policy's moves, which PPO cannot learn from; train without it (it applies at evaluation "
-                          "and in the runtime)")
+    for key in ("terminal_radius", "terminal_consensus_max"):
+        if method.get(key) is not None:
+            raise ConfigError(f"method.{key}={method[key]}: the terminal approach replaces the policy's moves, which "
+                              "PPO cannot learn from; train without it (it applies at evaluation and in the runtime)")
     torch.set_num_threads(tc["threads"])
     torch.manual_seed(tc["seed"])
     if any(os.environ.get(k) != v for k, v in ALLOCATOR_ENV.items()):

@@ -156,5 +156,9 @@ def test_masked_export_carries_the_masks_to_the_runtime(tmp_path: Path, method: 
     assert FormationRuntime(ruled.onnx, offsets).terminal_radius == 0.5
     assert FormationRuntime(ruled.onnx, offsets, terminal_radius=1.0)._terminal.radius == 1.0
     assert FormationRuntime(ruled.onnx, offsets, terminal_radius=False)._terminal is None  # False: off
+    assert json.loads(ruled.meta.read_text())["terminal_consensus_max"] is None
+    waiting = export(_cfg(method, "method.terminal_radius=0.5", "method.terminal_consensus_max=0.5"), env_cfg,
+                     tmp_path / "waiting")
+    assert FormationRuntime(waiting.onnx, offsets)._terminal.consensus_max == 0.5
     with pytest.raises(ValueError, match="method.terminal_radius=-0.5: must be a finite distance"):
         export(_cfg(method, "method.terminal_radius=-0.5", "+export.random_init=true"), env_cfg, tmp_path / "bad")

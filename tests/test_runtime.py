@@ -214,6 +214,14 @@ def test_terminal_approach_runtime_equals_the_policy_with_it(exported: tuple[Pat
     for b in range(env.num_envs):
         rt.set_offsets(env.offsets[b])
         assert [c.action for c in rt.act_team(**_world(env, b))] == want[b].tolist()
+    # waiting for the partners (terminal_consensus_max), as the policy does
+    wait = LearnedPolicy(policy.actor, terminal=TerminalApproach.for_env(env.cfg, 0.5, 0.3), **masks).act(obs)
+    assert (wait != want).sum() >= 1
+    rt_wait = FormationRuntime(model, env.offsets[0], index=0, edge_mask=True, shield=True, terminal_radius=0.5,
+                               terminal_consensus_max=0.3)
+    for b in range(env.num_envs):
+        rt_wait.set_offsets(env.offsets[b])
+        assert [c.action for c in rt_wait.act_team(**_world(env, b))] == wait[b].tolist()
     # one robot at a time, as on the robot itself
     i = 1
     one = FormationRuntime(model, env.offsets[0], index=i, edge_mask=True, shield=True, terminal_radius=0.5)

@@ -44,6 +44,23 @@ def test_near_the_slot_the_move_that_ends_on_it() -> None:
     assert rule.choose(policy[:2], torch.tensor([[0.05, 0.0], [0.05, 0.0]]), bad).tolist() == [1 * 8 + 0, 39]
 
 
+def test_with_consensus_max_an_agent_parks_only_once_its_partners_are_assembled() -> None:
+    """terminal_consensus_max: the rule decides a row near its slot only while the consensus velocity it observes
+    is at most the limit (its partners' displacement from the formation around it is small)."""
+    table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8)
+    rule = TerminalApproach(table, dt=0.1, radius=0.5, consensus_max=0.5)
+    to_slot = torch.tensor([[0.05, 0.0], [0.05, 0.0], [0.05, 0.0], [2.0, 0.0]])
+    consensus = torch.tensor([[0.0, 0.0], [0.3, 0.4], [1.0, 0.0], [0.0, 0.0]])  # |v_f| 0, 0.5 (counts), 1, 0
+    assert rule.choose(torch.full((4,), 39), to_slot, None, consensus).tolist() == [16, 16, 39, 39]
+    assert rule.near(to_slot, consensus).tolist() == [True, True, False, False]
+    with pytest.raises(ValueError, match="needs the observed consensus velocity"):
+        rule.near(to_slot)
+    with pytest.raises(ValueError, match="terminal_consensus_max=-1: must be a finite speed > 0 in m/s"):
+        TerminalApproach(table, dt=0.1, radius=0.5, consensus_max=-1)
+    with pytest.raises(ValueError, match="method.terminal_consensus_max=0.5 needs method.terminal_radius"):
+        terminal_for_method({"name": "ours_shield", "terminal_consensus_max": 0.5}, load_env_config("dense"))
+
+
 @pytest.mark.parametrize("radius", [0, -0.5, float("nan"), float("inf"), True, "near"])
 def test_a_radius_that_is_no_distance_is_refused(radius: object) -> None:
     env_cfg = load_env_config("dense")
@@ -84,6 +101,13 @@ def test_a_learned_policy_with_the_rule_behind_its_masks() -> None:
     assert torch.equal(ruled[near], rule.choose(masked, rows[:, :2], bad)[near])
     assert not bad.gather(1, ruled.unsqueeze(1)).any()  # never a move the masks removed
     assert (ruled[near] != masked[near]).any()  # the rule had something to do
+    # waiting for the partners: the rows near their slots whose consensus velocity is above the limit keep the
+    # policy's move
+    waiting = TerminalApproach.for_env(env.cfg, 0.5, consensus_max=0.3)
+    waited = LearnedPolicy(actor, edge_mask=edge, shield=shield, terminal=waiting).act(obs).reshape(-1)
+    parks = waiting.near(rows[:, :2], rows[:, 4:6])
+    assert 0 < int(parks.sum()) < int(near.sum())
+    assert torch.equal(waited[parks], ruled[parks]) and torch.equal(waited[~parks], masked[~parks])
     sampled = LearnedPolicy(actor, greedy=False, generator=torch.Generator().manual_seed(0), edge_mask=edge,
                             shield=shield, terminal=rule).act(obs).reshape(-1)
     assert torch.equal(sampled[near], ruled[near])

@@ -6,3 +6,4 @@ checkpoint: formation/policies/shipped/mappo.pt   # shipped policy (docs/trainin
 edge_mask: false   # true: moves that would leave the field are unavailable at evaluation (docs/evaluation.md)
 shield: false      # true: moves that would run into a sensed agent or obstacle are unavailable (docs/evaluation.md)
 terminal_radius: null  # m: near its slot, the available move ending nearest it (null: off; docs/evaluation.md)
+terminal_consensus_max: null  # m/s: park only while the observed consensus velocity is at most this (null: always)

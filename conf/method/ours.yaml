@@ -9,3 +9,4 @@ per_scenario:   # the field policy does not transfer to the 0.3-scale arena (0 %
 edge_mask: false   # true: moves that would leave the field are unavailable at evaluation (method=ours_edge)
 shield: false      # true: moves that would run into a sensed agent or obstacle are unavailable (method=ours_shield)
 terminal_radius: null  # m: near its slot, the available move ending nearest it (null: off; docs/evaluation.md)
+terminal_consensus_max: null  # m/s: park only while the observed consensus velocity is at most this (null: always)

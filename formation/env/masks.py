@@ -167,14 +167,18 @@ class CollisionShield:
         return torch.where(far.all(-1, keepdim=True), short, far)
 
 
-def check_terminal_radius(value: Any, key: str = "terminal_radius") -> float | None:
-    """A terminal radius from a config, policy.json or a keyword: None (off) or a finite distance > 0 in m;
+def check_terminal_radius(value: Any, key: str = "terminal_radius", unit: str = "a finite distance > 0 in m"
+                          ) -> float | None:
+    """A terminal setting from a config, policy.json or a keyword: None (off) or a finite number > 0;
     anything else is a one-line ValueError naming ``key``."""
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{key}={value!r}: must be a finite distance > 0 in m (or null: off)")
+        raise ValueError(f"{key}={value!r}: must be {unit} (or null: off)")
     return float(value)
+
+
+CONSENSUS_UNIT = "a finite speed > 0 in m/s"
 
 
 class TerminalApproach:
@@ -186,27 +190,42 @@ class TerminalApproach:
     timeouts end with the agents circling their slots). The rule chooses only among the moves the masks
     allow: without them nothing keeps the approach off an obstacle that sits on or passes the slot
     (unmasked it lost 18 points on validation episodes), so use it with ``method=ours_shield``.
+
+    ``consensus_max`` (m/s, off by default) makes an agent wait for its partners: it parks only while the
+    consensus velocity it observes (``own[4:6]``, which grows with its partners' displacement from the
+    formation around it) is at most this. Agents that park on their slots 2 m apart leave a partner that
+    arrives on the wrong side of them a 1 m gap, its own diameter, which the shield does not let it pass
+    (sparse validation episodes, docs/evaluation.md "Terminal approach").
     """
 
-    def __init__(self, action_table: torch.Tensor, dt: float, radius: float) -> None:
+    def __init__(self, action_table: torch.Tensor, dt: float, radius: float,
+                 consensus_max: float | None = None) -> None:
         checked = check_terminal_radius(radius)
         if checked is None:
             raise ValueError("terminal_radius=None: a TerminalApproach needs a radius (None means no rule at all)")
         self.radius = checked
+        self.consensus_max = check_terminal_radius(consensus_max, "terminal_consensus_max", CONSENSUS_UNIT)
         self.action_table = action_table.float()
         self.dt = float(dt)
 
     @classmethod
-    def for_env(cls, env_cfg: Any, radius: float) -> TerminalApproach:
+    def for_env(cls, env_cfg: Any, radius: float, consensus_max: float | None = None) -> TerminalApproach:
         """The rule for an environment config's action table and decision step."""
-        return cls(env_cfg.action_table(), env_cfg.dt, radius)
+        return cls(env_cfg.action_table(), env_cfg.dt, radius, consensus_max)
 
-    def near(self, to_slot: torch.Tensor) -> torch.Tensor:
-        """Bool ``[M]``: the rows within ``radius`` of their slots; to_slot ``[M, 2]`` (slot - position)."""
-        return to_slot.float().norm(dim=-1) <= self.radius
+    def near(self, to_slot: torch.Tensor, consensus: torch.Tensor | None = None) -> torch.Tensor:
+        """Bool ``[M]``: the rows the rule decides: within ``radius`` of their slots (to_slot ``[M, 2]``: slot -
+        position) and, with ``consensus_max``, with an observed consensus velocity (``[M, 2]``) at most that."""
+        near = to_slot.float().norm(dim=-1) <= self.radius
+        if self.consensus_max is None:
+            return near
+        if consensus is None:
+            raise ValueError("terminal_consensus_max is set: the rule needs the observed consensus velocity")
+        return near & (consensus.float().norm(dim=-1) <= self.consensus_max)
 
-    def choose(self, actions: torch.Tensor, to_slot: torch.Tensor, bad: torch.Tensor | None = None) -> torch.Tensor:
-        """World action indices ``[M]``: ``actions`` with the rows near their slots replaced by the available
+    def choose(self, actions: torch.Tensor, to_slot: torch.Tensor, bad: torch.Tensor | None = None,
+               consensus: torch.Tensor | None = None) -> torch.Tensor:
+        """World action indices ``[M]``: ``actions`` with the rows :meth:`near` replaced by the available
         move (``bad`` ``[M, A]``: True = unavailable, None = all available) that ends nearest the slot.
         Ties go to the lowest action index (the slower move: index = speed level x directions + direction)."""
         table = self.action_table.to(to_slot.device)
@@ -214,7 +233,7 @@ class TerminalApproach:
         if bad is not None:
             end = end.masked_fill(bad, torch.inf)
         best, nearest = end.min(-1)
-        take = self.near(to_slot) & torch.isfinite(best)
+        take = self.near(to_slot, consensus) & torch.isfinite(best)
         return torch.where(take, nearest, actions)
 
 

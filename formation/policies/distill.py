@@ -188,9 +188,10 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
     if method.get("edge_mask") or method.get("shield"):
         raise ConfigError(f"method={method.get('name')}: the student acts without masks (that is the point); "
                           "use the unmasked method, e.g. method=ours")
-    if method.get("terminal_radius") is not None:
-        raise ConfigError(f"method.terminal_radius={method['terminal_radius']}: distillation fits the weights; the "
-                          "terminal approach is a rule on top of them, so distil without it")
+    for key in ("terminal_radius", "terminal_consensus_max"):
+        if method.get(key) is not None:
+            raise ConfigError(f"method.{key}={method[key]}: distillation fits the weights; the terminal approach is "
+                              "a rule on top of them, so distil without it")
     counts = {k: int(dc[k]) for k in ("rounds", "steps", "num_envs", "window", "epochs", "batch_size")}
     counts["validate.every"] = int((dc.get("validate") or {}).get("every", 1))
     bad = [f"distill.{k}={v}" for k, v in counts.items() if v < 1]

@@ -11,6 +11,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from formation.env.masks import (
+    CONSENSUS_UNIT,
     CollisionShield,
     EdgeMask,
     TerminalApproach,
@@ -97,8 +98,9 @@ class LearnedPolicy(Policy):
         else:
             a = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.generator).squeeze(-1)
         a = to_world_actions(a, q)
-        if self.terminal is not None:  # own[:2] is slot - position, world axes
-            a = self.terminal.choose(a, obs["own"][..., :2].reshape(b * n, 2), world_bad)
+        if self.terminal is not None:  # own: slot - position, speed, heading, consensus velocity (world axes)
+            own = obs["own"].reshape(b * n, -1)
+            a = self.terminal.choose(a, own[:, :2], world_bad, own[:, 4:6])
         return a.view(b, n)
 
     def reset(self, done_mask: torch.Tensor | None = None) -> None:
@@ -121,14 +123,20 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def terminal_for_method(method: Mapping[str, Any], env_cfg: Any) -> TerminalApproach | None:
-    """The terminal approach a learned method's config asks for (``terminal_radius``; null or absent: off)."""
+    """The terminal approach a learned method's config asks for (``terminal_radius``, and
+    ``terminal_consensus_max``; null or absent: off)."""
     radius = check_terminal_radius(method.get("terminal_radius"), "method.terminal_radius")
+    consensus = check_terminal_radius(method.get("terminal_consensus_max"), "method.terminal_consensus_max",
+                                      CONSENSUS_UNIT)
     if radius is None:
+        if consensus is not None:
+            raise ValueError(f"method.terminal_consensus_max={consensus:g} needs method.terminal_radius (the rule "
+                             "it conditions is off)")
         return None
     if env_cfg is None:
         raise ValueError(f"method {method.get('name')}: the terminal approach needs the environment config (action "
                          "table, dt)")
-    return TerminalApproach.for_env(env_cfg, radius)
+    return TerminalApproach.for_env(env_cfg, radius, consensus)
 
 
 def masks_for_method(method: Mapping[str, Any], env_cfg: Any) -> tuple[EdgeMask | None, CollisionShield | None]:
