@@ -139,13 +139,15 @@ def test_an_override_of_no_setting_is_one_line(monkeypatch: pytest.MonkeyPatch) 
 
 def test_the_named_method_is_the_confirmed_combination() -> None:
     """method=ours_distill_shield: the distilled weights behind both masks, the shield's 1 s look at moving
-    obstacles, and the terminal approach within 0.5 m (docs/results/session14_prereg.md)."""
+    obstacles, and the terminal approach within 0.5 m once the partners are assembled (observed consensus
+    velocity at most 0.75 m/s; docs/results/session14_prereg.md, session14_prereg_wait.md)."""
     env_cfg = load_env_config("dense")
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         policy = make_method(compose("config", overrides=["method=ours_distill_shield"]), env_cfg)
     assert policy.checkpoint == "formation/policies/shipped/ours_distill.pt" and policy.name == "ours_distill_shield"
     assert policy.edge_mask is not None and policy.shield is not None
     assert (policy.shield.horizon, policy.shield.moving_horizon, policy.terminal.radius) == (0.5, 1.0, 0.5)
+    assert policy.terminal.consensus_max == 0.75
 
 
 def test_every_seed_is_paired_with_the_policy_alone(monkeypatch: pytest.MonkeyPatch) -> None:
