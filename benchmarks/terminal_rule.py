@@ -11,7 +11,8 @@ Validation episodes only (never the evaluation seed 0); each run is paired with 
 
     python benchmarks/terminal_rule.py [--method ours_shield] \\
         [--checkpoint formation/policies/shipped/ours_distill.pt] [--override method.shield_moving_horizon=1.0] \\
-        [--radii 0.5,1.0] [--seeds 1000,2000,3000,5000] [--episodes 300] [--out docs/results/terminal_rule.csv]
+        [--radii 0.5,1.0] [--consensus-max 0.75] [--seeds 1000,2000,3000,5000] [--episodes 300] \\
+        [--out docs/results/terminal_rule.csv]
 """
 
 from __future__ import annotations
@@ -43,6 +44,8 @@ def main() -> None:
                     "(repeatable)")
     ap.add_argument("--scenario", default="dense")
     ap.add_argument("--radii", default="0.5,1.0")
+    ap.add_argument("--consensus-max", type=float, default=None, help="m/s: park only while the observed consensus "
+                    "velocity is at most this (method.terminal_consensus_max)")
     ap.add_argument("--seeds", default="1000,2000,3000,5000")
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--out", default=None, help="CSV of the table")
@@ -60,11 +63,16 @@ def main() -> None:
         except HydraException as err:  # a typo'd key or a bad value: Hydra's first line says which
             raise SystemExit(f"--override: {str(err).splitlines()[0]}") from None
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
-    policy = make_method(cfg, env_cfg)
+    try:
+        policy = make_method(cfg, env_cfg)
+    except ValueError as err:  # e.g. a bad method.terminal_consensus_max
+        raise SystemExit(str(err)) from None
     if not isinstance(policy, LearnedPolicy):
         raise SystemExit(f"--method {args.method}: a learned method is needed")
     if policy.terminal is not None:
-        raise SystemExit("--override method.terminal_radius: the probe sets the radius itself (--radii)")
+        raise SystemExit(f"--method {args.method} has a terminal approach already (method.terminal_radius): the probe "
+                         "sets it itself (--radii, --consensus-max); pass method.terminal_radius=null "
+                         "method.terminal_consensus_max=null")
     env_cfg = env_for_method(policy, env_cfg)
     rows = []
     for seed in seeds:
@@ -72,7 +80,7 @@ def main() -> None:
         alone = evaluate(policy, env_cfg, episodes=args.episodes, seed=seed, progress=False).episodes
         base = alone["success"]
         for radius in (0.0, *(float(r) for r in args.radii.split(","))):  # radius 0: the policy alone
-            policy.terminal = TerminalApproach.for_env(env_cfg, radius) if radius else None
+            policy.terminal = TerminalApproach.for_env(env_cfg, radius, args.consensus_max) if radius else None
             df = evaluate(policy, env_cfg, episodes=args.episodes, seed=seed, progress=False).episodes if radius \
                 else alone
             gain, loss = int((df["success"] & ~base).sum()), int((~df["success"] & base).sum())

@@ -45,6 +45,7 @@ from formation.env.masks import (
     CollisionShield,
     EdgeMask,
     TerminalApproach,
+    check_consensus_below,
     check_terminal_radius,
     unavailable_moves,
 )
@@ -256,6 +257,12 @@ class FormationRuntime:
         self.terminal_radius = check_terminal_radius(optional("terminal_radius", terminal_radius))
         self.terminal_consensus_max = check_terminal_radius(
             optional("terminal_consensus_max", terminal_consensus_max), "terminal_consensus_max", CONSENSUS_UNIT)
+        if self.terminal_radius is None:  # no rule: the waiting it would do is moot, unless asked for here
+            if terminal_consensus_max not in (None, False):
+                raise ValueError(f"terminal_consensus_max={terminal_consensus_max}: needs terminal_radius (the rule "
+                                 "it conditions is off)")
+            self.terminal_consensus_max = None
+        check_consensus_below(self.terminal_consensus_max, self.max_speed)
         self._terminal = None if self.terminal_radius is None else TerminalApproach(
             self.action_table, float(pick("dt", None)), self.terminal_radius, self.terminal_consensus_max)
 

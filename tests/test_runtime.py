@@ -238,3 +238,13 @@ def test_a_bad_terminal_radius_is_one_line(exported: tuple[Path, LearnedPolicy],
     model, _ = exported
     with pytest.raises(ValueError, match="terminal_radius=.*must be a finite distance"):
         FormationRuntime(model, torch.zeros(3, 2), terminal_radius=radius)
+
+
+def test_consensus_max_needs_the_rule_and_a_limit_below_max_speed(exported: tuple[Path, LearnedPolicy]) -> None:
+    model, _ = exported
+    with pytest.raises(ValueError, match="terminal_consensus_max=0.5: needs terminal_radius"):
+        FormationRuntime(model, torch.zeros(3, 2), terminal_consensus_max=0.5)
+    with pytest.raises(ValueError, match="terminal_consensus_max=1.0: must be below max_speed"):
+        FormationRuntime(model, torch.zeros(3, 2), terminal_radius=0.5, terminal_consensus_max=1.0)
+    rt = FormationRuntime(model, torch.zeros(3, 2), terminal_radius=False, terminal_consensus_max=False)
+    assert rt._terminal is None and rt.terminal_consensus_max is None

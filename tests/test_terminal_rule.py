@@ -7,6 +7,7 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -59,6 +60,10 @@ def test_with_consensus_max_an_agent_parks_only_once_its_partners_are_assembled(
         TerminalApproach(table, dt=0.1, radius=0.5, consensus_max=-1)
     with pytest.raises(ValueError, match="method.terminal_consensus_max=0.5 needs method.terminal_radius"):
         terminal_for_method({"name": "ours_shield", "terminal_consensus_max": 0.5}, load_env_config("dense"))
+    # the observed consensus velocity is clipped at max_speed (1 m/s): a limit there would never wait
+    with pytest.raises(ValueError, match="terminal_consensus_max=1.0: must be below max_speed=1 m/s"):
+        TerminalApproach.for_env(load_env_config("dense"), 0.5, consensus_max=1.0)
+    assert TerminalApproach(table, dt=0.1, radius=np.float32(0.5), consensus_max=np.float64(0.75)).radius == 0.5
 
 
 @pytest.mark.parametrize("radius", [0, -0.5, float("nan"), float("inf"), True, "near"])
@@ -127,7 +132,7 @@ def test_the_evaluation_seed_is_refused(monkeypatch: pytest.MonkeyPatch):
 
 def test_the_probe_sets_the_radius_itself(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr("sys.argv", ["terminal_rule.py", "--seeds", "1000", "--override", "method.terminal_radius=0.5"])
-    with pytest.raises(SystemExit, match="the probe sets the radius itself"):
+    with pytest.raises(SystemExit, match="the probe sets it itself"):
         terminal_rule.main()
 
 

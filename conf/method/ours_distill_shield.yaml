@@ -13,7 +13,7 @@ name: ours_distill_shield
 checkpoint: formation/policies/shipped/ours_distill.pt
 per_scenario:
   arena:   # not distilled in the arena: the field weights there too (as ours_distill, 0 % there); the
-    checkpoint: formation/policies/shipped/ours_distill.pt   # 0.5 m below was measured on the field only
+    checkpoint: formation/policies/shipped/ours_distill.pt   # 0.5 m and 0.75 m/s below were measured on the field only
 shield_moving_horizon: 1.0   # s: dynamic obstacles looked at 1 s ahead (docs/evaluation.md)
 terminal_radius: 0.5         # m (docs/results/session14_prereg.md)
 terminal_consensus_max: 0.75  # m/s (docs/results/session14_prereg_wait.md)

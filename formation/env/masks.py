@@ -10,6 +10,7 @@ return a bool ``[M, A]`` over world action indices (``True`` = unavailable) that
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Any
 
 import torch
@@ -173,12 +174,19 @@ def check_terminal_radius(value: Any, key: str = "terminal_radius", unit: str = 
     anything else is a one-line ValueError naming ``key``."""
     if value is None:
         return None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value > 0):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
         raise ValueError(f"{key}={value!r}: must be {unit} (or null: off)")
     return float(value)
 
 
 CONSENSUS_UNIT = "a finite speed > 0 in m/s"
+
+
+def check_consensus_below(consensus_max: Any, max_speed: float) -> None:
+    """The observed consensus velocity is clipped at max_speed, so a limit at or above it never waits."""
+    if consensus_max is not None and consensus_max >= max_speed:
+        raise ValueError(f"terminal_consensus_max={consensus_max}: must be below max_speed={max_speed:g} m/s (the "
+                         "observed consensus velocity is clipped there, so the rule would never wait)")
 
 
 class TerminalApproach:
@@ -211,6 +219,7 @@ class TerminalApproach:
     @classmethod
     def for_env(cls, env_cfg: Any, radius: float, consensus_max: float | None = None) -> TerminalApproach:
         """The rule for an environment config's action table and decision step."""
+        check_consensus_below(consensus_max, env_cfg.max_speed)
         return cls(env_cfg.action_table(), env_cfg.dt, radius, consensus_max)
 
     def near(self, to_slot: torch.Tensor, consensus: torch.Tensor | None = None) -> torch.Tensor:
