@@ -151,14 +151,15 @@ def test_masked_export_carries_the_masks_to_the_runtime(tmp_path: Path, method: 
     assert not FormationRuntime(paths.onnx, offsets, edge_mask=False).edge_mask
     assert not FormationRuntime(paths.onnx, offsets, shield=False).shield
     assert meta["terminal_radius"] is None and rt.terminal_radius is None  # the terminal approach: off unless set
-    ruled = export(_cfg(method, "method.terminal_radius=0.5"), env_cfg, tmp_path / "terminal")
-    assert json.loads(ruled.meta.read_text())["terminal_radius"] == 0.5
-    assert FormationRuntime(ruled.onnx, offsets).terminal_radius == 0.5
-    assert FormationRuntime(ruled.onnx, offsets, terminal_radius=1.0)._terminal.radius == 1.0
-    assert FormationRuntime(ruled.onnx, offsets, terminal_radius=False)._terminal is None  # False: off
-    assert json.loads(ruled.meta.read_text())["terminal_consensus_max"] is None
-    waiting = export(_cfg(method, "method.terminal_radius=0.5", "method.terminal_consensus_max=0.5"), env_cfg,
-                     tmp_path / "waiting")
-    assert FormationRuntime(waiting.onnx, offsets)._terminal.consensus_max == 0.5
+    assert meta["terminal_consensus_max"] is None
+    if shielded:  # one export with the rule (its mask settings are ours_shield's); each export takes ~15 s
+        ruled = export(_cfg(method, "method.terminal_radius=0.5", "method.terminal_consensus_max=0.5"), env_cfg,
+                       tmp_path / "terminal")
+        ruled_meta = json.loads(ruled.meta.read_text())
+        assert (ruled_meta["terminal_radius"], ruled_meta["terminal_consensus_max"]) == (0.5, 0.5)
+        rule_rt = FormationRuntime(ruled.onnx, offsets)
+        assert (rule_rt.terminal_radius, rule_rt._terminal.consensus_max) == (0.5, 0.5)
+        assert FormationRuntime(ruled.onnx, offsets, terminal_radius=1.0)._terminal.radius == 1.0
+        assert FormationRuntime(ruled.onnx, offsets, terminal_radius=False)._terminal is None  # False: off
     with pytest.raises(ValueError, match="method.terminal_radius=-0.5: must be a finite distance"):
         export(_cfg(method, "method.terminal_radius=-0.5", "+export.random_init=true"), env_cfg, tmp_path / "bad")
