@@ -40,15 +40,7 @@ import numpy as np
 import torch
 
 from formation.env.config import action_table
-from formation.env.masks import (
-    CONSENSUS_UNIT,
-    CollisionShield,
-    EdgeMask,
-    TerminalApproach,
-    check_consensus_below,
-    check_terminal_radius,
-    unavailable_moves,
-)
+from formation.env.masks import CollisionShield, EdgeMask, TerminalApproach, unavailable_moves
 from formation.env.observation import Sensing, observe
 from formation.env.world import ENTITY_DYNAMIC, ENTITY_STATIC
 from formation.robot import DEFAULT_CONFIG, wheel_speeds
@@ -254,17 +246,14 @@ class FormationRuntime:
                 float(setting("shield_horizon", shield_horizon, CollisionShield.DEFAULT_HORIZON)),
                 float(setting("shield_margin", shield_margin, CollisionShield.DEFAULT_MARGIN)),
                 optional("shield_moving_horizon", shield_moving_horizon))
-        self.terminal_radius = check_terminal_radius(optional("terminal_radius", terminal_radius))
-        self.terminal_consensus_max = check_terminal_radius(
-            optional("terminal_consensus_max", terminal_consensus_max), "terminal_consensus_max", CONSENSUS_UNIT)
-        if self.terminal_radius is None:  # no rule: the waiting it would do is moot, unless asked for here
-            if terminal_consensus_max not in (None, False):
-                raise ValueError(f"terminal_consensus_max={terminal_consensus_max}: needs terminal_radius (the rule "
-                                 "it conditions is off)")
-            self.terminal_consensus_max = None
-        check_consensus_below(self.terminal_consensus_max, self.max_speed)
-        self._terminal = None if self.terminal_radius is None else TerminalApproach(
-            self.action_table, float(pick("dt", None)), self.terminal_radius, self.terminal_consensus_max)
+        radius = optional("terminal_radius", terminal_radius)
+        consensus = optional("terminal_consensus_max", terminal_consensus_max)
+        if radius is None and terminal_consensus_max is None:  # policy.json's waiting is moot once its rule is off
+            consensus = None
+        self._terminal = TerminalApproach.from_settings(self.action_table, float(pick("dt", None)), self.max_speed,
+                                                        radius, consensus)
+        self.terminal_radius = None if self._terminal is None else self._terminal.radius
+        self.terminal_consensus_max = None if self._terminal is None else self._terminal.consensus_max
 
     def set_offsets(self, offsets: ArrayLike) -> None:
         """New formation offsets ``[N, 2]`` (world axes), e.g. for a new mission with another heading."""

@@ -30,6 +30,7 @@ from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
 from formation.env import ConfigError, FormationEnv, build_env_config
+from formation.env.masks import TERMINAL_SETTINGS
 from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
 from formation.policies.curriculum import DensityCurriculum
 from formation.policies.learned import masks_for_method
@@ -317,7 +318,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     """Build env, curriculum, adapter and runner from the config (shared by train and the benchmark)."""
     s = resolve_settings(cfg)
     tc, net, method = s["train"], s["network"], s["method"]
-    for key in ("terminal_radius", "terminal_consensus_max"):
+    for key in TERMINAL_SETTINGS:
         if method.get(key) is not None:
             raise ConfigError(f"method.{key}={method[key]}: the terminal approach replaces the policy's moves, which "
                               "PPO cannot learn from; train without it (it applies at evaluation and in the runtime)")

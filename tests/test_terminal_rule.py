@@ -58,7 +58,7 @@ def test_with_consensus_max_an_agent_parks_only_once_its_partners_are_assembled(
         rule.near(to_slot)
     with pytest.raises(ValueError, match="terminal_consensus_max=-1: must be a finite speed > 0 in m/s"):
         TerminalApproach(table, dt=0.1, radius=0.5, consensus_max=-1)
-    with pytest.raises(ValueError, match="method.terminal_consensus_max=0.5 needs method.terminal_radius"):
+    with pytest.raises(ValueError, match="method.terminal_consensus_max=0.5: needs method.terminal_radius"):
         terminal_for_method({"name": "ours_shield", "terminal_consensus_max": 0.5}, load_env_config("dense"))
     # the observed consensus velocity is clipped at max_speed (1 m/s): a limit there would never wait
     with pytest.raises(ValueError, match="terminal_consensus_max=1.0: must be below max_speed=1 m/s"):

@@ -168,25 +168,16 @@ class CollisionShield:
         return torch.where(far.all(-1, keepdim=True), short, far)
 
 
-def check_terminal_radius(value: Any, key: str = "terminal_radius", unit: str = "a finite distance > 0 in m"
-                          ) -> float | None:
-    """A terminal setting from a config, policy.json or a keyword: None (off) or a finite number > 0;
-    anything else is a one-line ValueError naming ``key``."""
+TERMINAL_SETTINGS = ("terminal_radius", "terminal_consensus_max")  # a method's keys for TerminalApproach
+
+
+def _positive(value: Any, key: str, unit: str) -> float | None:
+    """None (off) or a finite number > 0; anything else is a one-line ValueError naming ``key``."""
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
         raise ValueError(f"{key}={value!r}: must be {unit} (or null: off)")
     return float(value)
-
-
-CONSENSUS_UNIT = "a finite speed > 0 in m/s"
-
-
-def check_consensus_below(consensus_max: Any, max_speed: float) -> None:
-    """The observed consensus velocity is clipped at max_speed, so a limit at or above it never waits."""
-    if consensus_max is not None and consensus_max >= max_speed:
-        raise ValueError(f"terminal_consensus_max={consensus_max}: must be below max_speed={max_speed:g} m/s (the "
-                         "observed consensus velocity is clipped there, so the rule would never wait)")
 
 
 class TerminalApproach:
@@ -207,20 +198,38 @@ class TerminalApproach:
     """
 
     def __init__(self, action_table: torch.Tensor, dt: float, radius: float,
-                 consensus_max: float | None = None) -> None:
-        checked = check_terminal_radius(radius)
+                 consensus_max: float | None = None, max_speed: float | None = None, prefix: str = "") -> None:
+        checked = _positive(radius, f"{prefix}terminal_radius", "a finite distance > 0 in m")
         if checked is None:
             raise ValueError("terminal_radius=None: a TerminalApproach needs a radius (None means no rule at all)")
         self.radius = checked
-        self.consensus_max = check_terminal_radius(consensus_max, "terminal_consensus_max", CONSENSUS_UNIT)
+        self.consensus_max = _positive(consensus_max, f"{prefix}terminal_consensus_max", "a finite speed > 0 in m/s")
+        if self.consensus_max is not None and max_speed is not None and self.consensus_max >= max_speed:
+            # the observed consensus velocity is clipped at max_speed
+            raise ValueError(f"{prefix}terminal_consensus_max={consensus_max}: must be below max_speed={max_speed:g} "
+                             "m/s (the observed consensus velocity is clipped there, so the rule would never wait)")
         self.action_table = action_table.float()
         self.dt = float(dt)
 
     @classmethod
+    def from_settings(cls, action_table: torch.Tensor | None, dt: float, max_speed: float, radius: Any,
+                      consensus_max: Any = None, prefix: str = "") -> TerminalApproach | None:
+        """The rule a method config or policy.json asks for (keys ``prefix + TERMINAL_SETTINGS``), checked; None
+        when ``radius`` is None (off); waiting without a radius is refused, since it conditions nothing."""
+        if radius is None:
+            consensus = _positive(consensus_max, f"{prefix}terminal_consensus_max", "a finite speed > 0 in m/s")
+            if consensus is not None:
+                raise ValueError(f"{prefix}terminal_consensus_max={consensus:g}: needs {prefix}terminal_radius (the "
+                                 "rule it conditions is off)")
+            return None
+        if action_table is None:
+            raise ValueError(f"{prefix}terminal_radius={radius}: the terminal approach needs the action table")
+        return cls(action_table, dt, radius, consensus_max, max_speed, prefix)
+
+    @classmethod
     def for_env(cls, env_cfg: Any, radius: float, consensus_max: float | None = None) -> TerminalApproach:
-        """The rule for an environment config's action table and decision step."""
-        check_consensus_below(consensus_max, env_cfg.max_speed)
-        return cls(env_cfg.action_table(), env_cfg.dt, radius, consensus_max)
+        """The rule for an environment config's action table, decision step and speed limit."""
+        return cls(env_cfg.action_table(), env_cfg.dt, radius, consensus_max, env_cfg.max_speed)
 
     def near(self, to_slot: torch.Tensor, consensus: torch.Tensor | None = None) -> torch.Tensor:
         """Bool ``[M]``: the rows the rule decides: within ``radius`` of their slots (to_slot ``[M, 2]``: slot -

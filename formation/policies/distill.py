@@ -32,6 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from formation.env import ConfigError, FormationEnv, build_env_config
+from formation.env.masks import TERMINAL_SETTINGS
 from formation.methods import env_for_method
 from formation.policies.checkpoint import SIZE_KEYS, WIDTH_KEYS, check_network, load_checkpoint, save_checkpoint
 from formation.policies.learned import REPO_ROOT, LearnedPolicy, agent_rows, load_learned_policy
@@ -188,7 +189,7 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
     if method.get("edge_mask") or method.get("shield"):
         raise ConfigError(f"method={method.get('name')}: the student acts without masks (that is the point); "
                           "use the unmasked method, e.g. method=ours")
-    for key in ("terminal_radius", "terminal_consensus_max"):
+    for key in TERMINAL_SETTINGS:
         if method.get(key) is not None:
             raise ConfigError(f"method.{key}={method[key]}: distillation fits the weights; the terminal approach is "
                               "a rule on top of them, so distil without it")

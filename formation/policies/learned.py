@@ -10,14 +10,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from formation.env.masks import (
-    CONSENSUS_UNIT,
-    CollisionShield,
-    EdgeMask,
-    TerminalApproach,
-    check_terminal_radius,
-    unavailable_moves,
-)
+from formation.env.masks import TERMINAL_SETTINGS, CollisionShield, EdgeMask, TerminalApproach, unavailable_moves
 from formation.policies.base import Policy
 from formation.policies.checkpoint import check_network, load_checkpoint
 from formation.policies.models import (
@@ -125,18 +118,14 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 def terminal_for_method(method: Mapping[str, Any], env_cfg: Any) -> TerminalApproach | None:
     """The terminal approach a learned method's config asks for (``terminal_radius``, and
     ``terminal_consensus_max``; null or absent: off)."""
-    radius = check_terminal_radius(method.get("terminal_radius"), "method.terminal_radius")
-    consensus = check_terminal_radius(method.get("terminal_consensus_max"), "method.terminal_consensus_max",
-                                      CONSENSUS_UNIT)
-    if radius is None:
-        if consensus is not None:
-            raise ValueError(f"method.terminal_consensus_max={consensus:g} needs method.terminal_radius (the rule "
-                             "it conditions is off)")
-        return None
+    radius, consensus = (method.get(k) for k in TERMINAL_SETTINGS)
+    if radius is None:  # off: only the waiting is checked (refused without a radius), no environment needed
+        return TerminalApproach.from_settings(None, 0.0, 0.0, None, consensus, "method.")
     if env_cfg is None:
         raise ValueError(f"method {method.get('name')}: the terminal approach needs the environment config (action "
                          "table, dt)")
-    return TerminalApproach.for_env(env_cfg, radius, consensus)
+    return TerminalApproach.from_settings(env_cfg.action_table(), env_cfg.dt, env_cfg.max_speed, radius, consensus,
+                                          "method.")
 
 
 def masks_for_method(method: Mapping[str, Any], env_cfg: Any) -> tuple[EdgeMask | None, CollisionShield | None]:
