@@ -120,6 +120,25 @@ def _out_dir(cfg: DictConfig, tc: dict, resume: str | None) -> Path:
         return Path("outputs/train") / f"{cfg.method.name}_{time.strftime('%Y-%m-%d_%H-%M-%S')}"
 
 
+
+def _freeze_actor(alg: Any) -> tuple[dict[str, torch.Tensor], dict[torch.nn.Parameter, Any]]:
+    """The actor's weights and its optimiser state, to be put back after a critic-only update."""
+    state = alg.optimizer.state
+    return (copy.deepcopy(alg._raw_actor.state_dict()),
+            {p: copy.deepcopy(state[p]) for p in alg._raw_actor.parameters() if p in state})
+
+
+def _thaw_actor(alg: Any, frozen: tuple[dict[str, torch.Tensor], dict[torch.nn.Parameter, Any]]) -> None:
+    """Undo an update's actor step, Adam's moments and step count included: the warm-up's actor gradients
+    came from a critic not yet fitted, so they must not shape the first real steps either."""
+    weights, moments = frozen
+    alg._raw_actor.load_state_dict(weights)
+    for p in alg._raw_actor.parameters():
+        if p in moments:
+            alg.optimizer.state[p] = moments[p]
+        else:
+            alg.optimizer.state.pop(p, None)
+
 class _EpisodeStats:
     """Per-iteration aggregates of finished episodes and per-step reward terms (unscaled)."""
 
@@ -233,10 +252,10 @@ class FormationRunner(OnPolicyRunner):
                                             obstacle_active=w.obs_active[0])
                     t1 = time.time()
                     alg.compute_returns(obs)
-                frozen = copy.deepcopy(alg._raw_actor.state_dict()) if it < actor_frozen_until else None
+                frozen = _freeze_actor(alg) if it < actor_frozen_until else None
                 losses = alg.update()  # raises NonFiniteLossError on NaN/inf
-                if frozen is not None:  # critic warm-up after behaviour cloning: keep the cloned actor
-                    alg._raw_actor.load_state_dict(frozen)
+                if frozen is not None:  # critic warm-up: keep the initial actor
+                    _thaw_actor(alg, frozen)
                 t2 = time.time()
                 self.current_learning_iteration = it + 1
                 advanced = curriculum.maybe_advance(env.env)

@@ -130,6 +130,14 @@ def test_critic_warmup_keeps_the_initial_actor(tmp_path: Path) -> None:
     moved = load_checkpoint(train(_cfg(tmp_path / "tuned", "train.iterations=3", "train.critic_warmup=2",
                                        f"train.resume={tmp_path / 'tuned' / 'last.pt'}")))
     assert any(not torch.equal(t, moved["actor_state_dict"][k]) for k, t in source["actor_state_dict"].items())
+    # and the warm-up left no trace in Adam: the actor's parameters (first in rsl-rl's optimiser) had no state
+    # while frozen, and after the one real iteration their step count is a third of the critic's
+    for ckpt in (warm, short):
+        opt = ckpt["optimizer_state_dict"]
+        frozen = set(range(len(opt["param_groups"][0]["params"]))) - set(opt["state"])
+        assert frozen and frozen == set(range(len(frozen)))
+    steps = {int(s["step"]) for s in moved["optimizer_state_dict"]["state"].values()}
+    assert len(steps) == 2 and 3 * min(steps) == max(steps)
     with pytest.raises(ConfigError, match="train.critic_warmup=-1"):
         train(_cfg(tmp_path / "bad", "train.iterations=1", "train.critic_warmup=-1"))
     # the checkpoint keeps the warm-up: a resume that forgets it is refused in one line
