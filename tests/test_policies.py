@@ -513,6 +513,41 @@ def test_moving_horizon_looks_further_at_moving_obstacles_only() -> None:
 
     method = {"name": "ours_shield", "edge_mask": True, "shield": True, "shield_moving_horizon": 1.0}
     assert masks_for_method(method, load_env_config("dense"))[1].moving_horizon == 1.0
+    assert masks_for_method(method, load_env_config("dense"))[1].moving_min_speed is None
+    method["shield_moving_min_speed"] = 0.25
+    assert masks_for_method(method, load_env_config("dense"))[1].moving_min_speed == 0.25
+
+
+def test_moving_min_speed_looks_at_slow_movers_like_static_bodies() -> None:
+    """shield_moving_min_speed: a dynamic obstacle slower than it gets the short horizon, a faster one the
+    moving horizon; agents and static bodies the short one whatever their speed. Hand-computed."""
+    import pytest
+
+    from formation.env.config import action_table
+    from formation.env.masks import CollisionShield
+
+    table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8)
+    kw = dict(agent_contact=1.0, obstacle_contact=1.0, horizon=0.5, margin=0.1, moving_horizon=2.0)
+    tiered = CollisionShield(table, **kw)
+    by_speed = CollisionShield(table, **kw, moving_min_speed=0.25)
+    # 2.0 m east, drifting west at 0.1 m/s; standing still the gap after t s is 1.0 - 0.1 t: 0.95 at 0.5 s, 0.8 at
+    # 2 s; moving east at 1 m/s it is 1.0 - 1.1 t: 0.45 at 0.5 s (safe), closed long before 2 s
+    slow = torch.tensor([[[2.0, 0.0, -0.1, 0.0]]])
+    assert by_speed.clearance(slow, torch.tensor([[2]]), 2.0)[0, 0].item() == pytest.approx(0.95)
+    assert tiered.clearance(slow, torch.tensor([[2]]), 2.0)[0, 0].item() == pytest.approx(0.8)
+    assert by_speed.clearance(slow, torch.tensor([[2]]), 2.0)[0, 32].item() == pytest.approx(0.45)
+    assert tiered.unavailable(slow, torch.tensor([[2]]))[0, 32] and not by_speed.unavailable(slow, torch.tensor([[2]]))[0, 32]
+    # the same body as a static obstacle: the short horizon for both shields
+    assert torch.equal(by_speed.unavailable(slow, torch.tensor([[3]])), tiered.unavailable(slow, torch.tensor([[3]])))
+    # fast enough (0.3 m/s): the moving horizon again, as without the option
+    fast = torch.tensor([[[2.0, 0.0, -0.3, 0.0]]])
+    assert torch.equal(by_speed.unavailable(fast, torch.tensor([[2]])), tiered.unavailable(fast, torch.tensor([[2]])))
+    assert by_speed.clearance(fast, torch.tensor([[2]]), 2.0)[0, 0].item() == pytest.approx(0.4)
+    for bad in (-0.1, float("nan"), True):
+        with pytest.raises(ValueError, match="shield_moving_min_speed="):
+            CollisionShield(table, **kw, moving_min_speed=bad)
+    with pytest.raises(ValueError, match="shield_moving_min_speed=0.25: needs shield_moving_horizon"):
+        CollisionShield(table, 1.0, 1.0, moving_min_speed=0.25)
 
 
 def test_shielded_policy_picks_a_safe_move_whenever_there_is_one() -> None:

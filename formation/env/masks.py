@@ -91,7 +91,7 @@ class CollisionShield:
 
     def __init__(self, action_table: torch.Tensor, agent_contact: float, obstacle_contact: float,
                  horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN,
-                 moving_horizon: float | None = None) -> None:
+                 moving_horizon: float | None = None, moving_min_speed: float | None = None) -> None:
         if not horizon > 0:
             raise ValueError(f"shield_horizon={horizon}: must be > 0 (seconds looked ahead)")
         if not margin >= 0:
@@ -105,21 +105,29 @@ class CollisionShield:
         self.agent_contact, self.obstacle_contact = float(agent_contact), float(obstacle_contact)
         self.horizon, self.margin = float(horizon), float(margin)
         self.moving_horizon = None if moving_horizon is None else float(moving_horizon)
+        if moving_min_speed is not None:
+            if isinstance(moving_min_speed, bool) or not float(moving_min_speed) >= 0:
+                raise ValueError(f"shield_moving_min_speed={moving_min_speed}: a speed >= 0 in m/s (or null: off)")
+            if moving_horizon is None:
+                raise ValueError(f"shield_moving_min_speed={moving_min_speed}: needs shield_moving_horizon (it picks "
+                                 "which dynamic obstacles that horizon looks at)")
+        self.moving_min_speed = None if moving_min_speed is None else float(moving_min_speed)
 
     @classmethod
     def from_radii(cls, action_table: torch.Tensor, agent_radius: float, obstacle_radius: float,
                    horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN,
-                   moving_horizon: float | None = None) -> CollisionShield:
+                   moving_horizon: float | None = None, moving_min_speed: float | None = None) -> CollisionShield:
         """Contact distances from the body radii: two agents touch at 2 r_agent, an agent and an obstacle
         at r_agent + r_obstacle (the env's collision rule)."""
-        return cls(action_table, 2 * agent_radius, agent_radius + obstacle_radius, horizon, margin, moving_horizon)
+        return cls(action_table, 2 * agent_radius, agent_radius + obstacle_radius, horizon, margin, moving_horizon,
+                   moving_min_speed)
 
     @classmethod
     def for_env(cls, env_cfg: Any, horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN,
-                moving_horizon: float | None = None) -> CollisionShield:
+                moving_horizon: float | None = None, moving_min_speed: float | None = None) -> CollisionShield:
         """The shield for an environment config's action table and body radii."""
         return cls.from_radii(env_cfg.action_table(), env_cfg.agent_radius, env_cfg.obstacle_radius, horizon, margin,
-                              moving_horizon)
+                              moving_horizon, moving_min_speed)
 
     def clearance(self, entities: torch.Tensor, kind: torch.Tensor,
                   moving_horizon: float | None = None) -> torch.Tensor:
@@ -144,7 +152,10 @@ class CollisionShield:
         for moving in moving_horizons:
             horizon: float | torch.Tensor = self.horizon
             if moving is not None:
-                horizon = torch.where(kind == ENTITY_DYNAMIC, moving, self.horizon).unsqueeze(1).float()
+                fast = kind == ENTITY_DYNAMIC
+                if self.moving_min_speed is not None:  # slow movers are looked at like static bodies
+                    fast = fast & (entities[..., 2:4].float().norm(dim=-1) >= self.moving_min_speed)
+                horizon = torch.where(fast, moving, self.horizon).unsqueeze(1).float()
             gap = (p + w * t_free.clamp(max=horizon).unsqueeze(-1)).norm(dim=-1)
             out.append(torch.where(body, gap - contact, torch.inf).amin(-1))
         return out

@@ -142,10 +142,10 @@ def masks_for_method(method: Mapping[str, Any], env_cfg: Any) -> tuple[EdgeMask 
                              "through the sensed wall entities")
         edge = EdgeMask.for_env(env_cfg, float(method.get("edge_margin", EdgeMask.DEFAULT_MARGIN)))
     if method.get("shield"):
-        moving = method.get("shield_moving_horizon")
+        moving, slow = method.get("shield_moving_horizon"), method.get("shield_moving_min_speed")
         shield = CollisionShield.for_env(env_cfg, float(method.get("shield_horizon", CollisionShield.DEFAULT_HORIZON)),
                                          float(method.get("shield_margin", CollisionShield.DEFAULT_MARGIN)),
-                                         None if moving is None else float(moving))
+                                         None if moving is None else float(moving), None if slow is None else float(slow))
     return edge, shield
 
 
