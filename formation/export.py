@@ -400,6 +400,8 @@ def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
                                                     default=CollisionShield.DEFAULT_MARGIN)),
             "shield_moving_horizon": _optional_float(OmegaConf.select(cfg, "method.shield_moving_horizon",
                                                                       default=None)),
+            "shield_moving_min_speed": _optional_float(OmegaConf.select(cfg, "method.shield_moving_min_speed",
+                                                                        default=None)),
             **_terminal_settings(cfg, env_cfg)}
     paths = export_actor(actor, out_dir, k, meta)
     chk = json.loads(paths.meta.read_text())["check"]

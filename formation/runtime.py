@@ -153,7 +153,8 @@ class FormationRuntime:
     (:class:`~formation.env.masks.TerminalApproach`); its Command keeps the policy's masked logits.
     ``terminal_consensus_max`` (m/s) lets it park only while its observed consensus velocity is at most this
     (its partners assembled around it). For the optional settings, None means "as policy.json says" and
-    False turns them off: ``shield_moving_horizon=False``, ``terminal_radius=False``,
+    False turns them off: ``shield_moving_horizon=False`` (and with it ``shield_moving_min_speed``, which
+    picks the obstacles that horizon looks at), ``shield_moving_min_speed=False``, ``terminal_radius=False``,
     ``terminal_consensus_max=False``.
     """
 
@@ -184,6 +185,7 @@ class FormationRuntime:
         shield_horizon: float | None = None,
         shield_margin: float | None = None,
         shield_moving_horizon: float | bool | None = None,
+        shield_moving_min_speed: float | bool | None = None,
         agent_radius: float | None = None,
         obstacle_radius: float | None = None,
         terminal_radius: float | bool | None = None,
@@ -240,12 +242,16 @@ class FormationRuntime:
         self._warned_still = False
         self._warned_static = False
         if self.shield:  # contact distances from the body radii of policy.json's env
+            moving = optional("shield_moving_horizon", shield_moving_horizon)
+            slow = optional("shield_moving_min_speed", shield_moving_min_speed)
+            if moving is None and shield_moving_min_speed is None:  # policy.json's minimum is moot without the horizon
+                slow = None
             radii = float(pick("agent_radius", agent_radius)), float(pick("obstacle_radius", obstacle_radius))
             self._shield = CollisionShield.from_radii(
                 self.action_table, *radii,
                 float(setting("shield_horizon", shield_horizon, CollisionShield.DEFAULT_HORIZON)),
                 float(setting("shield_margin", shield_margin, CollisionShield.DEFAULT_MARGIN)),
-                optional("shield_moving_horizon", shield_moving_horizon))
+                moving, slow)
         radius = optional("terminal_radius", terminal_radius)
         consensus = optional("terminal_consensus_max", terminal_consensus_max)
         if radius is None and terminal_consensus_max is None:  # policy.json's waiting is moot once its rule is off

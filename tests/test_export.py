@@ -144,10 +144,18 @@ def test_masked_export_carries_the_masks_to_the_runtime(tmp_path: Path, method: 
         assert small._shield.agent_contact < rt._shield.agent_contact
         assert small._shield.obstacle_contact == pytest.approx(arena_env.agent_radius + arena_env.obstacle_radius)
         assert meta["shield_moving_horizon"] is None and rt._shield.moving_horizon is None  # off unless set
-        looking = FormationRuntime(export(_cfg(method, "method.shield_moving_horizon=1.0"), env_cfg,
+        assert meta["shield_moving_min_speed"] is None and rt._shield.moving_min_speed is None
+        looking = FormationRuntime(export(_cfg(method, "method.shield_moving_horizon=1.0",
+                                               "method.shield_moving_min_speed=0.25"), env_cfg,
                                           tmp_path / "moving").onnx, offsets)
         assert looking._shield.moving_horizon == 1.0 and looking._shield.horizon == rt._shield.horizon
-        assert FormationRuntime(looking.model_path, offsets, shield_moving_horizon=False)._shield.moving_horizon is None
+        assert looking._shield.moving_min_speed == 0.25
+        blind = FormationRuntime(looking.model_path, offsets, shield_moving_horizon=False)._shield
+        assert blind.moving_horizon is None and blind.moving_min_speed is None  # the minimum goes with the horizon
+        every = FormationRuntime(looking.model_path, offsets, shield_moving_min_speed=False)._shield
+        assert every.moving_horizon == 1.0 and every.moving_min_speed is None
+        with pytest.raises(ValueError, match="shield_moving_min_speed=0.5: needs shield_moving_horizon"):
+            FormationRuntime(looking.model_path, offsets, shield_moving_horizon=False, shield_moving_min_speed=0.5)
     assert not FormationRuntime(paths.onnx, offsets, edge_mask=False).edge_mask
     assert not FormationRuntime(paths.onnx, offsets, shield=False).shield
     assert meta["terminal_radius"] is None and rt.terminal_radius is None  # the terminal approach: off unless set

@@ -536,7 +536,8 @@ def test_moving_min_speed_looks_at_slow_movers_like_static_bodies() -> None:
     assert by_speed.clearance(slow, torch.tensor([[2]]), 2.0)[0, 0].item() == pytest.approx(0.95)
     assert tiered.clearance(slow, torch.tensor([[2]]), 2.0)[0, 0].item() == pytest.approx(0.8)
     assert by_speed.clearance(slow, torch.tensor([[2]]), 2.0)[0, 32].item() == pytest.approx(0.45)
-    assert tiered.unavailable(slow, torch.tensor([[2]]))[0, 32] and not by_speed.unavailable(slow, torch.tensor([[2]]))[0, 32]
+    kind = torch.tensor([[2]])
+    assert tiered.unavailable(slow, kind)[0, 32] and not by_speed.unavailable(slow, kind)[0, 32]
     # the same body as a static obstacle: the short horizon for both shields
     assert torch.equal(by_speed.unavailable(slow, torch.tensor([[3]])), tiered.unavailable(slow, torch.tensor([[3]])))
     # fast enough (0.3 m/s): the moving horizon again, as without the option

@@ -190,6 +190,22 @@ def test_shield_runtime_equals_shielded_policy(exported: tuple[Path, LearnedPoli
         team = rt_far.observe_team(**{k: v for k, v in _world(env, b).items()})
         assert torch.equal(unavailable_moves(team.entities, team.entity_kind, rt_far._edge, rt_far._shield),
                            unavailable_moves(obs["entities"][b], obs["entity_kind"][b], edge, far.shield))
+    # and with its minimum speed (shield_moving_min_speed), which the runtime takes from the same velocities
+    slow = LearnedPolicy(policy.actor, edge_mask=edge,
+                         shield=CollisionShield.for_env(env.cfg, moving_horizon=2.0, moving_min_speed=0.25))
+    want_slow = slow.act(obs)
+    every = CollisionShield.for_env(env.cfg, moving_horizon=2.0)
+    rt_slow = FormationRuntime(model, env.offsets[0], index=0, edge_mask=True, shield=True, shield_moving_horizon=2.0,
+                               shield_moving_min_speed=0.25)
+    differ = 0
+    for b in range(env.num_envs):
+        rt_slow.set_offsets(env.offsets[b])
+        assert [c.action for c in rt_slow.act_team(**_world(env, b))] == want_slow[b].tolist()
+        team = rt_slow.observe_team(**{k: v for k, v in _world(env, b).items()})
+        got = unavailable_moves(team.entities, team.entity_kind, rt_slow._edge, rt_slow._shield)
+        assert torch.equal(got, unavailable_moves(obs["entities"][b], obs["entity_kind"][b], edge, slow.shield))
+        differ += not torch.equal(got, unavailable_moves(obs["entities"][b], obs["entity_kind"][b], edge, every))
+    assert differ >= 1  # the minimum speed had something to do
     # without obstacle_static, every obstacle is looked at as moving: it warns once
     world = {k: v for k, v in _world(env, 0).items() if k != "obstacle_static"}
     with pytest.warns(UserWarning, match="obstacle_static"):

@@ -10,3 +10,4 @@ shield: true
 shield_horizon: 0.5
 shield_margin: 0.1
 shield_moving_horizon: null
+shield_moving_min_speed: null

@@ -12,3 +12,4 @@ shield: true
 shield_horizon: 0.5   # s looked ahead; 0.2-0.7 s gave 84-88 % on validation dense, 1-2 s more timeouts
 shield_margin: 0.1    # m kept free before contact
 shield_moving_horizon: null  # s looked ahead at moving obstacles first, >= shield_horizon (null: off)
+shield_moving_min_speed: null  # m/s: only dynamic obstacles at least this fast get that horizon (null: all)

@@ -83,7 +83,10 @@ class CollisionShield:
     On dense validation episodes, every collision that the 0.5 s shield let through came within 10 decisions of
     a step on which an agent of that world had no safe move left (benchmarks/shield_cornered.py): an aimed
     obstacle corners the agent before the short horizon sees it. Static bodies and agents keep the short
-    horizon, since an agent can always stop short of them.
+    horizon, since an agent can always stop short of them. ``moving_min_speed`` (off by default) gives the
+    longer look only to dynamic obstacles whose observed speed is at least this: the slow ones that sit on or
+    beside a goal slot are then approached like static bodies, where a long look would keep the agent off its
+    slot (docs/results/session15_prereg.md).
     """
 
     DEFAULT_HORIZON = 0.5  # s: chosen on validation episodes (docs/evaluation.md "Collision shield")
@@ -96,7 +99,7 @@ class CollisionShield:
             raise ValueError(f"shield_horizon={horizon}: must be > 0 (seconds looked ahead)")
         if not margin >= 0:
             raise ValueError(f"shield_margin={margin}: must be >= 0 (metres kept free before contact)")
-        if isinstance(moving_horizon, bool):
+        if isinstance(moving_horizon, bool) or not isinstance(moving_horizon, numbers.Real | None):
             raise ValueError(f"shield_moving_horizon={moving_horizon}: a number of seconds (or null: off)")
         if moving_horizon is not None and not moving_horizon >= horizon:
             raise ValueError(f"shield_moving_horizon={moving_horizon}: must be >= shield_horizon={horizon} (or null: "
@@ -106,7 +109,8 @@ class CollisionShield:
         self.horizon, self.margin = float(horizon), float(margin)
         self.moving_horizon = None if moving_horizon is None else float(moving_horizon)
         if moving_min_speed is not None:
-            if isinstance(moving_min_speed, bool) or not float(moving_min_speed) >= 0:
+            if (isinstance(moving_min_speed, bool) or not isinstance(moving_min_speed, numbers.Real)
+                    or not moving_min_speed >= 0):
                 raise ValueError(f"shield_moving_min_speed={moving_min_speed}: a speed >= 0 in m/s (or null: off)")
             if moving_horizon is None:
                 raise ValueError(f"shield_moving_min_speed={moving_min_speed}: needs shield_moving_horizon (it picks "

@@ -145,7 +145,7 @@ def masks_for_method(method: Mapping[str, Any], env_cfg: Any) -> tuple[EdgeMask 
         moving, slow = method.get("shield_moving_horizon"), method.get("shield_moving_min_speed")
         shield = CollisionShield.for_env(env_cfg, float(method.get("shield_horizon", CollisionShield.DEFAULT_HORIZON)),
                                          float(method.get("shield_margin", CollisionShield.DEFAULT_MARGIN)),
-                                         None if moving is None else float(moving), None if slow is None else float(slow))
+                                         moving, slow)  # the shield checks these two
     return edge, shield
 
 
