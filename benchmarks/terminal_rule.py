@@ -11,7 +11,7 @@ Validation episodes only (never the evaluation seed 0); each run is paired with 
 
     python benchmarks/terminal_rule.py [--method ours_shield] \\
         [--checkpoint formation/policies/shipped/ours_distill.pt] [--override method.shield_moving_horizon=1.0] \\
-        [--radii 0.5,1.0] [--consensus-max 0.75] [--seeds 1000,2000,3000,5000] [--episodes 300] \\
+        [--radii 0.5,1.0] [--consensus-max none,0.75] [--seeds 1000,2000,3000,5000] [--episodes 300] \\
         [--out docs/results/terminal_rule.csv]
 """
 
@@ -44,8 +44,8 @@ def main() -> None:
                     "(repeatable)")
     ap.add_argument("--scenario", default="dense")
     ap.add_argument("--radii", default="0.5,1.0")
-    ap.add_argument("--consensus-max", type=float, default=None, help="m/s: park only while the observed consensus "
-                    "velocity is at most this (method.terminal_consensus_max)")
+    ap.add_argument("--consensus-max", default="none", help="m/s, comma-separated: park only while the observed "
+                    "consensus velocity is at most this (method.terminal_consensus_max); none: without waiting")
     ap.add_argument("--seeds", default="1000,2000,3000,5000")
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--out", default=None, help="CSV of the table")
@@ -53,6 +53,11 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     if 0 in seeds:
         raise SystemExit("--seeds: 0 is the evaluation seed; probe on validation seeds")
+    try:
+        limits = [None if c.strip().lower() == "none" else float(c) for c in args.consensus_max.split(",")]
+        radii = [float(r) for r in args.radii.split(",")]
+    except ValueError as err:
+        raise SystemExit(f"--radii / --consensus-max: {err}") from None
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # before the evaluations, not after
     overrides = [f"method={args.method}", f"eval.checkpoint={args.checkpoint}", f"scenario={args.scenario}",
@@ -74,18 +79,23 @@ def main() -> None:
                          "sets it itself (--radii, --consensus-max); pass method.terminal_radius=null "
                          "method.terminal_consensus_max=null")
     env_cfg = env_for_method(policy, env_cfg)
+    try:  # every setting checked before the first episode
+        rules = {(r, c): TerminalApproach.for_env(env_cfg, r, c) for r in radii for c in limits}
+    except ValueError as err:  # e.g. a limit at max_speed
+        raise SystemExit(str(err)) from None
     rows = []
     for seed in seeds:
         policy.terminal = None  # the policy alone (the loop below leaves the last radius set)
         alone = evaluate(policy, env_cfg, episodes=args.episodes, seed=seed, progress=False).episodes
         base = alone["success"]
-        for radius in (0.0, *(float(r) for r in args.radii.split(","))):  # radius 0: the policy alone
-            policy.terminal = TerminalApproach.for_env(env_cfg, radius, args.consensus_max) if radius else None
+        for radius, limit in [(0.0, None), *((r, c) for r in radii for c in limits)]:  # radius 0: the policy alone
+            policy.terminal = rules[(radius, limit)] if radius else None
             df = evaluate(policy, env_cfg, episodes=args.episodes, seed=seed, progress=False).episodes if radius \
                 else alone
             gain, loss = int((df["success"] & ~base).sum()), int((~df["success"] & base).sum())
             causes = df["cause"].value_counts()
-            rows.append({"method": args.method, "seed": seed, "radius": radius, "success": df["success"].mean(),
+            rows.append({"method": args.method, "seed": seed, "radius": radius,
+                         "consensus_max": "none" if limit is None else f"{limit:g}", "success": df["success"].mean(),
                          "only_rule": gain, "only_policy": loss,
                          "p": binomtest(gain, gain + loss).pvalue if gain + loss else 1.0,
                          "collision": df["collision"].mean(), "timeout": df["timeout"].mean(),
@@ -94,7 +104,7 @@ def main() -> None:
                                                                       "collision_agent", "out_of_bounds")}})
             print(rows[-1], flush=True)
     table = pd.DataFrame(rows)
-    pooled = table[table.radius > 0].groupby("radius")[["only_rule", "only_policy"]].sum()
+    pooled = table[table.radius > 0].groupby(["radius", "consensus_max"])[["only_rule", "only_policy"]].sum()
     table.insert(2, "checkpoint", args.checkpoint)
     table.insert(3, "overrides", " ".join(args.override))
     pooled["p"] = [binomtest(g, g + lo).pvalue if g + lo else 1.0 for g, lo in zip(pooled.only_rule,

@@ -8,6 +8,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -128,6 +129,25 @@ def test_the_evaluation_seed_is_refused(monkeypatch: pytest.MonkeyPatch):
     monkeypatch.setattr("sys.argv", ["terminal_rule.py", "--seeds", "1000,0"])
     with pytest.raises(SystemExit, match="0 is the evaluation seed"):
         terminal_rule.main()
+
+
+def test_the_probe_sweeps_the_waiting_too(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """--consensus-max takes a list (none: without waiting): one row per radius and limit, each paired with the
+    policy alone; a bad limit is one line."""
+    out = tmp_path / "rule.csv"
+    monkeypatch.setattr("sys.argv", ["terminal_rule.py", "--seeds", "1000", "--episodes", "3", "--radii", "0.5",
+                                     "--consensus-max", "none,0.75", "--out", str(out)])
+    terminal_rule.main()
+    table = pd.read_csv(out)
+    assert table[["radius", "consensus_max"]].astype(str).values.tolist() == [["0.0", "none"], ["0.5", "none"],
+                                                                             ["0.5", "0.75"]]
+    assert "pooled over the seeds" in capsys.readouterr().out
+    for bad, match in (("fast", "--radii / --consensus-max"), ("1.0", "must be below max_speed")):
+        monkeypatch.setattr("sys.argv", ["terminal_rule.py", "--seeds", "1000", "--episodes", "1", "--radii", "0.5",
+                                         "--consensus-max", bad])
+        with pytest.raises(SystemExit, match=match):
+            terminal_rule.main()
 
 
 def test_the_probe_sets_the_radius_itself(monkeypatch: pytest.MonkeyPatch) -> None:
