@@ -374,15 +374,23 @@ def _optional_float(value: Any) -> float | None:
     return None if value is None else float(value)
 
 
-def _terminal_settings(cfg: DictConfig, env_cfg: EnvConfig) -> dict[str, float | None]:
-    """The method's terminal approach for env_cfg's scenario (``per_scenario`` applied), checked: also for
-    ``+export.random_init=true``, which loads no policy."""
+def _run_time_settings(cfg: DictConfig, env_cfg: EnvConfig) -> dict[str, Any]:
+    """What FormationRuntime applies around the network, for env_cfg's scenario (``per_scenario`` applied, as
+    the evaluated policy has it): the masks' settings and the terminal approach, checked (also for
+    ``+export.random_init=true``, which loads no policy)."""
     from formation.methods import scenario_params
     from formation.policies.learned import terminal_for_method
 
     method = scenario_params(OmegaConf.to_container(cfg.method, resolve=True), env_cfg.scenario)  # type: ignore[arg-type]
     rule = terminal_for_method(method, env_cfg)
-    return {"terminal_radius": None if rule is None else rule.radius,
+    return {"edge_mask": bool(method.get("edge_mask", False)),
+            "edge_margin": float(method.get("edge_margin", EdgeMask.DEFAULT_MARGIN)),
+            "shield": bool(method.get("shield", False)),
+            "shield_horizon": float(method.get("shield_horizon", CollisionShield.DEFAULT_HORIZON)),
+            "shield_margin": float(method.get("shield_margin", CollisionShield.DEFAULT_MARGIN)),
+            "shield_moving_horizon": _optional_float(method.get("shield_moving_horizon")),
+            "shield_moving_min_speed": _optional_float(method.get("shield_moving_min_speed")),
+            "terminal_radius": None if rule is None else rule.radius,
             "terminal_consensus_max": None if rule is None else rule.consensus_max}
 
 
@@ -391,18 +399,7 @@ def export(cfg: DictConfig, env_cfg: EnvConfig, out_dir: Path) -> ExportPaths:
     actor, info = load_actor(cfg, env_cfg)
     k = int(info["network"]["max_entities"])
     meta = {"method": str(cfg.method.name), **info, "env": env_meta(env_cfg),
-            "edge_mask": bool(OmegaConf.select(cfg, "method.edge_mask", default=False)),  # FormationRuntime applies it
-            "edge_margin": float(OmegaConf.select(cfg, "method.edge_margin", default=EdgeMask.DEFAULT_MARGIN)),
-            "shield": bool(OmegaConf.select(cfg, "method.shield", default=False)),
-            "shield_horizon": float(OmegaConf.select(cfg, "method.shield_horizon",
-                                                     default=CollisionShield.DEFAULT_HORIZON)),
-            "shield_margin": float(OmegaConf.select(cfg, "method.shield_margin",
-                                                    default=CollisionShield.DEFAULT_MARGIN)),
-            "shield_moving_horizon": _optional_float(OmegaConf.select(cfg, "method.shield_moving_horizon",
-                                                                      default=None)),
-            "shield_moving_min_speed": _optional_float(OmegaConf.select(cfg, "method.shield_moving_min_speed",
-                                                                        default=None)),
-            **_terminal_settings(cfg, env_cfg)}
+            **_run_time_settings(cfg, env_cfg)}  # FormationRuntime applies them
     paths = export_actor(actor, out_dir, k, meta)
     chk = json.loads(paths.meta.read_text())["check"]
     src = "random initialisation" if info["random_init"] else info["checkpoint"]

@@ -171,3 +171,21 @@ def test_masked_export_carries_the_masks_to_the_runtime(tmp_path: Path, method: 
         assert FormationRuntime(ruled.onnx, offsets, terminal_radius=False)._terminal is None  # False: off
     with pytest.raises(ValueError, match="method.terminal_radius=-0.5: must be a finite distance"):
         export(_cfg(method, "method.terminal_radius=-0.5", "+export.random_init=true"), env_cfg, tmp_path / "bad")
+
+
+def test_policy_json_takes_the_scenario_s_mask_settings() -> None:
+    """A method's per_scenario mask settings reach policy.json as they reach the evaluated policy (the export
+    read the method's top-level values only)."""
+    from formation.export import _run_time_settings
+    from formation.methods import make_method
+
+    for scenario, margin in (("dense", 0.35), ("sparse", 0.2)):
+        cfg = _cfg("ours_distill_shield", f"scenario={scenario}", "+method.per_scenario.dense.edge_margin=0.35",
+                   "+method.per_scenario.dense.shield_margin=0.05")
+        env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
+        got = _run_time_settings(cfg, env_cfg)
+        policy = make_method(cfg, env_cfg)
+        assert got["edge_margin"] == policy.edge_mask.margin == margin
+        assert got["shield_margin"] == policy.shield.margin == (0.05 if scenario == "dense" else 0.1)
+        assert got["shield_moving_horizon"] == policy.shield.moving_horizon == 1.0
+        assert (got["terminal_radius"], got["terminal_consensus_max"]) == (0.5, 0.75)
