@@ -13,7 +13,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from formation import load_env_config, make_env
+from formation import build_env_config, load_env_config, make_env
 from formation.env import FormationEnv
 from formation.env.config import action_table
 from formation.env.masks import CollisionShield, EdgeMask, TerminalApproach, unavailable_moves
@@ -164,8 +164,9 @@ def test_an_override_of_no_setting_is_one_line(monkeypatch: pytest.MonkeyPatch) 
 
 def test_the_named_method_is_the_confirmed_combination() -> None:
     """method=ours_distill_shield: the distilled weights behind both masks, the shield's 1 s look at moving
-    obstacles, and the terminal approach within 0.5 m once the partners are assembled (observed consensus
-    velocity at most 0.75 m/s; docs/results/session14_prereg.md, session14_prereg_wait.md)."""
+    obstacles, the terminal approach within 0.5 m once the partners are assembled (observed consensus
+    velocity at most 0.75 m/s; docs/results/session14_prereg.md, session14_prereg_wait.md), and a 0.4 m edge
+    margin on the field, 0.2 m in the arena (session15_prereg_edge.md)."""
     env_cfg = load_env_config("dense")
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         policy = make_method(compose("config", overrides=["method=ours_distill_shield"]), env_cfg)
@@ -173,6 +174,11 @@ def test_the_named_method_is_the_confirmed_combination() -> None:
     assert policy.edge_mask is not None and policy.shield is not None
     assert (policy.shield.horizon, policy.shield.moving_horizon, policy.terminal.radius) == (0.5, 1.0, 0.5)
     assert policy.terminal.consensus_max == 0.75
+    assert policy.edge_mask.margin == 0.4 and policy.shield.margin == 0.1
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        arena = compose("config", overrides=["method=ours_distill_shield", "scenario=arena"])
+    arena_env = build_env_config(arena.env, arena.scenario, arena.reward, arena.robot)
+    assert make_method(arena, arena_env).edge_mask.margin == 0.2
 
 
 def test_every_seed_is_paired_with_the_policy_alone(monkeypatch: pytest.MonkeyPatch) -> None:
