@@ -516,6 +516,11 @@ def test_moving_horizon_looks_further_at_moving_obstacles_only() -> None:
     assert masks_for_method(method, load_env_config("dense"))[1].moving_min_speed is None
     method["shield_moving_min_speed"] = 0.25
     assert masks_for_method(method, load_env_config("dense"))[1].moving_min_speed == 0.25
+    # a setting that is not a number is one line naming it
+    for key, bad in (("edge_margin", "wide"), ("shield_margin", "wide"), ("shield_horizon", True),
+                     ("shield_moving_horizon", "soon"), ("shield_moving_min_speed", "fast")):
+        with pytest.raises(ValueError, match=f"{key}="):
+            masks_for_method({**method, key: bad}, load_env_config("dense"))
 
 
 def test_moving_min_speed_looks_at_slow_movers_like_static_bodies() -> None:

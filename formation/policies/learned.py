@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -128,6 +129,14 @@ def terminal_for_method(method: Mapping[str, Any], env_cfg: Any) -> TerminalAppr
                                           "method.")
 
 
+def _number(method: Mapping[str, Any], key: str, default: float) -> float:
+    """``method[key]`` as a float (``default`` if absent); anything else is a one-line error naming the key."""
+    value = method.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"method.{key}={value!r}: must be a number")
+    return float(value)
+
+
 def masks_for_method(method: Mapping[str, Any], env_cfg: Any) -> tuple[EdgeMask | None, CollisionShield | None]:
     """The action masks a learned method's config asks for (``edge_mask``, ``shield`` and their settings)."""
     edge = shield = None
@@ -140,11 +149,11 @@ def masks_for_method(method: Mapping[str, Any], env_cfg: Any) -> tuple[EdgeMask 
         if not env_cfg.sense_walls:
             raise ValueError("method.edge_mask=true needs env.sense_walls=true: the mask finds the edge "
                              "through the sensed wall entities")
-        edge = EdgeMask.for_env(env_cfg, float(method.get("edge_margin", EdgeMask.DEFAULT_MARGIN)))
+        edge = EdgeMask.for_env(env_cfg, _number(method, "edge_margin", EdgeMask.DEFAULT_MARGIN))
     if method.get("shield"):
         moving, slow = method.get("shield_moving_horizon"), method.get("shield_moving_min_speed")
-        shield = CollisionShield.for_env(env_cfg, float(method.get("shield_horizon", CollisionShield.DEFAULT_HORIZON)),
-                                         float(method.get("shield_margin", CollisionShield.DEFAULT_MARGIN)),
+        shield = CollisionShield.for_env(env_cfg, _number(method, "shield_horizon", CollisionShield.DEFAULT_HORIZON),
+                                         _number(method, "shield_margin", CollisionShield.DEFAULT_MARGIN),
                                          moving, slow)  # the shield checks these two
     return edge, shield
 
