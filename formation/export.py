@@ -370,26 +370,23 @@ def env_meta(env_cfg: EnvConfig) -> dict[str, Any]:
     }
 
 
-def _optional_float(value: Any) -> float | None:
-    return None if value is None else float(value)
-
-
 def _run_time_settings(cfg: DictConfig, env_cfg: EnvConfig) -> dict[str, Any]:
     """What FormationRuntime applies around the network, for env_cfg's scenario (``per_scenario`` applied, as
     the evaluated policy has it): the masks' settings and the terminal approach, checked (also for
     ``+export.random_init=true``, which loads no policy)."""
     from formation.methods import scenario_params
-    from formation.policies.learned import terminal_for_method
+    from formation.policies.learned import masks_for_method, terminal_for_method
 
     method = scenario_params(OmegaConf.to_container(cfg.method, resolve=True), env_cfg.scenario)  # type: ignore[arg-type]
+    edge, shield = masks_for_method(method, env_cfg)  # the masks the policy gets, so the same checks
     rule = terminal_for_method(method, env_cfg)
-    return {"edge_mask": bool(method.get("edge_mask", False)),
-            "edge_margin": float(method.get("edge_margin", EdgeMask.DEFAULT_MARGIN)),
-            "shield": bool(method.get("shield", False)),
-            "shield_horizon": float(method.get("shield_horizon", CollisionShield.DEFAULT_HORIZON)),
-            "shield_margin": float(method.get("shield_margin", CollisionShield.DEFAULT_MARGIN)),
-            "shield_moving_horizon": _optional_float(method.get("shield_moving_horizon")),
-            "shield_moving_min_speed": _optional_float(method.get("shield_moving_min_speed")),
+    return {"edge_mask": edge is not None,
+            "edge_margin": EdgeMask.DEFAULT_MARGIN if edge is None else edge.margin,
+            "shield": shield is not None,
+            "shield_horizon": CollisionShield.DEFAULT_HORIZON if shield is None else shield.horizon,
+            "shield_margin": CollisionShield.DEFAULT_MARGIN if shield is None else shield.margin,
+            "shield_moving_horizon": None if shield is None else shield.moving_horizon,
+            "shield_moving_min_speed": None if shield is None else shield.moving_min_speed,
             "terminal_radius": None if rule is None else rule.radius,
             "terminal_consensus_max": None if rule is None else rule.consensus_max}
 

@@ -120,7 +120,6 @@ def _out_dir(cfg: DictConfig, tc: dict, resume: str | None) -> Path:
         return Path("outputs/train") / f"{cfg.method.name}_{time.strftime('%Y-%m-%d_%H-%M-%S')}"
 
 
-
 def _freeze_actor(alg: Any) -> tuple[dict[str, torch.Tensor], dict[torch.nn.Parameter, Any]]:
     """The actor's weights and its optimiser state, to be put back after a critic-only update."""
     state = alg.optimizer.state
@@ -138,6 +137,7 @@ def _thaw_actor(alg: Any, frozen: tuple[dict[str, torch.Tensor], dict[torch.nn.P
             alg.optimizer.state[p] = moments[p]
         else:
             alg.optimizer.state.pop(p, None)
+
 
 class _EpisodeStats:
     """Per-iteration aggregates of finished episodes and per-step reward terms (unscaled)."""

@@ -179,7 +179,7 @@ def test_policy_json_takes_the_scenario_s_mask_settings() -> None:
     from formation.export import _run_time_settings
     from formation.methods import make_method
 
-    for scenario, margin in (("dense", 0.35), ("sparse", 0.2)):
+    for scenario, margin in (("dense", 0.35), ("sparse", 0.4), ("arena", 0.2)):
         cfg = _cfg("ours_distill_shield", f"scenario={scenario}", "+method.per_scenario.dense.edge_margin=0.35",
                    "+method.per_scenario.dense.shield_margin=0.05")
         env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
@@ -189,3 +189,16 @@ def test_policy_json_takes_the_scenario_s_mask_settings() -> None:
         assert got["shield_margin"] == policy.shield.margin == (0.05 if scenario == "dense" else 0.1)
         assert got["shield_moving_horizon"] == policy.shield.moving_horizon == 1.0
         assert (got["terminal_radius"], got["terminal_consensus_max"]) == (0.5, 0.75)
+    # the export checks the masks' settings as the policy does, also with random weights (no policy loaded)
+    for bad, match in (("method.edge_margin=wide", "method.edge_margin='wide'"),
+                       ("method.shield_moving_min_speed=true", "shield_moving_min_speed=True"),
+                       ("method.shield_moving_horizon=null", "needs shield_moving_horizon")):
+        cfg = _cfg("ours_distill_shield", "+export.random_init=true", bad,
+                   *(["method.shield_moving_min_speed=0.25"] if "horizon=null" in bad else []))
+        env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
+        with pytest.raises(ValueError, match=match):
+            _run_time_settings(cfg, env_cfg)
+    off = _cfg("ours", "+export.random_init=true")  # no mask: the defaults, marked off
+    got = _run_time_settings(off, build_env_config(off.env, off.scenario, off.reward, off.robot))
+    assert (got["edge_mask"], got["shield"], got["shield_moving_horizon"], got["terminal_radius"]) == (False, False,
+                                                                                                      None, None)
