@@ -18,6 +18,14 @@ import torch
 from formation.env.world import ENTITY_AGENT, ENTITY_DYNAMIC, ENTITY_STATIC, ENTITY_WALL
 
 
+def _real(value: Any, key: str, unit: str) -> float:
+    """``value`` as a float if it is a real number (not a bool); anything else is a one-line ValueError naming
+    ``key``, so a mistyped setting is caught where the mask is built, whoever builds it."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{key}={value!r}: must be {unit}")
+    return float(value)
+
+
 class EdgeMask:
     """A move is unavailable when one step of it would carry the agent's centre towards an out-of-bounds line
     and to within ``margin`` of it (or across it).
@@ -35,7 +43,7 @@ class EdgeMask:
     DEFAULT_MARGIN = 0.2  # m: covers 0.05 m of position noise and one late decision (docs/evaluation.md)
 
     def __init__(self, action_table: torch.Tensor, dt: float, margin: float = DEFAULT_MARGIN) -> None:
-        if not margin >= 0:
+        if not _real(margin, "edge_margin", "a number of metres") >= 0:
             raise ValueError(f"edge_margin={margin}: must be >= 0 (metres kept free before the field edge)")
         self.action_table = action_table.float()  # [A, 2] world velocity of each world action index
         self.dt = float(dt)
@@ -95,12 +103,12 @@ class CollisionShield:
     def __init__(self, action_table: torch.Tensor, agent_contact: float, obstacle_contact: float,
                  horizon: float = DEFAULT_HORIZON, margin: float = DEFAULT_MARGIN,
                  moving_horizon: float | None = None, moving_min_speed: float | None = None) -> None:
-        if not horizon > 0:
+        if not _real(horizon, "shield_horizon", "a number of seconds") > 0:
             raise ValueError(f"shield_horizon={horizon}: must be > 0 (seconds looked ahead)")
-        if not margin >= 0:
+        if not _real(margin, "shield_margin", "a number of metres") >= 0:
             raise ValueError(f"shield_margin={margin}: must be >= 0 (metres kept free before contact)")
-        if isinstance(moving_horizon, bool) or not isinstance(moving_horizon, numbers.Real | None):
-            raise ValueError(f"shield_moving_horizon={moving_horizon}: a number of seconds (or null: off)")
+        if moving_horizon is not None:
+            _real(moving_horizon, "shield_moving_horizon", "a number of seconds (or null: off)")
         if moving_horizon is not None and not moving_horizon >= horizon:
             raise ValueError(f"shield_moving_horizon={moving_horizon}: must be >= shield_horizon={horizon} (or null: "
                              "off)")
@@ -109,8 +117,7 @@ class CollisionShield:
         self.horizon, self.margin = float(horizon), float(margin)
         self.moving_horizon = None if moving_horizon is None else float(moving_horizon)
         if moving_min_speed is not None:
-            if (isinstance(moving_min_speed, bool) or not isinstance(moving_min_speed, numbers.Real)
-                    or not moving_min_speed >= 0):
+            if not _real(moving_min_speed, "shield_moving_min_speed", "a speed >= 0 in m/s (or null: off)") >= 0:
                 raise ValueError(f"shield_moving_min_speed={moving_min_speed}: a speed >= 0 in m/s (or null: off)")
             if moving_horizon is None:
                 raise ValueError(f"shield_moving_min_speed={moving_min_speed}: needs shield_moving_horizon (it picks "
@@ -152,13 +159,13 @@ class CollisionShield:
         t_free = (-(p * w).sum(-1) / (w * w).sum(-1).clamp_min(1e-12)).clamp_min(0.0)  # unbounded closest approach
         contact = torch.where(kind == ENTITY_AGENT, self.agent_contact, self.obstacle_contact).unsqueeze(1)
         body = ((kind == ENTITY_AGENT) | (kind == ENTITY_DYNAMIC) | (kind == ENTITY_STATIC)).unsqueeze(1)
+        fast = kind == ENTITY_DYNAMIC  # the bodies a moving-obstacle horizon looks at
+        if self.moving_min_speed is not None:  # slow movers are looked at like static bodies
+            fast = fast & (entities[..., 2:4].float().norm(dim=-1) >= self.moving_min_speed)
         out = []
         for moving in moving_horizons:
             horizon: float | torch.Tensor = self.horizon
             if moving is not None:
-                fast = kind == ENTITY_DYNAMIC
-                if self.moving_min_speed is not None:  # slow movers are looked at like static bodies
-                    fast = fast & (entities[..., 2:4].float().norm(dim=-1) >= self.moving_min_speed)
                 horizon = torch.where(fast, moving, self.horizon).unsqueeze(1).float()
             gap = (p + w * t_free.clamp(max=horizon).unsqueeze(-1)).norm(dim=-1)
             out.append(torch.where(body, gap - contact, torch.inf).amin(-1))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numbers
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -129,14 +128,6 @@ def terminal_for_method(method: Mapping[str, Any], env_cfg: Any) -> TerminalAppr
                                           "method.")
 
 
-def _number(method: Mapping[str, Any], key: str, default: float) -> float:
-    """``method[key]`` as a float (``default`` if absent); anything else is a one-line error naming the key."""
-    value = method.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"method.{key}={value!r}: must be a number")
-    return float(value)
-
-
 def masks_for_method(method: Mapping[str, Any], env_cfg: Any) -> tuple[EdgeMask | None, CollisionShield | None]:
     """The action masks a learned method's config asks for (``edge_mask``, ``shield`` and their settings)."""
     edge = shield = None
@@ -145,16 +136,18 @@ def masks_for_method(method: Mapping[str, Any], env_cfg: Any) -> tuple[EdgeMask 
     if env_cfg is None:
         raise ValueError(f"method {method.get('name')}: the action masks need the environment config (action table, "
                          "dt, radii)")
-    if method.get("edge_mask"):
-        if not env_cfg.sense_walls:
-            raise ValueError("method.edge_mask=true needs env.sense_walls=true: the mask finds the edge "
-                             "through the sensed wall entities")
-        edge = EdgeMask.for_env(env_cfg, _number(method, "edge_margin", EdgeMask.DEFAULT_MARGIN))
-    if method.get("shield"):
-        moving, slow = method.get("shield_moving_horizon"), method.get("shield_moving_min_speed")
-        shield = CollisionShield.for_env(env_cfg, _number(method, "shield_horizon", CollisionShield.DEFAULT_HORIZON),
-                                         _number(method, "shield_margin", CollisionShield.DEFAULT_MARGIN),
-                                         moving, slow)  # the shield checks these two
+    if method.get("edge_mask") and not env_cfg.sense_walls:
+        raise ValueError("method.edge_mask=true needs env.sense_walls=true: the mask finds the edge "
+                         "through the sensed wall entities")
+    try:  # the masks check their own settings; the config's keys are method.<key>
+        if method.get("edge_mask"):
+            edge = EdgeMask.for_env(env_cfg, method.get("edge_margin", EdgeMask.DEFAULT_MARGIN))
+        if method.get("shield"):
+            shield = CollisionShield.for_env(env_cfg, method.get("shield_horizon", CollisionShield.DEFAULT_HORIZON),
+                                             method.get("shield_margin", CollisionShield.DEFAULT_MARGIN),
+                                             method.get("shield_moving_horizon"), method.get("shield_moving_min_speed"))
+    except ValueError as err:
+        raise ValueError(f"method.{err}") from None
     return edge, shield
 
 
