@@ -235,7 +235,7 @@ class FormationRuntime:
         self.edge_mask = bool(setting("edge_mask", edge_mask, False))
         if self.edge_mask and not self.sense_walls:
             raise ValueError("edge_mask needs sense_walls=True: the mask finds the edge through the sensed walls")
-        margin = float(setting("edge_margin", edge_margin, EdgeMask.DEFAULT_MARGIN))
+        margin = setting("edge_margin", edge_margin, EdgeMask.DEFAULT_MARGIN)  # the mask checks it
         self._edge = EdgeMask(self.action_table, float(pick("dt", None)), margin) if self.edge_mask else None
         self.shield = bool(setting("shield", shield, False))
         self._shield = None
@@ -249,8 +249,8 @@ class FormationRuntime:
             radii = float(pick("agent_radius", agent_radius)), float(pick("obstacle_radius", obstacle_radius))
             self._shield = CollisionShield.from_radii(
                 self.action_table, *radii,
-                float(setting("shield_horizon", shield_horizon, CollisionShield.DEFAULT_HORIZON)),
-                float(setting("shield_margin", shield_margin, CollisionShield.DEFAULT_MARGIN)),
+                setting("shield_horizon", shield_horizon, CollisionShield.DEFAULT_HORIZON),
+                setting("shield_margin", shield_margin, CollisionShield.DEFAULT_MARGIN),
                 moving, slow)
         radius = optional("terminal_radius", terminal_radius)
         consensus = optional("terminal_consensus_max", terminal_consensus_max)

@@ -156,6 +156,9 @@ def test_masked_export_carries_the_masks_to_the_runtime(tmp_path: Path, method: 
         assert every.moving_horizon == 1.0 and every.moving_min_speed is None
         with pytest.raises(ValueError, match="shield_moving_min_speed=0.5: needs shield_moving_horizon"):
             FormationRuntime(looking.model_path, offsets, shield_moving_horizon=False, shield_moving_min_speed=0.5)
+        for key, bad in (("edge_margin", "wide"), ("shield_margin", "wide"), ("shield_horizon", True)):
+            with pytest.raises(ValueError, match=f"{key}="):  # the runtime's settings are checked by the masks too
+                FormationRuntime(looking.model_path, offsets, **{key: bad})
     assert not FormationRuntime(paths.onnx, offsets, edge_mask=False).edge_mask
     assert not FormationRuntime(paths.onnx, offsets, shield=False).shield
     assert meta["terminal_radius"] is None and rt.terminal_radius is None  # the terminal approach: off unless set
