@@ -25,6 +25,29 @@ def scenario_params(cfg: Mapping[str, Any], scenario: str) -> dict[str, Any]:
     return params
 
 
+def compose_with(cfg: DictConfig, group: str, name: str, key: str) -> DictConfig:
+    """The config composed with ``<group>=<name>`` for cfg's scenario (a fresh composition: command-line
+    overrides of that group stay with cfg), e.g. a distillation's teacher method; ``key`` names the setting in
+    the error for an unknown option."""
+    from hydra import compose
+    from hydra.core.global_hydra import GlobalHydra
+
+    from formation import group_file
+    from formation.env.config import CONF_DIR
+
+    try:
+        group_file(group, name)
+    except ConfigError as err:
+        raise ConfigError(f"{key}={name!r}: {err}") from None
+    overrides = [f"{group}={name}", f"scenario={cfg.scenario.name}"]
+    if GlobalHydra.instance().is_initialized():  # under run.py
+        return compose("config", overrides=overrides)
+    from hydra import initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("config", overrides=overrides)
+
+
 def env_for_method(policy: Policy, env_cfg: EnvConfig) -> EnvConfig:
     """The world a method is evaluated in: a learned policy sees as many entity slots as it was trained on
     (K is part of its observation); everything else, the episodes included, is unchanged."""

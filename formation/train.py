@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from formation.env import ConfigError, FormationEnv, build_env_config
 from formation.env.masks import TERMINAL_SETTINGS
+from formation.methods import compose_with, scenario_params
 from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
 from formation.policies.curriculum import DensityCurriculum
 from formation.policies.learned import masks_for_method
@@ -395,6 +396,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         widen = spec["approach_features"] and not init.get("network", {}).get("approach_features", False)
         check_network(init, {**spec, "approach_features": False} if widen else spec, init_from)
     anchor_kl, anchor_state = _check_anchor(tc, ckpt, resume, init, spec)
+    shield_coef, advise, shield_from = _check_shield_loss(cfg, tc, ckpt, resume, method, env_cfg)
 
     out_dir = _out_dir(cfg, tc, resume)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -416,7 +418,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     edge, shield = masks_for_method(method, env_cfg)  # ours_shield: trained with its masks (available actions)
     vec = RslFormationEnv(
         env, reward_scale=float(tc["reward_scale"]), seed=episode_seed, frame=str(net.get("frame", "world")),
-        edge=edge, shield=shield,
+        edge=edge, shield=shield, advise=advise,
     )
 
     ppo = dict(tc["ppo"])
@@ -455,6 +457,8 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         "keep_every": keep_every,
         "anchor_kl": anchor_kl,
         "anchor_state": anchor_state,
+        "shield_loss": shield_coef,
+        "shield_loss_from": shield_from,
     }
 
 
@@ -495,10 +499,12 @@ def train(cfg: DictConfig) -> Path:
         alg._raw_critic.load_state_dict(st["init"]["critic_state_dict"])
         print(f"initialised from {tc['init_from']} (its iteration {int(st['init']['iteration'])})")
     anchor_kl, anchor_state = _anchor(st)
+    reference = None
     if anchor_state is not None:
         reference = copy.deepcopy(alg._raw_actor)
         reference.load_state_dict(anchor_state)
-        alg.set_anchor(reference, anchor_kl)
+    if reference is not None or st["shield_loss"] > 0:
+        alg.set_aux_loss(reference, anchor_kl if reference is not None else 0.0, st["shield_loss"])
 
     meta = {
         "method": str(method.get("name", "learned")),
@@ -540,6 +546,8 @@ def train(cfg: DictConfig) -> Path:
                 "critic_warmup": st["critic_warmup"],
                 "actor_frozen_until": frozen["until"],
                 **({"anchor_kl": anchor_kl, "anchor_actor_state_dict": anchor_state} if anchor_state else {}),
+                **({"shield_loss": st["shield_loss"], "shield_loss_from": st["shield_loss_from"]}
+                   if st["shield_loss"] > 0 else {}),
             },
         )
 
@@ -628,6 +636,43 @@ def _check_anchor(tc: Any, ckpt: dict | None, resume: str | None, init: dict | N
         raise ConfigError(f"train.anchor_kl={coef:g} needs a policy to stay near: give train.init_from or "
                           "train.anchor_checkpoint")
     return coef, None
+
+
+def _check_shield_loss(cfg: DictConfig, tc: Any, ckpt: dict | None, resume: str | None, method: dict,
+                       env_cfg: Any) -> tuple[float, tuple[Any, Any] | None, str | None]:
+    """train.shield_loss's coefficient, the masks of train.shield_loss_from that define the vetoed moves, and
+    that method's name; every check in one line, before the env is built (a resume must give the same)."""
+    raw = _get(tc, "shield_loss", 0.0)
+    try:
+        coef = float(raw)
+    except (TypeError, ValueError):
+        coef = math.nan
+    if not (math.isfinite(coef) and coef >= 0):
+        raise ConfigError(f"train.shield_loss={raw}: must be a number >= 0 (0 = off)")
+    source = str(_get(tc, "shield_loss_from", "ours_distill_shield"))
+    if ckpt is not None:
+        saved, saved_from = float(ckpt.get("shield_loss", 0.0)), ckpt.get("shield_loss_from")
+        if saved != coef or (coef > 0 and saved_from != source):
+            was = f"train.shield_loss={saved:g}" + (f" train.shield_loss_from={saved_from}" if saved > 0 else "")
+            raise ConfigError(f"checkpoint {resume} was trained with {was}, the config gives "
+                              f"train.shield_loss={coef:g}" + (f" train.shield_loss_from={source}" if coef > 0 else "")
+                              + f": pass {was} to resume it")
+    if coef == 0:
+        return 0.0, None, None
+    if method.get("edge_mask") or method.get("shield"):
+        raise ConfigError(f"train.shield_loss={coef:g} teaches an unmasked policy to leave the vetoed moves, but "
+                          f"method {method.get('name')} applies its masks inside PPO (a masked move gets no "
+                          "gradient): use it with method=ours or method=mappo")
+    masks_cfg = scenario_params(_plain(compose_with(cfg, "method", source, "train.shield_loss_from").method),
+                                str(cfg.scenario.name))
+    try:
+        edge, shield = masks_for_method(masks_cfg, env_cfg)
+    except ValueError as err:
+        raise ConfigError(f"train.shield_loss_from={source}: {err}") from None
+    if edge is None and shield is None:
+        raise ConfigError(f"train.shield_loss_from={source}: that method has no action masks (edge_mask, shield) "
+                          "to learn from; name one that has, e.g. ours_shield or ours_distill_shield")
+    return coef, (edge, shield), source
 
 
 def _anchor(st: dict[str, Any]) -> tuple[float, dict[str, torch.Tensor] | None]:

@@ -613,3 +613,46 @@ def test_shipped_policy_finishes_every_empty_world_episode(method: str) -> None:
         policy = make_method(compose("config", overrides=[f"method={method}", "scenario=empty"]), env_cfg)
     episodes = evaluate(policy, env_cfg, episodes=100, seed=0, progress=False).episodes
     assert int(episodes["success"].sum()) == 100, episodes.loc[~episodes["success"], "cause"].value_counts().to_dict()
+
+
+def test_shield_loss_known_answers_and_gradient() -> None:
+    """-log(1 - P(vetoed)) by hand; a row with every move vetoed counts zero; the gradient lowers the vetoed moves."""
+    from formation.policies.ppo import shield_loss
+
+    probs = torch.tensor([[0.5, 0.25, 0.125, 0.125], [0.25, 0.25, 0.25, 0.25]])
+    vetoed = torch.tensor([[False, True, True, False], [True, True, True, True]])
+    loss, mass = shield_loss(probs.log(), vetoed)
+    assert math.isclose(float(loss), -math.log(0.625) / 2, rel_tol=1e-6)  # row 2 has nothing allowed: 0
+    assert math.isclose(float(mass), (0.375 + 1.0) / 2, rel_tol=1e-6)
+    none, zero = shield_loss(probs.log(), torch.zeros_like(vetoed))
+    assert float(none) == 0.0 and float(zero) == 0.0
+    # finite when almost all the mass is vetoed (logsumexp, not log(1 - p))
+    tiny = torch.log_softmax(torch.tensor([[-60.0, 0.0, 0.0, 0.0]]), dim=-1)
+    far, _ = shield_loss(tiny, torch.tensor([[False, True, True, True]]))
+    assert math.isfinite(float(far)) and float(far) > 50
+    logits = torch.zeros(1, 4, requires_grad=True)
+    shield_loss(torch.log_softmax(logits, dim=-1), vetoed[:1])[0].backward()
+    g = logits.grad[0]
+    assert (g[1:3] > 0).all() and (g[[0, 3]] < 0).all()  # descent raises the allowed logits, lowers the vetoed
+
+
+def test_adapter_advises_vetoed_moves_without_applying_them() -> None:
+    """With ``advise`` the masks' moves go into ``vetoed`` (local order), and nothing masks the actor's logits."""
+    from formation import make_env
+    from formation.env.masks import CollisionShield, EdgeMask, unavailable_moves
+    from formation.policies.models import goal_octant, to_local_mask
+    from formation.policies.rsl_env import RslFormationEnv
+
+    env = make_env("dense", num_envs=4, seed=3)
+    masks = (EdgeMask.for_env(env.cfg, 0.2), CollisionShield.for_env(env.cfg, 0.5, 0.1, 1.0))
+    vec = RslFormationEnv(env, seed=3, frame="goal", advise=masks)
+    assert "unavailable" not in vec.get_observations().keys()
+    for _ in range(40):  # the raw env, so that its entity kinds are at hand
+        raw, *_ = env.step(torch.full((4, env.num_agents), 7, dtype=torch.long))
+    rows = vec.convert_obs(raw)
+    m = 4 * env.num_agents
+    ent, kind = raw["entities"].reshape(m, -1, 4).float(), raw["entity_kind"].reshape(m, -1)
+    want = to_local_mask(unavailable_moves(ent, kind, *masks), goal_octant(raw["own"].reshape(m, -1).float()))
+    assert want.any() and torch.equal(rows["vetoed"], want)
+    assert "unavailable" not in rows.keys()  # the actor applies only "unavailable": it acts unmasked
+    assert "vetoed" not in RslFormationEnv(make_env("dense", num_envs=2, seed=3), seed=3).get_observations().keys()

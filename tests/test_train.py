@@ -185,6 +185,34 @@ def test_kl_anchor_keeps_a_fine_tune_near_its_start(tmp_path: Path) -> None:
     assert not (tmp_path / "bad").exists()  # every refusal comes before the run folder is made
 
 
+def test_shield_loss_teaches_the_unmasked_actor_to_leave_vetoed_moves(tmp_path: Path) -> None:
+    # obstacles in every world, so that the shield vetoes moves; a near-uniform start puts mass on them
+    world = ["train.curriculum.stages=[[4,2]]", "train.curriculum.threshold=0.0", "train.iterations=3",
+             "train.ppo.learning_rate=3e-3"]
+    for name, coef in (("free", "1e-9"), ("held", "20")):
+        torch.manual_seed(0)
+        train(_cfg(tmp_path / name, *world, f"train.shield_loss={coef}", "train.shield_loss_from=ours_shield"))
+    free, held = _metrics(tmp_path / "free"), _metrics(tmp_path / "held")
+    assert free[0]["Loss/vetoed_mass"] > 0.02, free[0]  # the moves ours_shield's masks remove, unmasked
+    assert held[-1]["Loss/vetoed_mass"] < 0.5 * free[-1]["Loss/vetoed_mass"], (held[-1], free[-1])
+    assert held[-1]["Loss/shield"] < held[0]["Loss/shield"] and "Loss/symmetry" not in held[-1]
+    saved = load_checkpoint(tmp_path / "held" / "last.pt")
+    assert saved["shield_loss"] == 20.0 and saved["shield_loss_from"] == "ours_shield"
+    # a resume must give the same coefficient and masks
+    with pytest.raises(ConfigError, match=r"trained with train.shield_loss=20 train.shield_loss_from=ours_shield, "
+                                          r"the config gives train.shield_loss=0"):
+        train(_cfg(tmp_path / "held", *world, f"train.resume={tmp_path / 'held' / 'last.pt'}"))
+    with pytest.raises(ConfigError, match="train.shield_loss_from='ours_shield_x': unknown method"):
+        train(_cfg(tmp_path / "bad", "train.shield_loss=1", "train.shield_loss_from=ours_shield_x"))
+    with pytest.raises(ConfigError, match="train.shield_loss_from=orca_f: that method has no action masks"):
+        train(_cfg(tmp_path / "bad", "train.shield_loss=1", "train.shield_loss_from=orca_f"))
+    with pytest.raises(ConfigError, match="method ours_shield applies its masks inside PPO"):
+        train(_cfg(tmp_path / "bad", "train.shield_loss=1", method="ours_shield"))
+    with pytest.raises(ConfigError, match="train.shield_loss=-2"):
+        train(_cfg(tmp_path / "bad", "train.shield_loss=-2"))
+    assert not (tmp_path / "bad").exists()
+
+
 def test_keep_every_writes_snapshots_to_validate_along_the_run(tmp_path: Path) -> None:
     train(_cfg(tmp_path / "run", "train.iterations=4", "train.keep_every=2"))
     kept = sorted(p.name for p in (tmp_path / "run").glob("it*.pt"))

@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from formation.env import ConfigError, FormationEnv, build_env_config
 from formation.env.masks import TERMINAL_SETTINGS
-from formation.methods import env_for_method
+from formation.methods import compose_with, env_for_method
 from formation.policies.checkpoint import SIZE_KEYS, WIDTH_KEYS, check_network, load_checkpoint, save_checkpoint
 from formation.policies.learned import REPO_ROOT, LearnedPolicy, agent_rows, load_learned_policy
 from formation.policies.models import EntityActor, build_actor, to_world_actions, widen_actor_state
@@ -137,28 +137,6 @@ def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: floa
             "fit_seconds": time.time() - t0}
 
 
-def _compose(cfg: DictConfig, group: str, name: str, key: str) -> DictConfig:
-    """The config composed with ``<group>=<name>`` (a fresh composition: command-line overrides of that group
-    stay with the student's config); ``key`` names the setting in the error for an unknown option."""
-    from hydra import compose
-    from hydra.core.global_hydra import GlobalHydra
-
-    from formation import group_file
-    from formation.env.config import CONF_DIR
-
-    try:
-        group_file(group, name)
-    except ConfigError as err:
-        raise ConfigError(f"{key}={name!r}: {err}") from None
-    overrides = [f"{group}={name}", f"scenario={cfg.scenario.name}"]
-    if GlobalHydra.instance().is_initialized():  # under run.py
-        return compose("config", overrides=overrides)
-    from hydra import initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose("config", overrides=overrides)
-
-
 def _student_spec(dc: dict, cfg: DictConfig, init: dict, teacher_spec: dict, source: str) -> tuple[dict, bool]:
     """The student's network spec and whether it grows from ``init``'s widths (``distill.student_network``)."""
     spec = dict(init["network"])
@@ -167,7 +145,7 @@ def _student_spec(dc: dict, cfg: DictConfig, init: dict, teacher_spec: dict, sou
     name = dc.get("student_network")
     if not name:
         return spec, False
-    net = _compose(cfg, "network", str(name), "distill.student_network").network
+    net = compose_with(cfg, "network", str(name), "distill.student_network").network
     wanted = {"encoder_hidden": int(net.encoder_hidden), "hidden_dims": [int(h) for h in net.hidden_dims]}
     if all(spec[k] == v for k, v in wanted.items()):
         return spec, False
@@ -208,7 +186,7 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
 
 def _load_teacher(cfg: DictConfig, dc: dict, method: dict, env_cfg: Any) -> tuple[LearnedPolicy, Any, dict]:
     """The masked teacher, the env config with its K entity slots, and its checkpoint."""
-    teacher_cfg = _compose(cfg, "method", str(dc["teacher"]), "distill.teacher")
+    teacher_cfg = compose_with(cfg, "method", str(dc["teacher"]), "distill.teacher")
     changes = dc.get("teacher_method")
     changes = {} if changes is None else changes
     if not isinstance(changes, dict):

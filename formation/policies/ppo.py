@@ -1,4 +1,4 @@
-"""A thin PPO subclass: value normalisation (PopArt), loss sanity checks and an optional KL anchor.
+"""A thin PPO subclass: value normalisation (PopArt), loss sanity checks, an optional KL anchor and shield loss.
 
 Everything else (rollouts, GAE, the clipped surrogate, minibatching) is rsl-rl's PPO unchanged.
 """
@@ -17,38 +17,98 @@ class NonFiniteLossError(ValueError):
     """A PPO loss or parameter became NaN or inf."""
 
 
-class ReferenceKL:
-    """KL(reference || actor) on each minibatch's observations, added to the PPO loss times ``coef``.
+class ActorAuxLoss:
+    """Auxiliary actor losses added to each PPO minibatch: a KL anchor and a shield loss, each optional.
 
-    A fine-tune that starts from a good policy (the distilled one) drifts away from it under the paper's
-    reward (docs/training.md, Session 10); this term keeps it near the frozen reference unless the
-    advantages pay for the move (as DAPG / BC-regularised PPO). rsl-rl 5.5.2's PPO.update has one slot
-    for an auxiliary actor loss, the one its symmetry extension uses (``augment_batch``, ``compute_loss``,
-    ``use_mirror_loss``, ``mirror_loss_coeff``); this object fills that slot, so the update itself stays
-    rsl-rl's. The forward KL is the reference's cross-entropy under the actor up to a constant: behaviour
-    cloning of the reference, weighted by its own confidence.
+    rsl-rl 5.5.2's PPO.update has one slot for an auxiliary actor loss, the one its symmetry extension uses
+    (``augment_batch``, ``compute_loss``, ``use_mirror_loss``, ``mirror_loss_coeff``); this object fills that
+    slot, so the update itself stays rsl-rl's. Both terms read the distribution PPO.update has just computed
+    for the minibatch, so neither draws a sample or moves the RNG stream.
+
+    * **Anchor** (``train.anchor_kl``): ``anchor_coef`` x KL(reference || actor). A fine-tune that starts from a
+      good policy (the distilled one) drifts away from it under the paper's reward (docs/training.md, Session
+      10); this keeps it near the frozen reference unless the advantages pay for the move (as DAPG /
+      BC-regularised PPO). The forward KL is the reference's cross-entropy under the actor up to a constant:
+      behaviour cloning of the reference, weighted by its own confidence.
+    * **Shield loss** (``train.shield_loss``): ``shield_coef`` x mean over rows of -log(1 - P(vetoed)), where
+      P(vetoed) is the probability the actor puts on the moves a method's masks would remove (the
+      observation's ``vetoed`` group, which the actor does not apply). The policy acts unmasked, as at run
+      time, and PPO's reward stays the paper's; the term only teaches it to leave the vetoed moves, which the
+      masked logits of ``method=ours_shield`` training cannot (a masked logit gets no gradient).
     """
 
     use_mirror_loss = True
+    mirror_loss_coeff = 1.0  # each term carries its own coefficient
 
-    def __init__(self, reference: nn.Module, coef: float) -> None:
-        if not (math.isfinite(coef) and coef > 0):
-            raise ValueError(f"KL anchor coefficient must be a positive number, got {coef}")
-        self.reference = reference.eval()
-        for p in self.reference.parameters():
-            p.requires_grad_(False)
-        self.mirror_loss_coeff = float(coef)
+    def __init__(self, reference: nn.Module | None = None, anchor_coef: float = 0.0, shield_coef: float = 0.0) -> None:
+        for name, coef in (("KL anchor", anchor_coef), ("shield loss", shield_coef)):
+            if not (math.isfinite(coef) and coef >= 0):
+                raise ValueError(f"{name} coefficient must be a number >= 0, got {coef}")
+        if (reference is None) != (anchor_coef == 0):
+            raise ValueError("the KL anchor needs both a reference actor and a coefficient > 0")
+        if reference is None and shield_coef == 0:
+            raise ValueError("an auxiliary loss with neither a KL anchor nor a shield loss does nothing")
+        self.reference = reference
+        if reference is not None:
+            reference.eval()
+            for p in reference.parameters():
+                p.requires_grad_(False)
+        self.anchor_coef, self.shield_coef = float(anchor_coef), float(shield_coef)
+        self.reset_stats()
+
+    def reset_stats(self) -> None:
+        self.sums = {"anchor_kl": 0.0, "shield": 0.0, "vetoed_mass": 0.0}
+        self.count = 0
 
     def augment_batch(self, batch: object, original_batch_size: int) -> None:
         """No augmentation: the slot's other use."""
 
     def compute_loss(self, actor: nn.Module, batch: object, original_batch_size: int) -> torch.Tensor:
         # The actor's distribution holds this minibatch's log-probabilities (PPO.update just ran it).
-        new = tuple(p[:original_batch_size] for p in actor.output_distribution_params)  # type: ignore[attr-defined]
-        with torch.no_grad():  # logits, not a forward pass: that would draw a sample and move the RNG stream
-            logits = self.reference.masked_logits(batch.observations)  # type: ignore[attr-defined,operator]
-            old = (torch.log_softmax(logits.float(), dim=-1)[:original_batch_size],)
-        return actor.get_kl_divergence(old, new).mean()  # type: ignore[attr-defined]
+        new = actor.output_distribution_params[0][:original_batch_size]  # type: ignore[attr-defined]
+        obs = batch.observations  # type: ignore[attr-defined]
+        loss = new.new_zeros(())
+        if self.reference is not None:
+            with torch.no_grad():  # logits, not a forward pass: that would draw a sample and move the RNG stream
+                old = torch.log_softmax(self.reference.masked_logits(obs).float(), dim=-1)[:original_batch_size]  # type: ignore[operator]
+            kl = actor.get_kl_divergence((old,), (new,)).mean()  # type: ignore[attr-defined]
+            loss = loss + self.anchor_coef * kl
+            self.sums["anchor_kl"] += float(kl.detach())
+        if self.shield_coef > 0:
+            if "vetoed" not in obs.keys():
+                raise ValueError("the shield loss needs the observation's 'vetoed' moves (RslFormationEnv(advise=...))")
+            vetoed = obs["vetoed"][:original_batch_size]
+            shield, mass = shield_loss(new, vetoed)
+            loss = loss + self.shield_coef * shield
+            self.sums["shield"] += float(shield.detach())
+            self.sums["vetoed_mass"] += float(mass)
+        self.count += 1
+        return loss
+
+    def mean_stats(self) -> dict[str, float]:
+        n = max(self.count, 1)
+        out = {"vetoed_mass": self.sums["vetoed_mass"] / n} if self.shield_coef > 0 else {}
+        if self.reference is not None:
+            out["anchor_kl"] = self.sums["anchor_kl"] / n
+        if self.shield_coef > 0:
+            out["shield"] = self.sums["shield"] / n
+        return out
+
+
+def shield_loss(log_p: torch.Tensor, vetoed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean over rows of -log(1 - P(vetoed)), and the mean vetoed probability itself (for the log).
+
+    ``log_p`` ``[B, 40]`` log-probabilities, ``vetoed`` bool ``[B, 40]``. Computed as
+    -log(sum of allowed probabilities) by logsumexp, so it stays finite while the allowed mass is tiny. A row
+    whose every move is vetoed has nothing to teach and counts zero (the masks never do this: standing
+    still stays allowed, docs/evaluation.md).
+    """
+    allowed = log_p.masked_fill(vetoed, float("-inf"))
+    log_allowed = torch.logsumexp(allowed, dim=-1)
+    some = (~vetoed).any(dim=-1)
+    per_row = torch.where(some, -log_allowed, torch.zeros_like(log_allowed))
+    mass = (log_p.exp() * vetoed).sum(dim=-1)
+    return per_row.mean(), mass.detach().mean()
 
 
 class FormationPPO(PPO):
@@ -67,16 +127,22 @@ class FormationPPO(PPO):
             # loss on raw values / std^2 == loss on the normalised head
             self.value_loss_coef = self.base_value_loss_coef / (std * std)
 
-    def set_anchor(self, reference: nn.Module, coef: float) -> None:
-        """Add ``coef`` x KL(reference || actor) to every minibatch loss (see :class:`ReferenceKL`)."""
-        if self.symmetry is not None and not isinstance(self.symmetry, ReferenceKL):
-            raise ValueError("the KL anchor uses rsl-rl's symmetry loss slot: it cannot run with symmetry_cfg")
-        self.symmetry = ReferenceKL(reference, coef)  # type: ignore[assignment]
+    def set_aux_loss(self, reference: nn.Module | None = None, anchor_coef: float = 0.0,
+                     shield_coef: float = 0.0) -> None:
+        """Add the KL anchor and/or the shield loss to every minibatch loss (see :class:`ActorAuxLoss`)."""
+        if self.symmetry is not None and not isinstance(self.symmetry, ActorAuxLoss):
+            raise ValueError("the KL anchor and the shield loss use rsl-rl's symmetry loss slot: they cannot run "
+                             "with symmetry_cfg")
+        self.symmetry = ActorAuxLoss(reference, anchor_coef, shield_coef)  # type: ignore[assignment]
 
     def update(self) -> dict[str, float]:
+        aux = self.symmetry if isinstance(self.symmetry, ActorAuxLoss) else None
+        if aux is not None:
+            aux.reset_stats()
         losses = super().update()
-        if isinstance(self.symmetry, ReferenceKL):
-            losses["anchor_kl"] = losses.pop("symmetry")
+        if aux is not None:
+            losses.pop("symmetry")
+            losses.update(aux.mean_stats())
         bad = [k for k, v in losses.items() if not math.isfinite(v)]
         if bad:
             raise NonFiniteLossError(

@@ -6,7 +6,9 @@ done flag; the centralised critic sees the world's global ``state`` plus a one-h
 index per row (see models.py on the action width). With ``frame="goal"`` the stored index is the
 policy's local one and is mapped to the world index here. With action masks (``edge``, ``shield``: a
 method such as ours_shield) every observation also carries ``unavailable`` (bool ``[B*N, 40]``, the
-policy's local action order), MAPPO's available actions, which the actor applies to its logits.
+policy's local action order), MAPPO's available actions, which the actor applies to its logits. With
+``advise`` (``train.shield_loss``) another method's masks go into ``vetoed`` instead, in the same order:
+the actor does not apply them, the shield loss reads them (formation.policies.ppo.ActorAuxLoss).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ class RslFormationEnv(VecEnv):
     def __init__(
         self, env: Any, reward_scale: float = 1.0, seed: int | None = None, frame: str = "world",
         edge: EdgeMask | None = None, shield: CollisionShield | None = None,
+        advise: tuple[EdgeMask | None, CollisionShield | None] | None = None,
     ) -> None:
         self.env = env
         self.num_worlds = int(env.num_envs)
@@ -40,6 +43,7 @@ class RslFormationEnv(VecEnv):
         self.reward_scale = float(reward_scale)
         self.frame = frame
         self.edge, self.shield = edge, shield
+        self.advise = advise
         self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
         self._agent_id = torch.eye(self.num_agents, device=self.device).repeat(self.num_worlds, 1)
         obs, _ = env.reset(seed=seed)
@@ -55,9 +59,15 @@ class RslFormationEnv(VecEnv):
         count = obs["entity_count"].reshape(b * n).long().clone()
         state = obs["state"].float().repeat_interleave(n, dim=0)
         groups = {"own": own, "entities": ent, "entity_count": count, "state": state, "agent_id": self._agent_id}
-        world_bad = unavailable_moves(ent, obs["entity_kind"].reshape(b * n, -1), self.edge, self.shield)
+        kind = obs["entity_kind"].reshape(b * n, -1)
+        q = goal_octant(own) if self.frame == "goal" else None
+        world_bad = unavailable_moves(ent, kind, self.edge, self.shield)
         if world_bad is not None:
-            groups["unavailable"] = to_local_mask(world_bad, goal_octant(own) if self.frame == "goal" else None)
+            groups["unavailable"] = to_local_mask(world_bad, q)
+        if self.advise is not None:
+            vetoed = unavailable_moves(ent, kind, *self.advise)
+            if vetoed is not None:
+                groups["vetoed"] = to_local_mask(vetoed, q)
         return TensorDict(groups, batch_size=[b * n], device=self.device)
 
     def get_observations(self) -> TensorDict:
