@@ -225,3 +225,27 @@ def test_a_distilled_checkpoint_is_fine_tuned_not_resumed(tmp_path: Path) -> Non
         cfg = compose("config", overrides=["mode=train", "method=ours", f"train.resume={shipped}"])
     with pytest.raises(ConfigError, match="no optimiser state.*train.init_from"):
         train(cfg)
+
+
+def test_shipped_mappo_fine_tune_of_the_distilled_policy() -> None:
+    """method=ours_distill_ft: the distilled weights after 200 MAPPO iterations (docs/training.md, Session 16);
+    its checkpoint carries the command that made it, unmasked it is not the distilled policy, and on the same
+    rows it picks a move the shield allows about as often."""
+    env_cfg = load_env_config("dense")
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        ft = make_method(compose("config", overrides=["method=ours_distill_ft"]), env_cfg)
+        start = make_method(compose("config", overrides=["method=ours_distill"]), env_cfg)
+    assert ft.edge_mask is None and ft.shield is None and ft.checkpoint.endswith("ours_distill_ft.pt")
+    ckpt = load_checkpoint(Path(CONF).parent / ft.checkpoint)
+    assert ckpt["iteration"] == 200 and ckpt["shield_loss"] == 1.0 and ckpt["anchor_kl"] == 0.5
+    assert "train.init_from=formation/policies/shipped/ours_distill.pt" in ckpt["command"]
+    assert "optimizer_state_dict" not in ckpt  # shipped for use and for init_from, not for resume
+    teacher, env = _teacher()
+    data, _ = collect_round(env, teacher, LearnedPolicy(teacher.actor), steps=150, beta=1.0, keep=0.0,
+                            gen=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        picks = [p.actor.logits(data["own"], data["entities"], data["entity_count"]).argmax(-1, keepdim=True)
+                 for p in (ft, start)]
+    assert not torch.equal(picks[0], picks[1])
+    safe = [float((data["target"].gather(1, a) > 0).float().mean()) for a in picks]
+    assert safe[0] > 0.7 and abs(safe[0] - safe[1]) < 0.1, safe
