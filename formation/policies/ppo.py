@@ -100,8 +100,8 @@ def shield_loss(log_p: torch.Tensor, vetoed: torch.Tensor) -> tuple[torch.Tensor
 
     ``log_p`` ``[B, 40]`` log-probabilities, ``vetoed`` bool ``[B, 40]``. Computed as
     -log(sum of allowed probabilities) by logsumexp, so it stays finite while the allowed mass is tiny. A row
-    whose every move is vetoed has nothing to teach and counts zero (the masks never do this: standing
-    still stays allowed, docs/evaluation.md).
+    whose every move is vetoed has nothing to teach and counts zero (the masks never leave a row empty: where
+    every move is unsafe, the shield keeps those of largest clearance).
     """
     allowed = log_p.masked_fill(vetoed, float("-inf"))
     log_allowed = torch.logsumexp(allowed, dim=-1)
