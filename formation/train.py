@@ -606,18 +606,24 @@ def train(cfg: DictConfig) -> Path:
     return path
 
 
-def _check_anchor(tc: Any, ckpt: dict | None, resume: str | None, init: dict | None,
-                  spec: dict[str, Any]) -> tuple[float, dict[str, torch.Tensor] | None]:
-    """The KL anchor's coefficient and, when it names one, the reference actor's weights; every check in one
-    line, before the env is built. The reference is then the checkpoint's own on a resume, else
-    train.anchor_checkpoint's, else init_from's actor as loaded (:func:`_anchor`)."""
-    raw = _get(tc, "anchor_kl", 0.0)
+def _coefficient(tc: Any, key: str, zero_means: str) -> float:
+    """train.<key> as a number >= 0, or a one-line error naming the bad value."""
+    raw = _get(tc, key, 0.0)
     try:
         coef = float(raw)
     except (TypeError, ValueError):
         coef = math.nan
     if not (math.isfinite(coef) and coef >= 0):
-        raise ConfigError(f"train.anchor_kl={raw}: must be a number >= 0 (0 = no anchor)")
+        raise ConfigError(f"train.{key}={raw}: must be a number >= 0 (0 = {zero_means})")
+    return coef
+
+
+def _check_anchor(tc: Any, ckpt: dict | None, resume: str | None, init: dict | None,
+                  spec: dict[str, Any]) -> tuple[float, dict[str, torch.Tensor] | None]:
+    """The KL anchor's coefficient and, when it names one, the reference actor's weights; every check in one
+    line, before the env is built. The reference is then the checkpoint's own on a resume, else
+    train.anchor_checkpoint's, else init_from's actor as loaded (:func:`_anchor`)."""
+    coef = _coefficient(tc, "anchor_kl", "no anchor")
     saved = float(ckpt.get("anchor_kl", 0.0)) if ckpt is not None else None
     if saved is not None and saved != coef:
         raise ConfigError(f"checkpoint {resume} was trained with train.anchor_kl={saved:g}, the config gives "
@@ -642,13 +648,7 @@ def _check_shield_loss(cfg: DictConfig, tc: Any, ckpt: dict | None, resume: str 
                        env_cfg: Any) -> tuple[float, tuple[Any, Any] | None, str | None]:
     """train.shield_loss's coefficient, the masks of train.shield_loss_from that define the vetoed moves, and
     that method's name; every check in one line, before the env is built (a resume must give the same)."""
-    raw = _get(tc, "shield_loss", 0.0)
-    try:
-        coef = float(raw)
-    except (TypeError, ValueError):
-        coef = math.nan
-    if not (math.isfinite(coef) and coef >= 0):
-        raise ConfigError(f"train.shield_loss={raw}: must be a number >= 0 (0 = off)")
+    coef = _coefficient(tc, "shield_loss", "off")
     source = str(_get(tc, "shield_loss_from", "ours_distill_shield"))
     if ckpt is not None:
         saved, saved_from = float(ckpt.get("shield_loss", 0.0)), ckpt.get("shield_loss_from")
