@@ -197,9 +197,10 @@ def _positive(value: Any, key: str, unit: str) -> float | None:
     """None (off) or a finite number > 0; anything else is a one-line ValueError naming ``key``."""
     if value is None:
         return None
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{key}={value!r}: must be {unit} (or null: off)")
-    return float(value)
+    what = f"{unit} (or null: off)"
+    if not (math.isfinite(checked := _real(value, key, what)) and checked > 0):
+        raise ValueError(f"{key}={value!r}: must be {what}")
+    return checked
 
 
 class TerminalApproach:

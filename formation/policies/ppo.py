@@ -86,13 +86,10 @@ class ActorAuxLoss:
         return loss
 
     def mean_stats(self) -> dict[str, float]:
-        n = max(self.count, 1)
-        out = {"vetoed_mass": self.sums["vetoed_mass"] / n} if self.shield_coef > 0 else {}
-        if self.reference is not None:
-            out["anchor_kl"] = self.sums["anchor_kl"] / n
-        if self.shield_coef > 0:
-            out["shield"] = self.sums["shield"] / n
-        return out
+        """The terms in use, averaged over the update's minibatches (logged as ``Loss/<name>``)."""
+        used = (["anchor_kl"] if self.reference is not None else []) + (
+            ["shield", "vetoed_mass"] if self.shield_coef > 0 else [])
+        return {k: self.sums[k] / max(self.count, 1) for k in used}
 
 
 def shield_loss(log_p: torch.Tensor, vetoed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
