@@ -396,7 +396,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         widen = spec["approach_features"] and not init.get("network", {}).get("approach_features", False)
         check_network(init, {**spec, "approach_features": False} if widen else spec, init_from)
     anchor_kl, anchor_state = _check_anchor(tc, ckpt, resume, init, spec)
-    shield_coef, advise, shield_from = _check_shield_loss(cfg, tc, ckpt, resume, method, env_cfg)
+    shield_coef, advise, shield_from, shield_cfg = _check_shield_loss(cfg, tc, ckpt, resume, env_cfg)
 
     out_dir = _out_dir(cfg, tc, resume)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -416,6 +416,8 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         curriculum.load_state_dict(ckpt["curriculum"])
     curriculum.start(env)
     edge, shield = masks_for_method(method, env_cfg)  # ours_shield: trained with its masks (available actions)
+    if advise is not None and _mask_settings(method) == _mask_settings(shield_cfg):
+        advise = (edge, shield)  # a masked method's shield loss learning its own masks: the same objects, made once
     vec = RslFormationEnv(
         env, reward_scale=float(tc["reward_scale"]), seed=episode_seed, frame=str(net.get("frame", "world")),
         edge=edge, shield=shield, advise=advise,
@@ -644,10 +646,19 @@ def _check_anchor(tc: Any, ckpt: dict | None, resume: str | None, init: dict | N
     return coef, None
 
 
-def _check_shield_loss(cfg: DictConfig, tc: Any, ckpt: dict | None, resume: str | None, method: dict,
-                       env_cfg: Any) -> tuple[float, tuple[Any, Any] | None, str | None]:
-    """train.shield_loss's coefficient, the masks of train.shield_loss_from that define the vetoed moves, and
-    that method's name; every check in one line, before the env is built (a resume must give the same)."""
+MASK_SETTINGS = ("edge_mask", "edge_margin", "shield", "shield_horizon", "shield_margin", "shield_moving_horizon",
+                 "shield_moving_min_speed")
+
+
+def _mask_settings(method: dict) -> tuple:
+    return tuple(method.get(k) for k in MASK_SETTINGS)
+
+
+def _check_shield_loss(cfg: DictConfig, tc: Any, ckpt: dict | None, resume: str | None,
+                       env_cfg: Any) -> tuple[float, tuple[Any, Any] | None, str | None, dict]:
+    """train.shield_loss's coefficient, the masks of train.shield_loss_from that define the vetoed moves, that
+    method's name and config; every check in one line, before the env is built (a resume must give the same).
+    A method with masks of its own acts behind them, and the term then teaches its logits before the masks."""
     coef = _coefficient(tc, "shield_loss", "off")
     source = str(_get(tc, "shield_loss_from", "ours_distill_shield"))
     if ckpt is not None:
@@ -658,11 +669,7 @@ def _check_shield_loss(cfg: DictConfig, tc: Any, ckpt: dict | None, resume: str 
                               f"train.shield_loss={coef:g}" + (f" train.shield_loss_from={source}" if coef > 0 else "")
                               + f": pass {was} to resume it")
     if coef == 0:
-        return 0.0, None, None
-    if method.get("edge_mask") or method.get("shield"):
-        raise ConfigError(f"train.shield_loss={coef:g} teaches an unmasked policy to leave the vetoed moves, but "
-                          f"method {method.get('name')} applies its masks inside PPO (a masked move gets no "
-                          "gradient): use it with method=ours or method=mappo")
+        return 0.0, None, None, {}
     masks_cfg = scenario_params(_plain(compose_with(cfg, "method", source, "train.shield_loss_from").method),
                                 str(cfg.scenario.name))
     try:
@@ -672,7 +679,7 @@ def _check_shield_loss(cfg: DictConfig, tc: Any, ckpt: dict | None, resume: str 
     if edge is None and shield is None:
         raise ConfigError(f"train.shield_loss_from={source}: that method has no action masks (edge_mask, shield) "
                           "to learn from; name one that has, e.g. ours_shield or ours_distill_shield")
-    return coef, (edge, shield), source
+    return coef, (edge, shield), source, masks_cfg
 
 
 def _anchor(st: dict[str, Any]) -> tuple[float, dict[str, torch.Tensor] | None]:

@@ -206,11 +206,26 @@ def test_shield_loss_teaches_the_unmasked_actor_to_leave_vetoed_moves(tmp_path: 
         train(_cfg(tmp_path / "bad", "train.shield_loss=1", "train.shield_loss_from=ours_shield_x"))
     with pytest.raises(ConfigError, match="train.shield_loss_from=orca_f: that method has no action masks"):
         train(_cfg(tmp_path / "bad", "train.shield_loss=1", "train.shield_loss_from=orca_f"))
-    with pytest.raises(ConfigError, match="method ours_shield applies its masks inside PPO"):
-        train(_cfg(tmp_path / "bad", "train.shield_loss=1", method="ours_shield"))
     with pytest.raises(ConfigError, match="train.shield_loss=-2"):
         train(_cfg(tmp_path / "bad", "train.shield_loss=-2"))
     assert not (tmp_path / "bad").exists()
+
+
+def test_shield_loss_behind_the_masks_teaches_the_logits_before_them(tmp_path: Path) -> None:
+    """A masked method (PPO's available actions) with the shield loss of its own masks: the policy acts behind
+    them, and the term pushes down the probability that the logits before the masks put on the masked moves
+    (which PPO's loss cannot reach), so that the policy can later run without them."""
+    world = ["train.curriculum.stages=[[4,2]]", "train.curriculum.threshold=0.0", "train.iterations=3",
+             "train.ppo.learning_rate=3e-3", "train.shield_loss_from=ours_shield"]
+    for name, coef in (("free", "1e-9"), ("held", "20")):
+        torch.manual_seed(0)
+        train(_cfg(tmp_path / name, *world, f"train.shield_loss={coef}", method="ours_shield"))
+    free, held = _metrics(tmp_path / "free"), _metrics(tmp_path / "held")
+    assert free[0]["Loss/vetoed_mass"] > 0.005, free[0]  # before the masks, the start puts mass on masked moves
+    assert held[-1]["Loss/vetoed_mass"] < 0.5 * free[-1]["Loss/vetoed_mass"], (held[-1], free[-1])
+    assert held[-1]["Loss/shield"] < held[0]["Loss/shield"]
+    saved = load_checkpoint(tmp_path / "held" / "last.pt")
+    assert saved["method"] == "ours_shield" and saved["shield_loss_from"] == "ours_shield"
 
 
 def test_keep_every_writes_snapshots_to_validate_along_the_run(tmp_path: Path) -> None:

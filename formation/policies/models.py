@@ -235,6 +235,7 @@ class EntityActor(MLPModel):
             approach_features=approach_features,
         )
         self.bf16 = bf16
+        self.raw_logits: torch.Tensor | None = None  # see masked_logits
 
     # -- observation handling ---------------------------------------------------------------
     def _get_obs_dim(
@@ -285,8 +286,11 @@ class EntityActor(MLPModel):
         return self.distribution.deterministic_output(logits)
 
     def masked_logits(self, obs: TensorDict) -> torch.Tensor:
-        """The 40 logits of each row, unavailable actions (if the observation marks them) at MASKED_LOGIT."""
+        """The 40 logits of each row, unavailable actions (if the observation marks them) at MASKED_LOGIT.
+        The logits before the mask stay in ``raw_logits`` (the last call's, with their graph): the shield loss of
+        a policy trained behind its masks reads them (formation.policies.ppo.ActorAuxLoss)."""
         logits = self.mlp(self.get_latent(obs))
+        self.raw_logits = logits
         if "unavailable" in obs.keys():
             logits = logits.masked_fill(obs["unavailable"], MASKED_LOGIT)
         return logits

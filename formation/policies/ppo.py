@@ -34,7 +34,10 @@ class ActorAuxLoss:
       P(vetoed) is the probability the actor puts on the moves a method's masks would remove (the
       observation's ``vetoed`` group, which the actor does not apply). The policy acts unmasked, as at run
       time, and PPO's reward stays the paper's; the term only teaches it to leave the vetoed moves, which the
-      masked logits of ``method=ours_shield`` training cannot (a masked logit gets no gradient).
+      masked logits of ``method=ours_shield`` training cannot (a masked logit gets no gradient). With such a
+      masked method the policy acts behind its masks and the term reads the logits before them
+      (``EntityActor.raw_logits``): PPO trains the masked policy, and the term teaches the unmasked one to leave
+      the vetoed moves, whose logits PPO's loss does not reach.
     """
 
     use_mirror_loss = True
@@ -78,7 +81,10 @@ class ActorAuxLoss:
             if "vetoed" not in obs.keys():
                 raise ValueError("the shield loss needs the observation's 'vetoed' moves (RslFormationEnv(advise=...))")
             vetoed = obs["vetoed"][:original_batch_size]
-            shield, mass = shield_loss(new, vetoed)
+            log_p = new
+            if "unavailable" in obs.keys():  # trained behind masks: the vetoes are learned by the unmasked logits
+                log_p = torch.log_softmax(actor.raw_logits[:original_batch_size].float(), dim=-1)  # type: ignore[union-attr]
+            shield, mass = shield_loss(log_p, vetoed)
             loss = loss + self.shield_coef * shield
             self.sums["shield"] += float(shield.detach())
             self.sums["vetoed_mass"] += float(mass)

@@ -8,7 +8,8 @@ policy's local one and is mapped to the world index here. With action masks (``e
 method such as ours_shield) every observation also carries ``unavailable`` (bool ``[B*N, 40]``, the
 policy's local action order), MAPPO's available actions, which the actor applies to its logits. With
 ``advise`` (``train.shield_loss``) another method's masks go into ``vetoed`` instead, in the same order:
-the actor does not apply them, the shield loss reads them (formation.policies.ppo.ActorAuxLoss).
+the actor does not apply them, the shield loss reads them (formation.policies.ppo.ActorAuxLoss); a masked
+method may be advised by its own masks (the same objects), and then both groups hold the same moves.
 """
 
 from __future__ import annotations
@@ -65,7 +66,8 @@ class RslFormationEnv(VecEnv):
         if world_bad is not None:
             groups["unavailable"] = to_local_mask(world_bad, q)
         if self.advise is not None:
-            vetoed = unavailable_moves(ent, kind, *self.advise)
+            same = self.advise[0] is self.edge and self.advise[1] is self.shield  # its own masks: computed once
+            vetoed = world_bad if same else unavailable_moves(ent, kind, *self.advise)
             if vetoed is not None:
                 groups["vetoed"] = to_local_mask(vetoed, q)
         return TensorDict(groups, batch_size=[b * n], device=self.device)
