@@ -656,3 +656,20 @@ def test_adapter_advises_vetoed_moves_without_applying_them() -> None:
     assert want.any() and torch.equal(rows["vetoed"], want)
     assert "unavailable" not in rows.keys()  # the actor applies only "unavailable": it acts unmasked
     assert "vetoed" not in RslFormationEnv(make_env("dense", num_envs=2, seed=3), seed=3).get_observations().keys()
+
+
+def test_masked_logits_keep_the_logits_before_the_mask_and_copies_drop_them() -> None:
+    """The shield loss of a masked method reads ``raw_logits`` (the logits before the mask); a deepcopy (the KL
+    anchor's reference) must work after a forward pass with gradients and must not carry its graph."""
+    import copy
+
+    actor = build_actor(SPEC)
+    obs = dummy_obs(3, 6, rows=4)
+    unavailable = torch.zeros(4, 40, dtype=torch.bool)
+    unavailable[:, :5] = True
+    obs["unavailable"] = unavailable
+    masked = actor.masked_logits(obs)
+    assert torch.equal(actor.raw_logits[:, 5:], masked[:, 5:]) and (masked[:, :5] < -1e8).all()
+    assert (actor.raw_logits[:, :5] > -1e8).all() and actor.raw_logits.requires_grad
+    clone = copy.deepcopy(actor)
+    assert clone.raw_logits is None and actor.raw_logits is not None

@@ -18,7 +18,9 @@ anchor_kl: 0.0            # > 0: PPO's loss gains this x KL(anchor || actor), ke
 anchor_checkpoint: null   # the anchor policy's weights; null = train.init_from's (a resume keeps its own;
                           # refused with anchor_kl=0, where it would be ignored)
 shield_loss: 0.0          # > 0: PPO's loss gains this x -log(1 - P(moves shield_loss_from's masks veto)); the policy
-                          # acts unmasked and learns to leave those moves (docs/training.md, Session 16)
+                          # acts unmasked and learns to leave those moves (docs/training.md, Session 16); a method
+                          # with masks (ours_shield) acts behind them and the term reads its logits before them
+                          # (Session 18)
 shield_loss_from: ours_distill_shield   # conf/method/<name> whose edge mask and shield define the vetoed moves
 out_dir: null             # null = the Hydra run folder
 progress: true            # tqdm bar (false: one summary line every log_every iterations)

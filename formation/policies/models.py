@@ -237,6 +237,10 @@ class EntityActor(MLPModel):
         self.bf16 = bf16
         self.raw_logits: torch.Tensor | None = None  # see masked_logits
 
+    def __getstate__(self) -> dict:
+        # copies (the KL anchor's reference is a deepcopy) leave out the last logits, which may carry a graph
+        return {**self.__dict__, "raw_logits": None}
+
     # -- observation handling ---------------------------------------------------------------
     def _get_obs_dim(
         self, obs: TensorDict, obs_groups: dict[str, list[str]], obs_set: str
