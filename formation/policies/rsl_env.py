@@ -45,6 +45,8 @@ class RslFormationEnv(VecEnv):
         self.frame = frame
         self.edge, self.shield = edge, shield
         self.advise = advise
+        # advised by its own masks (the same objects): the vetoed moves are the unavailable ones, computed once
+        self._advise_is_own = advise is not None and advise[0] is edge and advise[1] is shield
         self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
         self._agent_id = torch.eye(self.num_agents, device=self.device).repeat(self.num_worlds, 1)
         obs, _ = env.reset(seed=seed)
@@ -66,8 +68,7 @@ class RslFormationEnv(VecEnv):
         if world_bad is not None:
             groups["unavailable"] = to_local_mask(world_bad, q)
         if self.advise is not None:
-            same = self.advise[0] is self.edge and self.advise[1] is self.shield  # its own masks: computed once
-            vetoed = world_bad if same else unavailable_moves(ent, kind, *self.advise)
+            vetoed = world_bad if self._advise_is_own else unavailable_moves(ent, kind, *self.advise)
             if vetoed is not None:
                 groups["vetoed"] = to_local_mask(vetoed, q)
         return TensorDict(groups, batch_size=[b * n], device=self.device)
