@@ -36,12 +36,13 @@ from typing import Any
 import pandas as pd
 
 SCENARIO_ORDER = ("empty", "sparse", "medium", "dense", "extreme", "arena")
-METHOD_ORDER = ("ours", "ours_edge", "ours_shield", "ours_distill", "ours_distill_ft", "ours_distill_shield", "mappo",
-                "mappo_shield", "orca_f", "apf_f", "straight")
+METHOD_ORDER = ("ours", "ours_edge", "ours_shield", "ours_distill", "ours_distill_ft", "ours_distill_shield",
+                "ours_fast", "mappo", "mappo_shield", "orca_f", "apf_f", "straight")
 METHOD_LABELS = {"ours": "ours (LSTM)", "ours_edge": "ours + edge mask", "ours_shield": "ours + edge mask + shield",
                  "ours_distill": "ours, shield distilled",
                  "ours_distill_ft": "ours distilled, MAPPO fine-tune",
                  "ours_distill_shield": "ours distilled + edge mask + shield + terminal",
+                 "ours_fast": "ours, fast pipeline (masked MAPPO, distilled)",
                  "mappo": "MAPPO (no LSTM)", "mappo_shield": "MAPPO + edge mask + shield",
                  "orca_f": "ORCA-F", "apf_f": "APF-F",
                  "straight": "straight"}

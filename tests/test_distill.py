@@ -249,3 +249,30 @@ def test_shipped_mappo_fine_tune_of_the_distilled_policy() -> None:
     assert not torch.equal(picks[0], picks[1])
     safe = [float((data["target"].gather(1, a) > 0).float().mean()) for a in picks]
     assert safe[0] > 0.7 and abs(safe[0] - safe[1]) < 0.1, safe
+
+
+def test_shipped_fast_pipeline_policy() -> None:
+    """method=ours_fast: masked MAPPO from scratch (35 min), then its own weights distilled out from behind the
+    masks (docs/training.md, Session 19). Its checkpoint names both stages, it runs unmasked on ours' network,
+    and where ours_shield's masks overrule the shipped ours (whose pick there is vetoed by definition), it
+    mostly picks a move the masks allow."""
+    env_cfg = load_env_config("dense")
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        fast = make_method(compose("config", overrides=["method=ours_fast"]), env_cfg)
+        ours = make_method(compose("config", overrides=["method=ours"]), env_cfg)
+    assert fast.edge_mask is None and fast.shield is None and fast.checkpoint.endswith("ours_fast.pt")
+    ckpt = load_checkpoint(Path(CONF).parent / fast.checkpoint)
+    shapes = [{k: v.shape for k, v in p.actor.state_dict().items()} for p in (fast, ours)]
+    assert shapes[0] == shapes[1]
+    assert "mode=train method=ours_shield train.max_minutes=35" in ckpt["command"] and ckpt["iteration"] == 246
+    assert ckpt["distill"]["round"] == 30 and ckpt["distill"]["teacher"] == "ours_shield"
+    assert ckpt["distill"]["teacher_checkpoint"] == "outputs/train/s18_ctl_ours/last.pt"
+    assert "optimizer_state_dict" not in ckpt
+    teacher, env = _teacher()
+    data, _ = collect_round(env, teacher, LearnedPolicy(teacher.actor), steps=150, beta=1.0, keep=0.0,
+                            gen=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        picks = [p.actor.logits(data["own"], data["entities"], data["entity_count"]).argmax(-1, keepdim=True)
+                 for p in (fast, ours)]
+    safe = [float((data["target"].gather(1, a) > 0).float().mean()) for a in picks]
+    assert safe[1] == 0.0 and safe[0] > 0.75, safe  # 0.88 of 310 rows when shipped

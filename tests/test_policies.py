@@ -596,7 +596,7 @@ def test_shielded_policy_picks_a_safe_move_whenever_there_is_one() -> None:
 
 
 @pytest.mark.parametrize("method", ["ours", "ours_edge", "ours_shield", "ours_distill", "ours_distill_ft",
-                                    "ours_distill_shield", "mappo", "mappo_shield"])
+                                    "ours_distill_shield", "ours_fast", "mappo", "mappo_shield"])
 def test_shipped_policy_finishes_every_empty_world_episode(method: str) -> None:
     """The easy case a user tries first: with no obstacle, every shipped learned policy brings the formation to
     its goal in all of 100 episodes (a policy distilled on crowded worlds only once dithered at the goal)."""
