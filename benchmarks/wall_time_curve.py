@@ -3,9 +3,13 @@
 The answer to "how long must I train": each checkpoint carries its iteration, world steps and wall clock
 (accumulated over resumes), so evaluating the stage_*.pt / snap/*.pt files of one lineage on the same episodes
 gives the success a user would have had by stopping there. Never use the evaluation seed (0) for this.
+A distilled checkpoint (mode=distill) counts its teacher's training clock plus its distillation's, which is
+the whole cost when the student started from the teacher's weights (method=ours_fast); a student started from
+another distilled file leaves that file's distillation out.
 
     python benchmarks/wall_time_curve.py CKPT [CKPT ...] --out docs/results/dense_vs_wall_time.png \\
-        [--scenario dense] [--seed 1000] [--episodes 300] [--edge] [--shield] [--reference orca_f]
+        [--scenario dense] [--seed 1000] [--episodes 300] [--edge] [--shield] [--reference orca_f] \\
+        [--compare docs/results/dense_vs_wall_time.csv --compare-label "ours, the paper's recipe"]
 
 ``--edge`` adds each checkpoint with ours_edge's mask, ``--shield`` with ours_shield's two masks (settings
 from conf/method/ours_edge.yaml and ours_shield.yaml, or --edge-margin).
@@ -34,6 +38,17 @@ from formation.policies.learned import LearnedPolicy, load_learned_policy, masks
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
 
+def training_clock(ckpt: dict) -> dict:
+    """Iteration, world steps and minutes of training a checkpoint carries; for a distilled one also its round,
+    and its minutes are the teacher's training run (the top-level clock) plus the distillation's."""
+    clock = {"iteration": int(ckpt["iteration"]), "world_steps": int(ckpt.get("world_steps", 0)),
+             "minutes": float(ckpt["wall_time_s"]) / 60}
+    if "distill" in ckpt:
+        clock["round"] = int(ckpt["distill"]["round"])
+        clock["minutes"] += float(ckpt["distill"]["elapsed_minutes"])
+    return clock
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoints", type=Path, nargs="+")
@@ -46,10 +61,22 @@ def main() -> None:
     ap.add_argument("--edge-margin", type=float, default=None,
                     help="the edge mask's margin, m (default: conf/method/ours_edge.yaml's edge_margin)")
     ap.add_argument("--reference", default=None, help="a baseline (e.g. orca_f) drawn as a line")
+    ap.add_argument("--compare", type=Path, default=None,
+                    help="a CSV this script wrote for another lineage: its curves drawn beside, not re-evaluated")
+    ap.add_argument("--compare-label", default=None, help="its name in the legend (default: its method column)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     if args.seed == 0:
         ap.error("--seed 0 is the evaluation seed: choose checkpoints on validation seeds (>= 1000)")
+    compare = None
+    if args.compare is not None:
+        try:
+            compare = pd.read_csv(args.compare)
+        except (OSError, pd.errors.ParserError) as err:
+            ap.error(f"--compare {args.compare}: {err}")
+        missing = {"minutes", "mask", "success", "ci_low", "ci_high", "method"} - set(compare.columns)
+        if missing:
+            ap.error(f"--compare {args.compare}: not a CSV of this script (no column {', '.join(sorted(missing))})")
     torch.set_num_threads(args.threads)
     env_cfg = load_env_config(args.scenario)
 
@@ -68,8 +95,7 @@ def main() -> None:
         if "wall_time_s" not in ckpt:
             print(f"{path}: no wall clock in this checkpoint (written before it was recorded): skipped")
             continue
-        meta = {"checkpoint": str(path), "iteration": int(ckpt["iteration"]),
-                "world_steps": int(ckpt.get("world_steps", 0)), "minutes": float(ckpt["wall_time_s"]) / 60}
+        meta = {"checkpoint": str(path)} | training_clock(ckpt)
         plain = load_learned_policy(path)
         meta["method"] = plain.name
         for mask, masks in variants.items():
@@ -90,19 +116,23 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out.with_suffix(".csv"), index=False)
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
-    name = " / ".join(dict.fromkeys(table["method"]))
-    labels = {"plain": (name, "C0"), "edge": (f"{name} + edge mask", "C1"),
-              "shield": (f"{name} + edge mask + shield", "C3")}
-    for mask, (label, color) in labels.items():
-        t = table[table["mask"] == mask]
-        if len(t):
-            y = 100 * t["success"]
-            err = [y - 100 * t["ci_low"], 100 * t["ci_high"] - y]
-            ax.errorbar(t["minutes"], y, yerr=err, marker="o", capsize=3, color=color, label=label)
+    curves = [(table, " / ".join(dict.fromkeys(table["method"])), ("C0", "C1", "C3"), "-")]
+    if compare is not None:
+        label = args.compare_label or " / ".join(dict.fromkeys(compare["method"].astype(str)))
+        curves.append((compare.sort_values("minutes"), label, ("C7", "C5", "C4"), "--"))
+    for data, name, colors, ls in curves:
+        labels = {"plain": (name, colors[0]), "edge": (f"{name} + edge mask", colors[1]),
+                  "shield": (f"{name} + edge mask + shield", colors[2])}
+        for mask, (label, color) in labels.items():
+            t = data[data["mask"] == mask]
+            if len(t):
+                y = 100 * t["success"]
+                err = [y - 100 * t["ci_low"], 100 * t["ci_high"] - y]
+                ax.errorbar(t["minutes"], y, yerr=err, marker="o", capsize=3, color=color, ls=ls, label=label)
     if ref is not None:
         ax.axhline(100 * ref["success"], color="C2", ls="--", label=f"{args.reference} (not trained)")
     ax.axvline(60, color="grey", ls=":", lw=1)
-    ax.set_xlabel("training wall time (min, the checkpoints' own clock)")
+    ax.set_xlabel("training wall time (min, the checkpoints' own clock; distillation included)")
     ax.set_ylabel(f"{args.scenario} success (%)")
     ax.set_title(f"{args.scenario}, validation seed {args.seed}, {args.episodes} episodes, greedy (95 % Wilson)")
     ax.set_ylim(0, 100)
