@@ -61,8 +61,10 @@ def main() -> None:
     ap.add_argument("--edge-margin", type=float, default=None,
                     help="the edge mask's margin, m (default: conf/method/ours_edge.yaml's edge_margin)")
     ap.add_argument("--reference", default=None, help="a baseline (e.g. orca_f) drawn as a line")
+    ap.add_argument("--label", default=None, help="these checkpoints' name in the legend (default: their methods)")
     ap.add_argument("--compare", type=Path, default=None,
-                    help="a CSV this script wrote for another lineage: its curves drawn beside, not re-evaluated")
+                    help="a CSV this script wrote for another lineage: its curves for the masks evaluated here "
+                         "drawn beside, not re-evaluated")
     ap.add_argument("--compare-label", default=None, help="its name in the legend (default: its method column)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
@@ -116,10 +118,11 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out.with_suffix(".csv"), index=False)
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
-    curves = [(table, " / ".join(dict.fromkeys(table["method"])), ("C0", "C1", "C3"), "-")]
+    curves = [(table, args.label or " / ".join(dict.fromkeys(table["method"])), ("C0", "C1", "C3"), "-")]
     if compare is not None:
         label = args.compare_label or " / ".join(dict.fromkeys(compare["method"].astype(str)))
-        curves.append((compare.sort_values("minutes"), label, ("C7", "C5", "C4"), "--"))
+        like = compare[compare["mask"].isin(list(variants))]  # like with like: the masks evaluated here
+        curves.append((like.sort_values("minutes"), label, ("C7", "C5", "C4"), "--"))
     for data, name, colors, ls in curves:
         labels = {"plain": (name, colors[0]), "edge": (f"{name} + edge mask", colors[1]),
                   "shield": (f"{name} + edge mask + shield", colors[2])}

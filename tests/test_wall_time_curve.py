@@ -41,7 +41,8 @@ def test_a_short_curve_beside_an_earlier_one(tmp_path: Path, monkeypatch: pytest
                    "mask": "plain", "success": 0.5, "ci_low": 0.4, "ci_high": 0.6}]).to_csv(earlier, index=False)
     out = tmp_path / "curve.png"
     monkeypatch.setattr(sys, "argv", ["wall_time_curve.py", str(SHIPPED / "ours_fast.pt"), "--out", str(out),
-                                      "--episodes", "3", "--compare", str(earlier), "--compare-label", "recipe"])
+                                      "--episodes", "3", "--compare", str(earlier), "--compare-label", "recipe",
+                                      "--label", "fast"])
     curve.main()
     table = pd.read_csv(out.with_suffix(".csv"))
     assert out.stat().st_size > 0 and len(table) == 1 and table["round"].tolist() == [30]
