@@ -3,22 +3,20 @@ from a hand-placed obstacle, and ``--results`` rebuilds the world the evaluation
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pandas as pd
 import pytest
 import torch
+from _benchmarks import load_benchmark
 from omegaconf import OmegaConf
 
 from formation import load_env_config, make_env
 from formation.env.spawn import Episode
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("goal_blocking", ROOT / "benchmarks" / "goal_blocking.py")
-goal_blocking = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(goal_blocking)
+goal_blocking = load_benchmark("goal_blocking")
 
 
 def test_closed_form_paths_are_the_simulators():

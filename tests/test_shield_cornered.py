@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
+
+from _benchmarks import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -17,9 +18,7 @@ def test_shield_cornered_counts_the_evaluators_episodes() -> None:
     from formation.evaluate import evaluate
     from formation.methods import make_method
 
-    spec = importlib.util.spec_from_file_location("shield_cornered", ROOT / "benchmarks" / "shield_cornered.py")
-    cornered = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cornered)
+    cornered = load_benchmark("shield_cornered")
     overrides = ["method=ours_shield"]
     r = cornered.cornered_before_collisions(overrides, seed=1000, episodes=12)
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):

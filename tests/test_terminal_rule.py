@@ -4,13 +4,13 @@ And benchmarks/terminal_rule.py, which sweeps its radius."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 import torch
+from _benchmarks import load_benchmark
 from hydra import compose, initialize_config_dir
 
 from formation import build_env_config, load_env_config, make_env
@@ -24,9 +24,7 @@ from formation.policies.models import network_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
-_spec = importlib.util.spec_from_file_location("terminal_rule", ROOT / "benchmarks" / "terminal_rule.py")
-terminal_rule = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(terminal_rule)
+terminal_rule = load_benchmark("terminal_rule")
 
 
 def test_near_the_slot_the_move_that_ends_on_it() -> None:

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
+from _benchmarks import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("timeout_states", ROOT / "benchmarks" / "timeout_states.py")
-timeout_states = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(timeout_states)
+timeout_states = load_benchmark("timeout_states")
 
 
 def test_the_kinds_of_timeout() -> None:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
+from _benchmarks import load_benchmark
 
 from formation.policies.checkpoint import load_checkpoint
 
@@ -17,10 +17,7 @@ SHIPPED = ROOT / "formation" / "policies" / "shipped"
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("wall_time_curve", ROOT / "benchmarks" / "wall_time_curve.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("wall_time_curve")
 
 
 def test_a_distilled_checkpoint_counts_its_teachers_run_and_its_distillation() -> None:
