@@ -3,9 +3,10 @@
 The answer to "how long must I train": each checkpoint carries its iteration, world steps and wall clock
 (accumulated over resumes), so evaluating the stage_*.pt / snap/*.pt files of one lineage on the same episodes
 gives the success a user would have had by stopping there. Never use the evaluation seed (0) for this.
-A distilled checkpoint (mode=distill) counts its teacher's training clock plus its distillation's, which is
-the whole cost when the student started from the teacher's weights (method=ours_fast); a student started from
-another distilled file leaves that file's distillation out.
+A distilled checkpoint (mode=distill) counts its teacher's training clock plus its distillation's and, when
+the teacher was itself distilled, the teacher's distillations (written into the checkpoint since session 20
+as ``distill.earlier_minutes``). That is the whole cost when the student started from the teacher's weights
+(method=ours_fast); a student started from another file than its teacher leaves that file's training out.
 
     python benchmarks/wall_time_curve.py CKPT [CKPT ...] --out docs/results/dense_vs_wall_time.png \\
         [--scenario dense] [--seed 1000] [--episodes 300] [--edge] [--shield] [--reference orca_f] \\
@@ -33,6 +34,7 @@ from formation import load_env_config  # noqa: E402
 from formation.evaluate import validation_score  # noqa: E402
 from formation.methods import make_method  # noqa: E402
 from formation.policies.checkpoint import load_checkpoint  # noqa: E402
+from formation.policies.distill import distill_minutes  # noqa: E402
 from formation.policies.learned import LearnedPolicy, load_learned_policy, masks_for_method  # noqa: E402
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
@@ -40,12 +42,13 @@ CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
 def training_clock(ckpt: dict) -> dict:
     """Iteration, world steps and minutes of training a checkpoint carries; for a distilled one also its round,
-    and its minutes are the teacher's training run (the top-level clock) plus the distillation's."""
+    and its minutes are the teacher's training run (the top-level clock) plus the distillations' (its own and,
+    for a teacher that was itself distilled, the teacher's)."""
     clock = {"iteration": int(ckpt["iteration"]), "world_steps": int(ckpt.get("world_steps", 0)),
              "minutes": float(ckpt["wall_time_s"]) / 60}
     if "distill" in ckpt:
         clock["round"] = int(ckpt["distill"]["round"])
-        clock["minutes"] += float(ckpt["distill"]["elapsed_minutes"])
+        clock["minutes"] += distill_minutes(ckpt)
     return clock
 
 

@@ -15,7 +15,7 @@ from formation import load_env_config
 from formation.env import ConfigError, FormationEnv
 from formation.methods import make_method
 from formation.policies.checkpoint import load_checkpoint
-from formation.policies.distill import collect_round, distill, fit, teacher_targets
+from formation.policies.distill import collect_round, distill, distill_minutes, fit, teacher_targets
 from formation.policies.learned import LearnedPolicy
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
@@ -108,6 +108,23 @@ def test_the_teacher_may_be_other_weights_behind_the_masks(tmp_path: Path) -> No
         distill(_cfg(f"distill.resume={path}"), tmp_path / "ignored")
     distill(_cfg(f"distill.resume={path}", "distill.rounds=1", f"distill.teacher_checkpoint={other}"), tmp_path / "x")
     assert load_checkpoint(path)["distill"]["round"] == 1  # the same teacher, given again: resumed
+
+
+def test_a_distilled_teacher_passes_on_its_minutes_not_its_shipping_note(tmp_path: Path) -> None:
+    """A student of a distilled teacher (as ours_fast's own weights behind the masks) counts the teacher's
+    distillation in its clock, and does not inherit the teacher's ``shipped_from`` note."""
+    first = load_checkpoint(distill(_cfg("distill.rounds=1"), tmp_path / "first"))
+    first["distill"]["earlier_minutes"] = 7.0  # as if the first teacher had been distilled too
+    first["shipped_from"] = "a note about the first file only"
+    teacher = tmp_path / "teacher.pt"
+    torch.save(first, teacher)
+    second = load_checkpoint(distill(_cfg("distill.rounds=1", f"distill.teacher_checkpoint={teacher}"),
+                                     tmp_path / "second"))
+    assert "shipped_from" not in second and second["wall_time_s"] == first["wall_time_s"]
+    assert second["distill"]["earlier_minutes"] == pytest.approx(7.0 + first["distill"]["elapsed_minutes"])
+    assert distill_minutes(second) == pytest.approx(7.0 + first["distill"]["elapsed_minutes"]
+                                                    + second["distill"]["elapsed_minutes"])
+    assert distill_minutes({"iteration": 3}) == 0.0  # not distilled
 
 
 def test_the_teachers_method_settings_may_be_changed_for_distillation(tmp_path: Path) -> None:

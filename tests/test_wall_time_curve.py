@@ -29,6 +29,10 @@ def test_a_distilled_checkpoint_counts_its_teachers_run_and_its_distillation() -
     teacher, distilled = fast_ckpt["wall_time_s"] / 60, fast_ckpt["distill"]["elapsed_minutes"]
     assert math.isclose(teacher, 35.1, abs_tol=0.05) and math.isclose(distilled, 55.2, abs_tol=0.05)
     assert fast["round"] == 30 and fast["iteration"] == 246 and math.isclose(fast["minutes"], teacher + distilled)
+    # a student of a distilled teacher: the first run, the teacher's distillation, then its own
+    chained = {"iteration": 246, "wall_time_s": 600.0, "distill": {"round": 3, "elapsed_minutes": 5.0,
+                                                                    "earlier_minutes": 20.0}}
+    assert math.isclose(curve.training_clock(chained)["minutes"], 35.0)
 
 
 def test_a_short_curve_beside_an_earlier_one(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -248,6 +248,13 @@ def _load_student(cfg: DictConfig, dc: dict, teacher: LearnedPolicy, base: dict)
     return actor, spec, init["distill"] if resume else {}
 
 
+def distill_minutes(ckpt: dict) -> float:
+    """Minutes of distillation a checkpoint carries: its own run's and those of the distilled teachers before it
+    (its top-level ``wall_time_s`` is the first teacher's training run alone)."""
+    meta = ckpt.get("distill")
+    return float(meta.get("earlier_minutes", 0.0)) + float(meta["elapsed_minutes"]) if meta else 0.0
+
+
 def distill(cfg: DictConfig, out_dir: Path) -> Path:
     """Run the rounds of ``cfg.distill`` for the student ``cfg.method``; returns the last checkpoint's path."""
     dc = OmegaConf.to_container(cfg.distill, resolve=True)
@@ -279,7 +286,10 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     gen = torch.Generator().manual_seed(int(dc["seed"]) + start)
     table = torch.tensor(stages)
     data: dict[str, list[torch.Tensor]] = {k: [] for k in ROW_KEYS}
-    carried = {k: v for k, v in base.items() if k not in ("format", "actor_state_dict", "optimizer_state_dict")}
+    # the teacher's training record travels with the student; its own provenance note does not describe the student
+    carried = {k: v for k, v in base.items()
+               if k not in ("format", "actor_state_dict", "optimizer_state_dict", "shipped_from")}
+    earlier = distill_minutes(base)  # a teacher that is itself distilled: its distillation is part of the clock
     t_all = time.time()
     log_path = out_dir / "metrics.jsonl"
     bar = tqdm(range(start, start + rounds), desc=f"distil {teacher.name} -> {method['name']}", unit="round")
@@ -307,6 +317,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         payload = carried | {"method": str(method["name"]), "network": student_spec,
                              "actor_state_dict": student_actor.state_dict(),
                              "distill": {"teacher": teacher.name, "teacher_checkpoint": teacher.checkpoint, **row,
+                                         "earlier_minutes": earlier,
                                          "command": " ".join(sys.argv), "resumed_from": str(resume or ""),
                                          "settings": dc}}  # the full distill config: defaults change
         path = save_checkpoint(out_dir / "last.pt", payload)
