@@ -94,6 +94,15 @@ def test_distill_run_writes_resumable_checkpoints(tmp_path: Path) -> None:
     assert [r["round"] for r in rows] == [0, 1, 2] and not (tmp_path / "ignored").exists()
 
 
+def test_a_clock_budget_ends_the_run_after_the_round_that_reaches_it(tmp_path: Path) -> None:
+    """distill.max_minutes: the round that reaches the budget is the last, checkpointed and scored like one."""
+    path = distill(_cfg("distill.rounds=3", "distill.max_minutes=1e-9", "distill.validate.episodes=2",
+                        "distill.validate.every=2"), tmp_path)
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [0] and "val_success" in rows[0]
+    assert load_checkpoint(path)["distill"]["round"] == 0 and not (tmp_path / "round_01.pt").exists()
+
+
 def test_the_teacher_may_be_other_weights_behind_the_masks(tmp_path: Path) -> None:
     """distill.teacher_checkpoint: the masks of distill.teacher over another checkpoint's weights (e.g. one
     trained with the masks); the student starts from those weights, and a resume must keep the same teacher."""
@@ -197,6 +206,7 @@ def test_a_wider_student_grows_from_the_teachers_weights(tmp_path: Path) -> None
     ("method=mappo", "nearest encoder"),
     ("distill.rounds=0", "distill.rounds=0"),
     ("distill.keep=1.5", "distill.keep=1.5"),
+    ("distill.max_minutes=-5", "distill.max_minutes=-5"),
     ("distill.validate.scenario=nowhere", "distill.validate.scenario: unknown scenario 'nowhere'"),
     ("distill.teacher=nobody", "distill.teacher='nobody': unknown method"),
     ("distill.teacher=ours", "must be a learned method with action masks"),

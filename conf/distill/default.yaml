@@ -10,6 +10,7 @@ student_network: null    # null: the first weights' network; a conf/network name
 resume: null             # <run dir>/last.pt: continue after its round (the collected rows are not kept)
 seed: 7                  # episodes: 2^31 + seed + 1000 * round (never the evaluation seeds 0 and 1000+)
 rounds: 18
+max_minutes: 0           # > 0: stop after the round that brings the clock (elapsed_minutes, a resume's included) to this
 steps: 300               # steps per world per round (most dense episodes end within 30 s)
 num_envs: 300
 stages: [[0, 0], [5, 2], [8, 3], [10, 3], [12, 4], [15, 4], [15, 4]]   # densities per world (dense twice;

@@ -179,6 +179,8 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
     if dc.get("resume") and dc.get("init_from"):
         raise ConfigError("distill.resume and distill.init_from are exclusive: resume continues a run, init_from "
                           "starts a new one from a checkpoint's weights")
+    if float(dc.get("max_minutes") or 0.0) < 0:
+        raise ConfigError(f"distill.max_minutes={dc['max_minutes']}: minutes >= 0 (0 = no budget)")
     if not 0.0 <= float(dc["keep"]) <= 1.0:
         raise ConfigError(f"distill.keep={dc['keep']}: a fraction in [0, 1]")
     return counts
@@ -269,6 +271,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     resume = dc.get("resume")
     start = int(resumed["round"]) + 1 if resumed else 0
     minutes_before = float(resumed.get("elapsed_minutes", 0.0))
+    max_minutes = float(dc.get("max_minutes") or 0.0)
     if resume:
         out_dir = Path(resume).resolve().parent
     student = LearnedPolicy(student_actor, name=str(method["name"]))
@@ -305,7 +308,10 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         row = {"round": r, **row, "collect_seconds": time.time() - t0}
         row |= fit(student_actor, {k: torch.cat(v) for k, v in data.items()}, int(dc["epochs"]), float(dc["lr"]),
                    float(dc["bind_weight"]), int(dc["batch_size"]), seed=int(dc["seed"]) + r)
-        if val_cfg is not None and ((r - start + 1) % int(val.get("every", 1)) == 0 or r == start + rounds - 1):
+        # a clock budget ends the run after the round that reaches it (scored, like the last round)
+        out_of_time = max_minutes > 0 and minutes_before + (time.time() - t_all) / 60 >= max_minutes
+        last = r == start + rounds - 1 or out_of_time
+        if val_cfg is not None and ((r - start + 1) % int(val.get("every", 1)) == 0 or last):
             from formation.evaluate import validation_score
 
             score = validation_score(student, val_cfg, int(val["episodes"]), int(val["seed"]))
@@ -322,6 +328,9 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                                          "settings": dc}}  # the full distill config: defaults change
         path = save_checkpoint(out_dir / "last.pt", payload)
         save_checkpoint(out_dir / f"round_{r:02d}.pt", payload)
-    print(f"checkpoint: {path} (round {start + rounds - 1})")
+        if out_of_time:
+            print(f"distill.max_minutes={max_minutes:g} reached after round {r} ({row['elapsed_minutes']:.1f} min)")
+            break
+    print(f"checkpoint: {path} (round {r})")
     return path
 
