@@ -294,6 +294,10 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                if k not in ("format", "actor_state_dict", "optimizer_state_dict", "shipped_from")}
     earlier = distill_minutes(base)  # a teacher that is itself distilled: its distillation is part of the clock
     t_all = time.time()
+
+    def clock() -> float:  # the run's minutes, a resumed run's earlier ones included
+        return minutes_before + (time.time() - t_all) / 60
+
     log_path = out_dir / "metrics.jsonl"
     bar = tqdm(range(start, start + rounds), desc=f"distil {teacher.name} -> {method['name']}", unit="round")
     path = out_dir / "last.pt"
@@ -309,7 +313,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         row |= fit(student_actor, {k: torch.cat(v) for k, v in data.items()}, int(dc["epochs"]), float(dc["lr"]),
                    float(dc["bind_weight"]), int(dc["batch_size"]), seed=int(dc["seed"]) + r)
         # a clock budget ends the run after the round that reaches it (scored, like the last round)
-        out_of_time = max_minutes > 0 and minutes_before + (time.time() - t_all) / 60 >= max_minutes
+        out_of_time = max_minutes > 0 and clock() >= max_minutes
         last = r == start + rounds - 1 or out_of_time
         if val_cfg is not None and ((r - start + 1) % int(val.get("every", 1)) == 0 or last):
             from formation.evaluate import validation_score
@@ -317,7 +321,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
             score = validation_score(student, val_cfg, int(val["episodes"]), int(val["seed"]))
             row |= {f"val_{k}": v for k, v in score.items()}
             bar.set_postfix(val=f"{100 * score['success']:.1f}%", safe=f"{row['bind_safe']:.2f}")
-        row["elapsed_minutes"] = minutes_before + (time.time() - t_all) / 60
+        row["elapsed_minutes"] = clock()
         with log_path.open("a") as f:
             f.write(json.dumps(row) + "\n")
         payload = carried | {"method": str(method["name"]), "network": student_spec,
