@@ -120,7 +120,7 @@ def main() -> None:
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out.with_suffix(".csv"), index=False)
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    fig, ax = plt.subplots(figsize=(7, 5.5), dpi=110)
     curves = [(table, args.label or " / ".join(dict.fromkeys(table["method"])), ("C0", "C1", "C3"), "-")]
     if compare is not None:
         label = args.compare_label or " / ".join(dict.fromkeys(compare["method"].astype(str)))
@@ -143,9 +143,9 @@ def main() -> None:
     ax.set_title(f"{args.scenario}, validation seed {args.seed}, {args.episodes} episodes, greedy (95 % Wilson)")
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), fontsize=8)  # below the axes: it hides no curve
     fig.tight_layout()
-    fig.savefig(args.out)
+    fig.savefig(args.out, bbox_inches="tight")  # the legend sits below the axes
     print(f"wrote {args.out} and {args.out.with_suffix('.csv')}")
 
 

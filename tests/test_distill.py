@@ -279,8 +279,9 @@ def test_shipped_mappo_fine_tune_of_the_distilled_policy() -> None:
 
 
 def test_shipped_fast_pipeline_policy() -> None:
-    """method=ours_fast: masked MAPPO from scratch (35 min), then its own weights distilled out from behind the
-    masks (docs/training.md, Session 19). Its checkpoint names both stages, it runs unmasked on ours' network,
+    """method=ours_fast: masked MAPPO from scratch (its iteration-300 snapshot, 20.4 min), then those weights
+    distilled out from behind the masks (docs/training.md, Session 21). Its checkpoint names both stages, it runs
+    unmasked on ours' network,
     and where ours_shield's masks overrule the shipped ours (whose pick there is vetoed by definition), it
     mostly picks a move the masks allow."""
     env_cfg = load_env_config("dense")
@@ -291,9 +292,9 @@ def test_shipped_fast_pipeline_policy() -> None:
     ckpt = load_checkpoint(Path(CONF).parent / fast.checkpoint)
     shapes = [{k: v.shape for k, v in p.actor.state_dict().items()} for p in (fast, ours)]
     assert shapes[0] == shapes[1]
-    assert "mode=train method=ours_shield train.max_minutes=35" in ckpt["command"] and ckpt["iteration"] == 246
-    assert ckpt["distill"]["round"] == 30 and ckpt["distill"]["teacher"] == "ours_shield"
-    assert ckpt["distill"]["teacher_checkpoint"] == "outputs/train/s18_ctl_ours/last.pt"
+    assert "mode=train method=ours_shield train.max_minutes=30" in ckpt["command"] and ckpt["iteration"] == 300
+    assert ckpt["distill"]["round"] == 23 and ckpt["distill"]["teacher"] == "ours_shield"
+    assert ckpt["distill"]["teacher_checkpoint"] == "outputs/train/s21_idle/it0300.pt"
     assert "optimizer_state_dict" not in ckpt
     teacher, env = _teacher()
     data, _ = collect_round(env, teacher, LearnedPolicy(teacher.actor), steps=150, beta=1.0, keep=0.0,

@@ -27,8 +27,8 @@ def test_a_distilled_checkpoint_counts_its_teachers_run_and_its_distillation() -
     fast_ckpt = load_checkpoint(SHIPPED / "ours_fast.pt")
     fast = curve.training_clock(fast_ckpt)
     teacher, distilled = fast_ckpt["wall_time_s"] / 60, fast_ckpt["distill"]["elapsed_minutes"]
-    assert math.isclose(teacher, 35.1, abs_tol=0.05) and math.isclose(distilled, 55.2, abs_tol=0.05)
-    assert fast["round"] == 30 and fast["iteration"] == 246 and math.isclose(fast["minutes"], teacher + distilled)
+    assert math.isclose(teacher, 20.40, abs_tol=0.005) and math.isclose(distilled, 33.21, abs_tol=0.005)
+    assert fast["round"] == 23 and fast["iteration"] == 300 and math.isclose(fast["minutes"], teacher + distilled)
     # a student of a distilled teacher: the first run, the teacher's distillation, then its own
     chained = {"iteration": 246, "wall_time_s": 600.0, "distill": {"round": 3, "elapsed_minutes": 5.0,
                                                                     "earlier_minutes": 20.0}}
@@ -46,7 +46,7 @@ def test_a_short_curve_beside_an_earlier_one(tmp_path: Path, monkeypatch: pytest
                                       "--label", "fast"])
     curve.main()
     table = pd.read_csv(out.with_suffix(".csv"))
-    assert out.stat().st_size > 0 and len(table) == 1 and table["round"].tolist() == [30]
+    assert out.stat().st_size > 0 and len(table) == 1 and table["round"].tolist() == [23]
     assert math.isclose(table["minutes"][0], curve.training_clock(load_checkpoint(SHIPPED / "ours_fast.pt"))["minutes"])
     bad = tmp_path / "bad.csv"
     bad.write_text("a,b\n1,2\n")
