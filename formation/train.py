@@ -76,20 +76,19 @@ def _get(d: dict, key: str, default: Any = None) -> Any:
 
 
 def resolve_settings(cfg: DictConfig) -> dict[str, Any]:
-    """One plain dict of everything training uses (network recipe values win over train ones)."""
+    """One plain dict of everything training uses: the cost recipe (worlds, rollout length, epochs, minibatches)
+    from the network group unless train sets a number (train.num_envs, train.ppo.num_learning_epochs, ...)."""
     tc = _plain(cfg.train)
     net = _plain(cfg.network)
     method = _plain(cfg.method)
     net["encoder"] = _get(method, "encoder", _get(net, "encoder", "lstm"))
-    recipe = {k: net.get(k) for k in ("num_envs", "num_steps", "num_learning_epochs", "num_mini_batches")}
-    for k, v in recipe.items():
-        if v is not None:
-            tc[k] = v
     ppo = dict(tc.get("ppo", {}))
-    if net.get("num_learning_epochs") is not None:
-        ppo["num_learning_epochs"] = net["num_learning_epochs"]
-    if net.get("num_mini_batches") is not None:
-        ppo["num_mini_batches"] = net["num_mini_batches"]
+    for where, key in ((tc, "num_envs"), (tc, "num_steps"), (ppo, "num_learning_epochs"), (ppo, "num_mini_batches")):
+        if where.get(key) is None:
+            where[key] = net.get(key)
+        if where[key] is None:
+            name = f"train.{'ppo.' if where is ppo else ''}{key}"
+            raise ConfigError(f"{name} and network.{key} are both null: set one of them")
     tc["ppo"] = ppo
     tc["threads"] = int(_get(tc, "threads", cfg.get("threads", 1)))
     tc["seed"] = int(_get(tc, "seed", cfg.get("seed", 0)))
@@ -338,6 +337,12 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     """Build env, curriculum, adapter and runner from the config (shared by train and the benchmark)."""
     s = resolve_settings(cfg)
     tc, net, method = s["train"], s["network"], s["method"]
+    for key, kind in (("iterations", int), ("num_envs", int), ("num_steps", int), ("save_interval", int),
+                      ("log_every", int), ("max_minutes", float), ("reward_scale", float)):
+        try:  # Hydra passes a mistyped value on as a string; int() of it would fail later without the key's name
+            kind(_get(tc, key, 0))
+        except (TypeError, ValueError):
+            raise ConfigError(f"train.{key}={tc[key]!r}: not a number") from None
     for key in TERMINAL_SETTINGS:
         if method.get(key) is not None:
             raise ConfigError(f"method.{key}={method[key]}: the terminal approach replaces the policy's moves, which "

@@ -376,3 +376,25 @@ def test_masked_method_trains_with_its_masks_as_available_actions(tmp_path: Path
     assert ckpt["iteration"] == 2 and ckpt["method"] == "ours_shield"
     losses = [v for r in _metrics(tmp_path) for k, v in r.items() if k.startswith("Loss/")]
     assert losses and all(math.isfinite(v) for v in losses)
+
+
+@pytest.mark.parametrize("override", ["train.iterations=ten", "train.max_minutes=soon", "train.save_interval=often",
+                                      "train.num_envs=many"])
+def test_a_mistyped_number_fails_in_one_line_naming_it(tmp_path: Path, override: str) -> None:
+    key, value = override.split("=")
+    with pytest.raises(ConfigError, match=f"{key}='{value}': not a number"):
+        train(_cfg(tmp_path, override))
+
+
+def test_the_cost_recipe_comes_from_the_network_group_unless_train_sets_a_number() -> None:
+    from formation.train import resolve_settings
+
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        plain = resolve_settings(compose("config", overrides=["mode=train", "network=fast"]))["train"]
+        mine = resolve_settings(compose("config", overrides=["mode=train", "network=fast", "train.num_envs=40",
+                                                             "train.ppo.num_learning_epochs=2"]))["train"]
+        neither = compose("config", overrides=["mode=train", "network.num_steps=null"])
+    assert (plain["num_envs"], plain["num_steps"], plain["ppo"]["num_learning_epochs"]) == (300, 32, 5)
+    assert (mine["num_envs"], mine["num_steps"], mine["ppo"]["num_learning_epochs"]) == (40, 32, 2)
+    with pytest.raises(ConfigError, match="train.num_steps and network.num_steps are both null"):
+        resolve_settings(neither)

@@ -1,10 +1,10 @@
 # MAPPO training (SPEC 8). `python run.py mode=train method=ours` (method=mappo for the ablation).
 # The cost recipe (worlds, rollout length, epochs, minibatches) lives in the network group, because it
-# was chosen together with the network size by measurement (docs/training.md); values set there win.
+# was chosen together with the network size by measurement (docs/training.md); a number set here wins.
 iterations: 3000          # total PPO iterations; a resumed run continues up to this count
 max_minutes: 0            # wall-clock budget in minutes (0 = none): stops with a checkpoint
-num_envs: 300             # worlds (x num_agents rows in rsl-rl's batch); paper: 300
-num_steps: 64             # rollout steps per world per iteration
+num_envs: null            # worlds (x num_agents rows in rsl-rl's batch); null = the network group's (300, the paper's)
+num_steps: null           # rollout steps per world per iteration; null = the network group's (fast: 32; paper: 64)
 seed: null                # null = the top-level seed
 threads: null             # null = the top-level threads (2 only on an otherwise idle machine)
 device: null              # null = the top-level device
@@ -28,8 +28,8 @@ log_every: 10
 ppo:                      # rsl-rl PPO arguments (SPEC 8: paper values)
   learning_rate: 5.0e-4
   schedule: fixed         # rsl-rl's default is adaptive; the paper's is a fixed 5e-4
-  num_learning_epochs: 15
-  num_mini_batches: 4
+  num_learning_epochs: null   # null = the network group's (fast: 5; paper: 15)
+  num_mini_batches: null      # null = the network group's (4)
   clip_param: 0.2
   gamma: 0.99
   lam: 0.95

@@ -171,17 +171,23 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
         if method.get(key) is not None:
             raise ConfigError(f"method.{key}={method[key]}: distillation fits the weights; the terminal approach is "
                               "a rule on top of them, so distil without it")
-    counts = {k: int(dc[k]) for k in ("rounds", "steps", "num_envs", "window", "epochs", "batch_size")}
-    counts["validate.every"] = int((dc.get("validate") or {}).get("every", 1))
+    def number(key: str, value: Any, kind: type) -> Any:  # Hydra passes a mistyped value on as a string
+        try:
+            return kind(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"distill.{key}={value!r}: not a number") from None
+
+    counts = {k: number(k, dc[k], int) for k in ("rounds", "steps", "num_envs", "window", "epochs", "batch_size")}
+    counts["validate.every"] = number("validate.every", (dc.get("validate") or {}).get("every", 1), int)
     bad = [f"distill.{k}={v}" for k, v in counts.items() if v < 1]
     if bad:
         raise ConfigError(f"{', '.join(bad)}: must be >= 1")
     if dc.get("resume") and dc.get("init_from"):
         raise ConfigError("distill.resume and distill.init_from are exclusive: resume continues a run, init_from "
                           "starts a new one from a checkpoint's weights")
-    if float(dc.get("max_minutes") or 0.0) < 0:
+    if number("max_minutes", dc.get("max_minutes") or 0.0, float) < 0:
         raise ConfigError(f"distill.max_minutes={dc['max_minutes']}: minutes >= 0 (0 = no budget)")
-    if not 0.0 <= float(dc["keep"]) <= 1.0:
+    if not 0.0 <= number("keep", dc["keep"], float) <= 1.0:
         raise ConfigError(f"distill.keep={dc['keep']}: a fraction in [0, 1]")
     return counts
 
