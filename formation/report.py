@@ -396,7 +396,10 @@ def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -
             if compare_to_paper and (scenario, base[method]) in PAPER:
                 paper_x.append(x)
                 paper_y.append(100 * PAPER[(scenario, base[method])][0])
-        ax.bar(xs, ys, width * 0.92, yerr=[lo, hi], capsize=3, label=_label(method), color=f"C{j}",
+        # tab10 repeats after ten methods (the full table has eleven); tab20 keeps every bar its own colour
+        # (its dark shades first, then the light ones, so neighbours differ)
+        color = f"C{j}" if len(methods) <= 10 else plt.get_cmap("tab20")((2 * j) % 20 + (2 * j // 20) % 2)
+        ax.bar(xs, ys, width * 0.92, yerr=[lo, hi], capsize=3, label=_label(method), color=color,
                error_kw={"lw": 1})
     if paper_x:
         ax.plot(paper_x, paper_y, ls="none", marker="_", ms=14, mew=2, color="k", label="paper (SPEC 10)")
