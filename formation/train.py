@@ -359,6 +359,11 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     if ckpt is not None and "optimizer_state_dict" not in ckpt:
         raise ConfigError(f"train.resume={resume}: this checkpoint has no optimiser state (a distilled or shipped "
                           "policy?); start a new run from its weights with train.init_from instead")
+    budget = float(_get(tc, "max_minutes", 0))
+    if ckpt is not None and budget > 0 and float(ckpt.get("wall_time_s", 0.0)) >= 60 * budget:
+        # the loop checks the clock after an iteration, so it would run one more before stopping
+        raise ConfigError(f"train.resume={resume}: the run has trained {float(ckpt['wall_time_s']) / 60:.1f} min, "
+                          f"so train.max_minutes={budget:g} is spent; raise it (0 = no budget) to continue")
     init_from = tc.get("init_from")
     if init_from and resume:
         raise ConfigError("train.init_from and train.resume are exclusive: resume continues a run, init_from "

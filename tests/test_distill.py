@@ -101,6 +101,9 @@ def test_a_clock_budget_ends_the_run_after_the_round_that_reaches_it(tmp_path: P
     rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [0] and "val_success" in rows[0]
     assert load_checkpoint(path)["distill"]["round"] == 0 and not (tmp_path / "round_01.pt").exists()
+    # resuming with the budget already spent would run one more round before the clock is read: refused
+    with pytest.raises(ConfigError, match=r"distill.max_minutes=1e-09 is spent; raise it"):
+        distill(_cfg("distill.rounds=3", "distill.max_minutes=1e-9", f"distill.resume={path}"), tmp_path)
 
 
 def test_the_teacher_may_be_other_weights_behind_the_masks(tmp_path: Path) -> None:

@@ -398,3 +398,10 @@ def test_the_cost_recipe_comes_from_the_network_group_unless_train_sets_a_number
     assert (mine["num_envs"], mine["num_steps"], mine["ppo"]["num_learning_epochs"]) == (40, 32, 2)
     with pytest.raises(ConfigError, match="train.num_steps and network.num_steps are both null"):
         resolve_settings(neither)
+
+
+def test_a_resume_whose_time_budget_is_spent_is_refused(tmp_path: Path) -> None:
+    first = train(_cfg(tmp_path, "train.iterations=1"))
+    with pytest.raises(ConfigError, match=r"train.max_minutes=1e-09 is spent; raise it"):
+        train(_cfg(tmp_path, "train.iterations=5", "train.max_minutes=1e-9", f"train.resume={first}"))
+    assert load_checkpoint(first)["iteration"] == 1

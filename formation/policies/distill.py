@@ -278,6 +278,9 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     start = int(resumed["round"]) + 1 if resumed else 0
     minutes_before = float(resumed.get("elapsed_minutes", 0.0))
     max_minutes = float(dc.get("max_minutes") or 0.0)
+    if resumed and 0 < max_minutes <= minutes_before:  # the clock is read after a round: it would run one more
+        raise ConfigError(f"distill.resume={resume}: the run has distilled {minutes_before:.1f} min, so "
+                          f"distill.max_minutes={max_minutes:g} is spent; raise it (0 = no budget) to continue")
     if resume:
         out_dir = Path(resume).resolve().parent
     student = LearnedPolicy(student_actor, name=str(method["name"]))
