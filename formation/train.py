@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
-from formation.env import ConfigError, FormationEnv, build_env_config
+from formation.env import ConfigError, FormationEnv, build_env_config, config_number
 from formation.env.masks import TERMINAL_SETTINGS
 from formation.methods import compose_with, scenario_params
 from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
@@ -339,10 +339,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     tc, net, method = s["train"], s["network"], s["method"]
     for key, kind in (("iterations", int), ("num_envs", int), ("num_steps", int), ("save_interval", int),
                       ("log_every", int), ("max_minutes", float), ("reward_scale", float)):
-        try:  # Hydra passes a mistyped value on as a string; int() of it would fail later without the key's name
-            kind(_get(tc, key, 0))
-        except (TypeError, ValueError):
-            raise ConfigError(f"train.{key}={tc[key]!r}: not a number") from None
+        config_number(f"train.{key}", _get(tc, key, 0), kind)  # before anything is built
     for key in TERMINAL_SETTINGS:
         if method.get(key) is not None:
             raise ConfigError(f"method.{key}={method[key]}: the terminal approach replaces the policy's moves, which "

@@ -24,6 +24,15 @@ class ConfigError(ValueError):
     """A configuration value that cannot work; the message names it in one line."""
 
 
+def config_number(name: str, value: Any, kind: type = float) -> Any:
+    """``kind(value)``, or a ConfigError naming ``name``: Hydra passes a mistyped value on as a string, and
+    int() of it would fail later, far from the setting."""
+    try:
+        return kind(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name}={value!r}: not a number") from None
+
+
 def action_table(speed_levels: Any, num_directions: int) -> torch.Tensor:
     """World velocity [levels x directions, 2] (float64) of each discrete action, index = speed * dirs + direction."""
     speeds = torch.tensor([float(v) for v in speed_levels], dtype=torch.float64)

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from formation.env import ConfigError, FormationEnv, build_env_config
+from formation.env import ConfigError, FormationEnv, build_env_config, config_number
 from formation.env.masks import TERMINAL_SETTINGS
 from formation.methods import compose_with, env_for_method
 from formation.policies.checkpoint import SIZE_KEYS, WIDTH_KEYS, check_network, load_checkpoint, save_checkpoint
@@ -171,23 +171,18 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
         if method.get(key) is not None:
             raise ConfigError(f"method.{key}={method[key]}: distillation fits the weights; the terminal approach is "
                               "a rule on top of them, so distil without it")
-    def number(key: str, value: Any, kind: type) -> Any:  # Hydra passes a mistyped value on as a string
-        try:
-            return kind(value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"distill.{key}={value!r}: not a number") from None
-
-    counts = {k: number(k, dc[k], int) for k in ("rounds", "steps", "num_envs", "window", "epochs", "batch_size")}
-    counts["validate.every"] = number("validate.every", (dc.get("validate") or {}).get("every", 1), int)
+    counts = {k: config_number(f"distill.{k}", dc[k], int)
+              for k in ("rounds", "steps", "num_envs", "window", "epochs", "batch_size")}
+    counts["validate.every"] = config_number("distill.validate.every", (dc.get("validate") or {}).get("every", 1), int)
     bad = [f"distill.{k}={v}" for k, v in counts.items() if v < 1]
     if bad:
         raise ConfigError(f"{', '.join(bad)}: must be >= 1")
     if dc.get("resume") and dc.get("init_from"):
         raise ConfigError("distill.resume and distill.init_from are exclusive: resume continues a run, init_from "
                           "starts a new one from a checkpoint's weights")
-    if number("max_minutes", dc.get("max_minutes") or 0.0, float) < 0:
+    if config_number("distill.max_minutes", dc.get("max_minutes") or 0.0) < 0:
         raise ConfigError(f"distill.max_minutes={dc['max_minutes']}: minutes >= 0 (0 = no budget)")
-    if not 0.0 <= number("keep", dc["keep"], float) <= 1.0:
+    if not 0.0 <= config_number("distill.keep", dc["keep"]) <= 1.0:
         raise ConfigError(f"distill.keep={dc['keep']}: a fraction in [0, 1]")
     return counts
 
