@@ -15,7 +15,14 @@ from formation import load_env_config
 from formation.env import ConfigError, FormationEnv
 from formation.methods import make_method
 from formation.policies.checkpoint import load_checkpoint
-from formation.policies.distill import collect_round, distill, distill_minutes, fit, teacher_targets
+from formation.policies.distill import (
+    collect_round,
+    distill,
+    distill_minutes,
+    fit,
+    last_round_inside,
+    teacher_targets,
+)
 from formation.policies.learned import LearnedPolicy
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
@@ -94,16 +101,28 @@ def test_distill_run_writes_resumable_checkpoints(tmp_path: Path) -> None:
     assert [r["round"] for r in rows] == [0, 1, 2] and not (tmp_path / "ignored").exists()
 
 
-def test_a_clock_budget_ends_the_run_after_the_round_that_reaches_it(tmp_path: Path) -> None:
-    """distill.max_minutes: the round that reaches the budget is the last, checkpointed and scored like one."""
+def test_a_clock_budget_ends_the_run_after_the_round_that_reaches_it(tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture) -> None:
+    """distill.max_minutes: the round that reaches the budget is the last, checkpointed and scored like one; the
+    run names the last round that ended inside the budget (here none)."""
     path = distill(_cfg("distill.rounds=3", "distill.max_minutes=1e-9", "distill.validate.episodes=2",
                         "distill.validate.every=2"), tmp_path)
+    stop = capsys.readouterr().out.splitlines()[-2]
+    assert "reached after round 0" in stop and "no round of this run ended inside it" in stop
     rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [0] and "val_success" in rows[0]
     assert load_checkpoint(path)["distill"]["round"] == 0 and not (tmp_path / "round_01.pt").exists()
     # resuming with the budget already spent would run one more round before the clock is read: refused
     with pytest.raises(ConfigError, match=r"distill.max_minutes=1e-09 is spent; raise it"):
         distill(_cfg("distill.rounds=3", "distill.max_minutes=1e-9", f"distill.resume={path}"), tmp_path)
+
+
+def test_the_last_round_inside_a_budget() -> None:
+    """Session 23's run: budget 35.30 min, round 31 ended at 34.80, round 32 at 36.56 (the one that stopped it)."""
+    clocks = [(30, 33.28), (31, 34.80), (32, 36.56)]
+    assert last_round_inside(clocks, 35.30) == 31
+    assert last_round_inside(clocks, 34.80) == 31  # ending on the budget is inside it
+    assert last_round_inside(clocks, 30.0) is None and last_round_inside([], 1.0) is None
 
 
 def test_the_teacher_may_be_other_weights_behind_the_masks(tmp_path: Path) -> None:

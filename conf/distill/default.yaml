@@ -11,6 +11,7 @@ resume: null             # <run dir>/last.pt: continue after its round (the coll
 seed: 7                  # episodes: 2^31 + seed + 1000 * round (never the evaluation seeds 0 and 1000+)
 rounds: 18
 max_minutes: 0           # > 0: stop after the round that brings the clock (elapsed_minutes, a resume's included) to this
+                         # (that round ends past it; the run prints the last round that ended inside it)
 steps: 300               # steps per world per round (most dense episodes end within 30 s)
 num_envs: 300
 stages: [[0, 0], [5, 2], [8, 3], [10, 3], [12, 4], [15, 4], [15, 4]]   # densities per world (dense twice;

@@ -251,6 +251,13 @@ def _load_student(cfg: DictConfig, dc: dict, teacher: LearnedPolicy, base: dict)
     return actor, spec, init["distill"] if resume else {}
 
 
+def last_round_inside(clocks: list[tuple[int, float]], max_minutes: float) -> int | None:
+    """The last round whose clock (``elapsed_minutes``) ended inside ``max_minutes``; None if none did. A budget
+    stops the run after the round that crosses it, so that round is past the budget and this is the one that is not."""
+    inside = [r for r, minutes in clocks if minutes <= max_minutes]
+    return inside[-1] if inside else None
+
+
 def distill_minutes(ckpt: dict) -> float:
     """Minutes of distillation a checkpoint carries: its own run's and those of the distilled teachers before it
     (its top-level ``wall_time_s`` is the first teacher's training run alone)."""
@@ -305,6 +312,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     log_path = out_dir / "metrics.jsonl"
     bar = tqdm(range(start, start + rounds), desc=f"distil {teacher.name} -> {method['name']}", unit="round")
     path = out_dir / "last.pt"
+    clocks: list[tuple[int, float]] = []  # (round, elapsed_minutes) of this run's rounds
     for r in bar:
         pick = torch.randint(0, len(stages), (num_envs,), generator=gen)
         env.set_obstacle_counts(table[pick, 0], table[pick, 1])
@@ -326,6 +334,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
             row |= {f"val_{k}": v for k, v in score.items()}
             bar.set_postfix(val=f"{100 * score['success']:.1f}%", safe=f"{row['bind_safe']:.2f}")
         row["elapsed_minutes"] = clock()
+        clocks.append((r, row["elapsed_minutes"]))
         with log_path.open("a") as f:
             f.write(json.dumps(row) + "\n")
         payload = carried | {"method": str(method["name"]), "network": student_spec,
@@ -337,7 +346,11 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         path = save_checkpoint(out_dir / "last.pt", payload)
         save_checkpoint(out_dir / f"round_{r:02d}.pt", payload)
         if out_of_time:
-            print(f"distill.max_minutes={max_minutes:g} reached after round {r} ({row['elapsed_minutes']:.1f} min)")
+            inside = last_round_inside(clocks, max_minutes)
+            within = ("no round of this run ended inside it" if inside is None else
+                      f"the last round inside it is {inside} ({out_dir / f'round_{inside:02d}.pt'})")
+            print(f"distill.max_minutes={max_minutes:g} reached after round {r} ({row['elapsed_minutes']:.1f} min); "
+                  + within)
             break
     print(f"checkpoint: {path} (round {r})")
     return path
