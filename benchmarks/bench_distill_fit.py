@@ -2,7 +2,8 @@
 
 At the full row window (8 rounds, 2.16 M rows, 2 passes) the fit is about 85 % of a round of `mode=distill`; this
 times one pass of `formation.policies.distill.fit` over random rows of the real shapes for the shipped ours_fast
-student (same network, same loss, same optimiser), so the minibatch size can be chosen by measurement.
+student (same network, loss, optimiser and conf/distill settings; one pass), so the minibatch size can be chosen
+by measurement. Run it with the allocator setting of docs/training.md (MALLOC_*), as the distillation runs.
 
     python benchmarks/bench_distill_fit.py [--rows 270000] [--batch-sizes 2048 4096 8192 16384] [--threads 2]
 """
@@ -20,6 +21,7 @@ from hydra import compose, initialize_config_dir
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from formation import load_env_config  # noqa: E402
+from formation.env.observation import ENTITY_DIM, OWN_DIM  # noqa: E402
 from formation.methods import make_method  # noqa: E402
 from formation.policies.distill import fit  # noqa: E402
 
@@ -29,7 +31,8 @@ CONF = str(Path(__file__).resolve().parents[1] / "conf")
 def random_rows(n: int, max_entities: int, num_actions: int, seed: int = 0) -> dict[str, torch.Tensor]:
     """Rows shaped like `collect_round`'s: own features, K entity slots, counts, teacher targets, bind flags."""
     g = torch.Generator().manual_seed(seed)
-    return {"own": torch.randn(n, 6, generator=g), "entities": torch.randn(n, max_entities, 4, generator=g),
+    return {"own": torch.randn(n, OWN_DIM, generator=g),
+            "entities": torch.randn(n, max_entities, ENTITY_DIM, generator=g),
             "entity_count": torch.randint(0, max_entities + 1, (n,), generator=g),
             "target": torch.softmax(torch.randn(n, num_actions, generator=g), -1),
             "bind": torch.rand(n, generator=g) < 0.1}
@@ -42,17 +45,17 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    env_cfg = load_env_config("dense")
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        student = make_method(compose("config", overrides=["method=ours_fast"]), load_env_config("dense"))
-    k = student.max_entities
-    with torch.no_grad():  # the actor's output width is the action count (40 in the shipped networks)
-        num_actions = student.actor.logits(torch.zeros(1, 6), torch.zeros(1, k, 4), torch.ones(1)).shape[-1]
-    data = random_rows(args.rows, k, num_actions)
+        cfg = compose("config", overrides=["method=ours_fast"])
+    student = make_method(cfg, env_cfg)
+    data = random_rows(args.rows, student.max_entities, env_cfg.num_actions)
     results = []
     for batch in args.batch_sizes:
         actor = copy.deepcopy(student.actor)  # every size starts from the same weights
         t0 = time.perf_counter()
-        fit(actor, data, epochs=1, lr=1e-3, bind_weight=10.0, batch_size=batch)
+        fit(actor, data, epochs=1, lr=float(cfg.distill.lr), bind_weight=float(cfg.distill.bind_weight),
+            batch_size=batch)
         seconds = time.perf_counter() - t0
         results.append({"batch_size": batch, "seconds": seconds, "rows_per_s": args.rows / seconds})
         print(f"minibatch {batch:>6}: {seconds:6.2f} s per pass over {args.rows} rows, "
