@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -14,7 +15,7 @@ from omegaconf import DictConfig
 from formation import load_env_config
 from formation.env import ConfigError, FormationEnv
 from formation.methods import make_method
-from formation.policies.checkpoint import load_checkpoint
+from formation.policies.checkpoint import load_checkpoint, save_checkpoint
 from formation.policies.distill import (
     collect_round,
     distill,
@@ -99,6 +100,62 @@ def test_distill_run_writes_resumable_checkpoints(tmp_path: Path) -> None:
     distill(_cfg(f"distill.resume={path}", "distill.rounds=1"), tmp_path / "ignored")
     rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [0, 1, 2] and not (tmp_path / "ignored").exists()
+
+
+# a window that reaches back to round 0; keep draws from the generator
+RESUME = ("distill.window=3", "distill.keep=0.5")
+
+
+def _same_actor(a: dict, b: dict) -> bool:
+    return all(torch.equal(v, b["actor_state_dict"][k]) for k, v in a["actor_state_dict"].items())
+
+
+def test_a_resume_continues_the_run_as_if_it_had_not_stopped(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """2 rounds, then 2 resumed = 4 straight, bit for bit: the resume collects rounds 0-1 again for its window
+    (round 0 from the seed's generator state, round 1 from round 0's student and round 1's stored state)."""
+    straight = distill(_cfg("distill.rounds=4", *RESUME), tmp_path / "straight")
+    stopped = tmp_path / "stopped"
+    distill(_cfg("distill.rounds=2", *RESUME), stopped)
+    capsys.readouterr()
+    resumed = distill(_cfg("distill.rounds=2", f"distill.resume={stopped / 'last.pt'}", *RESUME), tmp_path / "x")
+    assert "re-collecting rounds 0-1 for the row window" in capsys.readouterr().out
+    assert resumed == stopped / "last.pt" and load_checkpoint(resumed)["distill"]["round"] == 3
+    for r in (2, 3):
+        assert _same_actor(load_checkpoint(straight.parent / f"round_{r:02d}.pt"),
+                           load_checkpoint(stopped / f"round_{r:02d}.pt")), r
+    rows = {name: [json.loads(x) for x in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+            for name in ("straight", "stopped")}
+    for a, b in zip(rows["straight"], rows["stopped"], strict=True):  # the same rows fitted to the same loss
+        assert (a["round"], a["rows"], a["loss"], a["bind_fraction"]) == (b["round"], b["rows"], b["loss"],
+                                                                          b["bind_fraction"])
+
+
+def test_an_empty_window_resume_and_checkpoints_from_before_session_24(tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture) -> None:
+    """distill.resume_window=empty: no earlier rows and the generator seeded from the round, which is also what a
+    checkpoint without generator state (written before session 24) gets, with a note; a rebuild that misses a
+    round file fails in one line."""
+    stopped = tmp_path / "stopped"
+    straight = distill(_cfg("distill.rounds=3", *RESUME), tmp_path / "straight")
+    distill(_cfg("distill.rounds=2", *RESUME), stopped)
+    for name in ("empty", "old", "gap"):
+        shutil.copytree(stopped, tmp_path / name)
+    empty = distill(_cfg("distill.rounds=1", f"distill.resume={tmp_path / 'empty/last.pt'}",
+                         "distill.resume_window=empty", *RESUME), tmp_path / "x")
+    old = load_checkpoint(tmp_path / "old/last.pt")
+    for key in ("generator_start", "generator_next", "window_first"):
+        del old["distill"][key]
+    old.pop("format")
+    save_checkpoint(tmp_path / "old/last.pt", old)
+    capsys.readouterr()
+    before = distill(_cfg("distill.rounds=1", f"distill.resume={tmp_path / 'old/last.pt'}", *RESUME), tmp_path / "x")
+    assert "has no generator state, so the row window starts empty" in capsys.readouterr().out
+    assert _same_actor(load_checkpoint(empty), load_checkpoint(before))
+    assert not _same_actor(load_checkpoint(empty), load_checkpoint(straight))  # a different run from round 2 on
+    assert load_checkpoint(empty)["distill"]["window_first"] == 2  # a later rebuild does not reach behind it
+    (tmp_path / "gap/round_00.pt").unlink()
+    with pytest.raises(ConfigError, match=r"round_00.pt, which is missing \(distill.resume_window=empty"):
+        distill(_cfg("distill.rounds=1", f"distill.resume={tmp_path / 'gap/last.pt'}", *RESUME), tmp_path / "x")
 
 
 def test_a_clock_budget_ends_the_run_after_the_round_that_reaches_it(tmp_path: Path,
@@ -228,6 +285,7 @@ def test_a_wider_student_grows_from_the_teachers_weights(tmp_path: Path) -> None
     ("method=mappo", "nearest encoder"),
     ("distill.rounds=0", "distill.rounds=0"),
     ("distill.keep=1.5", "distill.keep=1.5"),
+    ("distill.resume_window=keep", "distill.resume_window=keep: one of rebuild, empty"),
     ("distill.max_minutes=-5", "distill.max_minutes=-5"),
     ("distill.max_minutes=soon", "distill.max_minutes='soon': not a number"),
     ("distill.keep=most", "distill.keep='most': not a number"),

@@ -7,7 +7,10 @@ teacher_method: {}       # settings of the teacher method changed for distillati
 init_from: null          # the student's first weights; null = the teacher's checkpoint
 student_network: null    # null: the first weights' network; a conf/network name (e.g. wide): grow them into
                          # its widths first (the same policy at the start, more units to fit with)
-resume: null             # <run dir>/last.pt: continue after its round (the collected rows are not kept)
+resume: null             # <run dir>/last.pt: continue after its round, as if the run had not stopped
+resume_window: rebuild   # rebuild: re-collect the row window's earlier rounds from the run's round_NN.pt (they
+                         # are not stored); empty: go on without them, the generator seeded from the round
+                         # (what every resume did before session 24, and does for checkpoints written before it)
 seed: 7                  # episodes: 2^31 + seed + 1000 * round (never the evaluation seeds 0 and 1000+)
 rounds: 18
 max_minutes: 0           # > 0: stop after the round that brings the clock (elapsed_minutes, a resume's included) to this
@@ -22,6 +25,7 @@ window: 8                # rounds whose rows the student is fitted to (older one
 epochs: 2                # passes over the window's rows per round
 lr: 1.0e-3
 batch_size: 4096
+bf16: false              # the LSTM under bf16 autocast while fitting (network.bf16 does so for MAPPO); it acts in fp32
 validate:                # validation score every `every` rounds and after the last (episodes 0 = off)
   scenario: dense
   seed: 1000

@@ -20,9 +20,11 @@ training checkpoints (the critic carried over from the teacher's checkpoint), so
 
 from __future__ import annotations
 
+import copy
 import json
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +42,9 @@ from formation.policies.models import EntityActor, build_actor, to_world_actions
 from formation.train import training_episode_seed
 
 ROW_KEYS = ("own", "entities", "entity_count", "target", "bind")
+# what a resume does with the row window: re-collect the earlier rounds' rows (as if the run had not stopped), or
+# start without them and with a generator seeded from the round (before session 24 the only way)
+RESUME_WINDOWS = ("rebuild", "empty")
 
 
 @torch.no_grad()
@@ -97,15 +102,19 @@ def collect_round(env: FormationEnv, teacher: LearnedPolicy, student: LearnedPol
 
 
 def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: float, bind_weight: float,
-        batch_size: int = 4096, seed: int = 0) -> dict[str, float]:
+        batch_size: int = 4096, seed: int = 0, bf16: bool = False) -> dict[str, float]:
     """Cross-entropy of the actor's logits against the teacher's distributions, bind rows weighted up.
 
-    Returns the last epoch's loss, how often the actor's first choice is the teacher's (``agreement``) and
-    is a move the masks leave (``safe``), on all rows and on bind rows.
+    ``bf16``: the LSTM under bf16 autocast while fitting (as MAPPO trains it; the loss stays fp32); the actor
+    acts as before afterwards. Returns the last epoch's loss, how often the actor's first choice is the
+    teacher's (``agreement``) and is a move the masks leave (``safe``), on all rows and on bind rows.
     """
     gen = torch.Generator().manual_seed(seed)
     n = data["bind"].shape[0]
     opt = torch.optim.Adam(actor.parameters(), lr=lr)
+    acts_in = getattr(actor.encoder, "bf16", None)  # None: the nearest-entity encoder of method=mappo, no LSTM
+    if acts_in is not None:
+        actor.encoder.bf16 = bf16
     actor.train()
     t0 = time.time()
     sums: dict[str, float] = {}
@@ -130,6 +139,8 @@ def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: floa
                 sums["bind_agree"] += float(agree[bind].sum())
                 sums["bind_safe"] += float(safe[bind].sum())
     actor.eval()
+    if acts_in is not None:
+        actor.encoder.bf16 = acts_in
     nb = max(int(data["bind"].sum()), 1)
     weight = n + bind_weight * int(data["bind"].sum())  # the loss is a weighted mean over rows
     return {"loss": sums["loss"] / weight, "agreement": sums["agree"] / n, "safe": sums["safe"] / n,
@@ -184,6 +195,8 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
         raise ConfigError(f"distill.max_minutes={dc['max_minutes']}: minutes >= 0 (0 = no budget)")
     if not 0.0 <= config_number("distill.keep", dc["keep"]) <= 1.0:
         raise ConfigError(f"distill.keep={dc['keep']}: a fraction in [0, 1]")
+    if dc.get("resume_window", "rebuild") not in RESUME_WINDOWS:
+        raise ConfigError(f"distill.resume_window={dc['resume_window']}: one of {', '.join(RESUME_WINDOWS)}")
     return counts
 
 
@@ -251,6 +264,39 @@ def _load_student(cfg: DictConfig, dc: dict, teacher: LearnedPolicy, base: dict)
     return actor, spec, init["distill"] if resume else {}
 
 
+def _rebuilt_window(out_dir: Path, resume: str, start: int, window: int, window_first: int, student: LearnedPolicy,
+                    gen: torch.Generator, collect: Any) -> Iterator[dict[str, torch.Tensor]]:
+    """The rows of rounds ``max(window_first, start - window + 1) .. start - 1`` collected again, as the stopped run
+    had them in its window: round k from its own generator state (``round_k.pt``) with round k-1's student
+    driving (in round 0 the teacher drives every world, so ``student`` is not used)."""
+    first = max(window_first, start - window + 1)
+    if first < start:
+        print(f"distill.resume={resume}: re-collecting rounds {first}-{start - 1} for the row window")
+    for k in range(first, start):
+        here = load_round(out_dir, k, resume)
+        gen.set_state(here["distill"]["generator_start"])
+        driver = student
+        if k > 0:
+            driver = copy.copy(student)  # the same policy settings and network, round k-1's weights
+            driver.actor = copy.deepcopy(student.actor)
+            driver.actor.load_state_dict(load_round(out_dir, k - 1, resume)["actor_state_dict"])
+        yield collect(k, driver)[0]
+
+
+def load_round(out_dir: Path, k: int, resume: str) -> dict:
+    """``round_k.pt`` of a distillation run, with the generator state a resume re-collects it from."""
+    path = out_dir / f"round_{k:02d}.pt"
+    if not path.exists():
+        raise ConfigError(f"distill.resume={resume}: its row window is rebuilt from {path}, which is missing "
+                          "(distill.resume_window=empty continues without the earlier rounds' rows)")
+    ckpt = load_checkpoint(path)
+    meta = ckpt.get("distill") or {}
+    if meta.get("round") != k or "generator_start" not in meta:
+        raise ConfigError(f"distill.resume={resume}: {path} is not round {k} of this run with its generator state "
+                          "(distill.resume_window=empty continues without the earlier rounds' rows)")
+    return ckpt
+
+
 def last_round_inside(clocks: list[tuple[int, float]], max_minutes: float) -> int | None:
     """The last round whose clock (``elapsed_minutes``) ended inside ``max_minutes``; None if none did. A budget
     stops the run after the round that crosses it, so that round is past the budget and this is the one that is not."""
@@ -297,9 +343,17 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         scenario = scenario_node(cfg, str(val.get("scenario", "dense")), "distill.validate.scenario")
         val_cfg = build_env_config(cfg.env, scenario, cfg.reward, cfg.robot, max_entities=teacher.max_entities)
     env = FormationEnv(env_cfg, num_envs=num_envs, seed=training_episode_seed(int(dc["seed"])))
-    gen = torch.Generator().manual_seed(int(dc["seed"]) + start)
+    gen = torch.Generator()
     table = torch.tensor(stages)
     data: dict[str, list[torch.Tensor]] = {k: [] for k in ROW_KEYS}
+
+    def collect(r: int, driver: LearnedPolicy) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
+        """Round r's rows: its densities and episodes, the teacher or ``driver`` in each world (``gen`` at the
+        round's start state)."""
+        pick = torch.randint(0, len(stages), (num_envs,), generator=gen)
+        env.set_obstacle_counts(table[pick, 0], table[pick, 1])
+        env.reset(seed=training_episode_seed(int(dc["seed"]) + 1000 * r))
+        return collect_round(env, teacher, driver, steps, 0.5**r, float(dc["keep"]), gen)
     # the teacher's training record travels with the student; its own provenance note does not describe the student
     carried = {k: v for k, v in base.items()
                if k not in ("format", "actor_state_dict", "optimizer_state_dict", "shipped_from")}
@@ -309,21 +363,34 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     def clock() -> float:  # the run's minutes, a resumed run's earlier ones included
         return minutes_before + (time.time() - t_all) / 60
 
+    # the round the window may reach back to: 0, or the round an `empty` resume started with no rows
+    window_first = start
+    if resumed and dc.get("resume_window", "rebuild") == "rebuild" and "generator_next" in resumed:
+        window_first = int(resumed["window_first"])
+        for rows in _rebuilt_window(out_dir, resume, start, window, window_first, student, gen, collect):
+            for key in ROW_KEYS:
+                data[key].append(rows[key])
+        gen.set_state(resumed["generator_next"])
+    else:
+        if resumed and dc.get("resume_window", "rebuild") == "rebuild":  # written before session 24
+            print(f"distill.resume={resume}: the checkpoint has no generator state, so the row window starts empty "
+                  "(as distill.resume_window=empty)")
+        gen.manual_seed(int(dc["seed"]) + start)
+
     log_path = out_dir / "metrics.jsonl"
     bar = tqdm(range(start, start + rounds), desc=f"distil {teacher.name} -> {method['name']}", unit="round")
     path = out_dir / "last.pt"
     clocks: list[tuple[int, float]] = []  # (round, elapsed_minutes) of this run's rounds
     for r in bar:
-        pick = torch.randint(0, len(stages), (num_envs,), generator=gen)
-        env.set_obstacle_counts(table[pick, 0], table[pick, 1])
-        env.reset(seed=training_episode_seed(int(dc["seed"]) + 1000 * r))
         t0 = time.time()
-        rows, row = collect_round(env, teacher, student, steps, 0.5**r, float(dc["keep"]), gen)
+        generator_start = gen.get_state()
+        rows, row = collect(r, student)
         for k in ROW_KEYS:
             data[k] = [*data[k], rows[k]][-window:]
         row = {"round": r, **row, "collect_seconds": time.time() - t0}
         row |= fit(student_actor, {k: torch.cat(v) for k, v in data.items()}, int(dc["epochs"]), float(dc["lr"]),
-                   float(dc["bind_weight"]), int(dc["batch_size"]), seed=int(dc["seed"]) + r)
+                   float(dc["bind_weight"]), int(dc["batch_size"]), seed=int(dc["seed"]) + r,
+                   bf16=bool(dc.get("bf16", False)))
         # a clock budget ends the run after the round that reaches it (scored, like the last round)
         out_of_time = max_minutes > 0 and clock() >= max_minutes
         last = r == start + rounds - 1 or out_of_time
@@ -341,6 +408,9 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                              "actor_state_dict": student_actor.state_dict(),
                              "distill": {"teacher": teacher.name, "teacher_checkpoint": teacher.checkpoint, **row,
                                          "earlier_minutes": earlier,
+                                         # what a resume needs to re-collect this round and to go on after it
+                                         "generator_start": generator_start, "generator_next": gen.get_state(),
+                                         "window_first": window_first,
                                          "command": " ".join(sys.argv), "resumed_from": str(resume or ""),
                                          "settings": dc}}  # the full distill config: defaults change
         path = save_checkpoint(out_dir / "last.pt", payload)
