@@ -134,7 +134,7 @@ def test_an_empty_window_resume_and_checkpoints_from_before_session_24(tmp_path:
                                                                       capsys: pytest.CaptureFixture) -> None:
     """distill.resume_window=empty: no earlier rows and the generator seeded from the round, which is also what a
     checkpoint without generator state (written before session 24) gets, with a note; a rebuild that misses a
-    round file fails in one line."""
+    round file, or that would collect the rows another way, fails in one line."""
     stopped = tmp_path / "stopped"
     straight = distill(_cfg("distill.rounds=3", *RESUME), tmp_path / "straight")
     distill(_cfg("distill.rounds=2", *RESUME), stopped)
@@ -153,6 +153,9 @@ def test_an_empty_window_resume_and_checkpoints_from_before_session_24(tmp_path:
     assert _same_actor(load_checkpoint(empty), load_checkpoint(before))
     assert not _same_actor(load_checkpoint(empty), load_checkpoint(straight))  # a different run from round 2 on
     assert load_checkpoint(empty)["distill"]["window_first"] == 2  # a later rebuild does not reach behind it
+    with pytest.raises(ConfigError, match=r"distill.keep=0.2: the resumed run collected its rows with 0.5"):
+        distill(_cfg("distill.rounds=1", f"distill.resume={tmp_path / 'gap/last.pt'}", "distill.window=3",
+                     "distill.keep=0.2"), tmp_path / "x")
     (tmp_path / "gap/round_00.pt").unlink()
     with pytest.raises(ConfigError, match=r"round_00.pt, which is missing \(distill.resume_window=empty"):
         distill(_cfg("distill.rounds=1", f"distill.resume={tmp_path / 'gap/last.pt'}", *RESUME), tmp_path / "x")

@@ -45,6 +45,7 @@ ROW_KEYS = ("own", "entities", "entity_count", "target", "bind")
 # what a resume does with the row window: re-collect the earlier rounds' rows (as if the run had not stopped), or
 # start without them and with a generator seeded from the round (before session 24 the only way)
 RESUME_WINDOWS = ("rebuild", "empty")
+ROUND_SETTINGS = ("seed", "steps", "num_envs", "stages", "keep")  # what a round's rows depend on, besides the weights
 
 
 @torch.no_grad()
@@ -366,6 +367,12 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     # the round the window may reach back to: 0, or the round an `empty` resume started with no rows
     window_first = start
     if resumed and dc.get("resume_window", "rebuild") == "rebuild" and "generator_next" in resumed:
+        was = resumed.get("settings", {})
+        for key in ROUND_SETTINGS:  # the window's rows are collected again, so they must be collected the same way
+            if was.get(key) != dc.get(key):
+                raise ConfigError(f"distill.{key}={dc.get(key)}: the resumed run collected its rows with "
+                                  f"{was.get(key)}, and a resume collects its window again (keep it, or "
+                                  "distill.resume_window=empty to go on without those rows)")
         window_first = int(resumed["window_first"])
         for rows in _rebuilt_window(out_dir, resume, start, window, window_first, student, gen, collect):
             for key in ROW_KEYS:
