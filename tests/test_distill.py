@@ -138,10 +138,17 @@ def test_an_empty_window_resume_and_checkpoints_from_before_session_24(tmp_path:
     stopped = tmp_path / "stopped"
     straight = distill(_cfg("distill.rounds=3", *RESUME), tmp_path / "straight")
     distill(_cfg("distill.rounds=2", *RESUME), stopped)
-    for name in ("empty", "old", "gap"):
+    for name in ("empty", "empty_on", "old", "gap"):
         shutil.copytree(stopped, tmp_path / name)
     empty = distill(_cfg("distill.rounds=1", f"distill.resume={tmp_path / 'empty/last.pt'}",
                          "distill.resume_window=empty", *RESUME), tmp_path / "x")
+    # that run resumed again (rebuilt) equals it had it not stopped: its window reaches back to round 2, not 0
+    distill(_cfg("distill.rounds=2", f"distill.resume={tmp_path / 'empty_on/last.pt'}",
+                 "distill.resume_window=empty", *RESUME), tmp_path / "x")
+    capsys.readouterr()
+    distill(_cfg("distill.rounds=1", f"distill.resume={empty}", *RESUME), tmp_path / "x")
+    assert "re-collecting rounds 2-2 for the row window" in capsys.readouterr().out
+    assert _same_actor(load_checkpoint(tmp_path / "empty/round_03.pt"), load_checkpoint(tmp_path / "empty_on/last.pt"))
     old = load_checkpoint(tmp_path / "old/last.pt")
     for key in ("generator_start", "generator_next", "window_first"):
         del old["distill"][key]
@@ -150,9 +157,10 @@ def test_an_empty_window_resume_and_checkpoints_from_before_session_24(tmp_path:
     capsys.readouterr()
     before = distill(_cfg("distill.rounds=1", f"distill.resume={tmp_path / 'old/last.pt'}", *RESUME), tmp_path / "x")
     assert "has no generator state, so the row window starts empty" in capsys.readouterr().out
-    assert _same_actor(load_checkpoint(empty), load_checkpoint(before))
-    assert not _same_actor(load_checkpoint(empty), load_checkpoint(straight))  # a different run from round 2 on
-    assert load_checkpoint(empty)["distill"]["window_first"] == 2  # a later rebuild does not reach behind it
+    empty_2 = load_checkpoint(tmp_path / "empty/round_02.pt")
+    assert _same_actor(empty_2, load_checkpoint(before))
+    assert not _same_actor(empty_2, load_checkpoint(straight))  # a different run from round 2 on
+    assert empty_2["distill"]["window_first"] == 2
     with pytest.raises(ConfigError, match=r"distill.keep=0.2: the resumed run collected its rows with 0.5"):
         distill(_cfg("distill.rounds=1", f"distill.resume={tmp_path / 'gap/last.pt'}", "distill.window=3",
                      "distill.keep=0.2"), tmp_path / "x")
