@@ -6,8 +6,10 @@ student (same network, loss, optimiser and conf/distill settings; one pass), so 
 by measurement. Run it with the allocator setting of docs/training.md (MALLOC_*), as the distillation runs.
 
     python benchmarks/bench_distill_fit.py [--rows 270000] [--batch-sizes 2048 4096 8192 16384] [--threads 2] [--bf16]
+        [--student-network wide]
 
-``--bf16`` fits with the LSTM under bf16 autocast (``distill.bf16=true``).
+``--bf16`` fits with the LSTM under bf16 autocast (``distill.bf16=true``); ``--student-network`` grows the student
+into a conf/network's widths first (``distill.student_network``).
 """
 
 from __future__ import annotations
@@ -25,7 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from formation import load_env_config  # noqa: E402
 from formation.env.observation import ENTITY_DIM, OWN_DIM  # noqa: E402
 from formation.methods import make_method  # noqa: E402
+from formation.policies.checkpoint import load_checkpoint  # noqa: E402
 from formation.policies.distill import fit  # noqa: E402
+from formation.policies.models import build_actor, widen_actor_state  # noqa: E402
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
@@ -46,16 +50,25 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[2048, 4096, 8192, 16384])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--bf16", action="store_true", help="the LSTM under bf16 autocast, as distill.bf16=true")
+    parser.add_argument("--student-network", default=None, help="grow the student into this conf/network's widths")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     env_cfg = load_env_config("dense")
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose("config", overrides=["method=ours_fast"])
     student = make_method(cfg, env_cfg)
+    start = student.actor
+    if args.student_network:  # as distill.student_network: the same policy in wider layers
+        with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+            net = compose("config", overrides=[f"network={args.student_network}"]).network
+        spec = load_checkpoint(Path(CONF).parent / student.checkpoint)["network"]
+        start = build_actor({**spec, "encoder_hidden": int(net.encoder_hidden),
+                             "hidden_dims": [int(h) for h in net.hidden_dims]})
+        start.load_state_dict(widen_actor_state(student.actor.state_dict(), start))
     data = random_rows(args.rows, student.max_entities, env_cfg.num_actions)
     results = []
     for batch in args.batch_sizes:
-        actor = copy.deepcopy(student.actor)  # every size starts from the same weights
+        actor = copy.deepcopy(start)  # every size starts from the same weights
         t0 = time.perf_counter()
         fit(actor, data, epochs=1, lr=float(cfg.distill.lr), bind_weight=float(cfg.distill.bind_weight),
             batch_size=batch, bf16=args.bf16)
