@@ -28,7 +28,7 @@ from formation import load_env_config  # noqa: E402
 from formation.env.observation import ENTITY_DIM, OWN_DIM  # noqa: E402
 from formation.methods import make_method  # noqa: E402
 from formation.policies.checkpoint import load_checkpoint  # noqa: E402
-from formation.policies.distill import fit  # noqa: E402
+from formation.policies.distill import _student_spec, fit  # noqa: E402
 from formation.policies.models import build_actor, widen_actor_state  # noqa: E402
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
@@ -58,13 +58,12 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
         cfg = compose("config", overrides=["method=ours_fast"])
     student = make_method(cfg, env_cfg)
     start = student.actor
-    if args.student_network:  # as distill.student_network: the same policy in wider layers
-        with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-            net = compose("config", overrides=[f"network={args.student_network}"]).network
-        spec = load_checkpoint(Path(CONF).parent / student.checkpoint)["network"]
-        start = build_actor({**spec, "encoder_hidden": int(net.encoder_hidden),
-                             "hidden_dims": [int(h) for h in net.hidden_dims]})
-        start.load_state_dict(widen_actor_state(student.actor.state_dict(), start))
+    if args.student_network:  # grown as distill.student_network grows it: the same policy in wider layers
+        ckpt = load_checkpoint(Path(CONF).parent / student.checkpoint)
+        spec, _ = _student_spec({"student_network": args.student_network}, cfg, ckpt, ckpt["network"],
+                                student.checkpoint)
+        start = build_actor(spec)
+        start.load_state_dict(widen_actor_state(ckpt["actor_state_dict"], start))
     data = random_rows(args.rows, student.max_entities, env_cfg.num_actions)
     results = []
     for batch in args.batch_sizes:

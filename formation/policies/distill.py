@@ -24,7 +24,7 @@ import copy
 import json
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -266,22 +266,25 @@ def _load_student(cfg: DictConfig, dc: dict, teacher: LearnedPolicy, base: dict)
 
 
 def _rebuilt_window(out_dir: Path, resume: str, start: int, window: int, window_first: int, student: LearnedPolicy,
-                    gen: torch.Generator, collect: Any) -> Iterator[dict[str, torch.Tensor]]:
+                    gen: torch.Generator, collect: Callable[[int, LearnedPolicy], tuple[dict, dict]],
+                    ) -> Iterator[dict[str, torch.Tensor]]:
     """The rows of rounds ``max(window_first, start - window + 1) .. start - 1`` collected again, as the stopped run
     had them in its window: round k from its own generator state (``round_k.pt``) with round k-1's student
     driving (in round 0 the teacher drives every world, so ``student`` is not used)."""
     first = max(window_first, start - window + 1)
     if first < start:
         print(f"distill.resume={resume}: re-collecting rounds {first}-{start - 1} for the row window")
+    before = load_round(out_dir, first - 1, resume) if 0 < first < start else None  # round k-1's checkpoint
     for k in range(first, start):
         here = load_round(out_dir, k, resume)
         gen.set_state(here["distill"]["generator_start"])
         driver = student
-        if k > 0:
+        if before is not None:
             driver = copy.copy(student)  # the same policy settings and network, round k-1's weights
             driver.actor = copy.deepcopy(student.actor)
-            driver.actor.load_state_dict(load_round(out_dir, k - 1, resume)["actor_state_dict"])
+            driver.actor.load_state_dict(before["actor_state_dict"])
         yield collect(k, driver)[0]
+        before = here
 
 
 def load_round(out_dir: Path, k: int, resume: str) -> dict:
@@ -366,7 +369,8 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
 
     # the round the window may reach back to: 0, or the round an `empty` resume started with no rows
     window_first = start
-    if resumed and dc.get("resume_window", "rebuild") == "rebuild" and "generator_next" in resumed:
+    rebuild = bool(resumed) and dc.get("resume_window", "rebuild") == "rebuild"
+    if rebuild and "generator_next" in resumed:
         was = resumed.get("settings", {})
         for key in ROUND_SETTINGS:  # the window's rows are collected again, so they must be collected the same way
             if was.get(key) != dc.get(key):
@@ -379,7 +383,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                 data[key].append(rows[key])
         gen.set_state(resumed["generator_next"])
     else:
-        if resumed and dc.get("resume_window", "rebuild") == "rebuild":  # written before session 24
+        if rebuild:  # a checkpoint written before session 24
             print(f"distill.resume={resume}: the checkpoint has no generator state, so the row window starts empty "
                   "(as distill.resume_window=empty)")
         gen.manual_seed(int(dc["seed"]) + start)
