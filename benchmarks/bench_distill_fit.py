@@ -5,11 +5,12 @@ times one pass of `formation.policies.distill.fit` over random rows of the real 
 student (same network, loss, optimiser and conf/distill settings; one pass), so the minibatch size can be chosen
 by measurement. Run it with the allocator setting of docs/training.md (MALLOC_*), as the distillation runs.
 
-    python benchmarks/bench_distill_fit.py [--rows 270000] [--batch-sizes 2048 4096 8192 16384] [--threads 2] [--bf16]
-        [--student-network wide]
+    python benchmarks/bench_distill_fit.py [--rows 270000] [--batch-sizes 2048 4096 8192 16384] [--threads 2]
+        [--bf16 [all]] [--student-network wide]
 
-``--bf16`` fits with the LSTM under bf16 autocast (``distill.bf16=true``); ``--student-network`` grows the student
-into a conf/network's widths first (``distill.student_network``).
+``--bf16`` fits with the LSTM under bf16 autocast (``distill.bf16=true``); ``--bf16 all`` puts the whole actor's
+forward under it (the MLP's matmuls too; ``distill.bf16=all``);
+``--student-network`` grows the student into a conf/network's widths first (``distill.student_network``).
 """
 
 from __future__ import annotations
@@ -49,7 +50,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
     parser.add_argument("--rows", type=int, default=270_000, help="rows per timed pass (one round collects 270,000)")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[2048, 4096, 8192, 16384])
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--bf16", action="store_true", help="the LSTM under bf16 autocast, as distill.bf16=true")
+    parser.add_argument("--bf16", nargs="?", const="lstm", choices=("lstm", "all"), default=None,
+                        help="the LSTM under bf16 autocast (distill.bf16=true); all: the whole forward (=all)")
     parser.add_argument("--student-network", default=None, help="grow the student into this conf/network's widths")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -70,7 +72,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
         actor = copy.deepcopy(start)  # every size starts from the same weights
         t0 = time.perf_counter()
         fit(actor, data, epochs=1, lr=float(cfg.distill.lr), bind_weight=float(cfg.distill.bind_weight),
-            batch_size=batch, bf16=args.bf16)
+            batch_size=batch, bf16=args.bf16 or "off")
         seconds = time.perf_counter() - t0
         results.append({"batch_size": batch, "seconds": seconds, "rows_per_s": args.rows / seconds})
         print(f"minibatch {batch:>6}: {seconds:6.2f} s per pass over {args.rows} rows, "

@@ -80,6 +80,31 @@ def test_fit_moves_the_student_to_the_teachers_choices() -> None:
     assert after["agreement"] > 0.8  # of generalisation is the shipped policy's below); the rest stays close
 
 
+def test_fit_in_bf16_measures_and_moves_the_student_as_fp32_does() -> None:
+    """distill.bf16: the LSTM (lstm) or the whole forward (all) under bf16 autocast while fitting; the measured loss
+    and the update are fp32's to bf16 precision, and the actor acts in fp32 again afterwards."""
+    from formation.policies.distill import bf16_fit
+
+    assert [bf16_fit(v) for v in (False, True, "off", "lstm", "all")] == ["off", "lstm", "off", "lstm", "all"]
+    with pytest.raises(ConfigError, match="distill.bf16=mlp: false"):
+        bf16_fit("mlp")
+    teacher, env = _teacher()
+    gen = torch.Generator().manual_seed(0)
+    data, _ = collect_round(env, teacher, teacher, steps=20, beta=1.0, keep=0.3, gen=gen)
+    fitted = {}
+    for mode in ("off", "lstm", "all"):
+        actor = copy.deepcopy(teacher.actor)
+        fitted[mode] = (fit(actor, data, epochs=1, lr=1e-4, bind_weight=10.0, batch_size=256, bf16=mode), actor)
+        assert actor.encoder.bf16 == teacher.actor.encoder.bf16  # it acts as before
+    for mode in ("lstm", "all"):
+        assert abs(fitted[mode][0]["loss"] - fitted["off"][0]["loss"]) < 0.02 * fitted["off"][0]["loss"]
+        moved = [(a - b).abs().max() for a, b in zip(fitted[mode][1].parameters(), teacher.actor.parameters(),
+                                                      strict=True)]
+        assert max(moved) > 0
+    with pytest.raises(ValueError, match="bf16='fp16'"):
+        fit(copy.deepcopy(teacher.actor), data, epochs=1, lr=1e-4, bind_weight=10.0, bf16="fp16")
+
+
 def test_distill_run_writes_resumable_checkpoints(tmp_path: Path) -> None:
     path = distill(_cfg(), tmp_path)
     rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
@@ -290,6 +315,26 @@ def test_a_wider_student_grows_from_the_teachers_weights(tmp_path: Path) -> None
         distill(_cfg(f"distill.init_from={path}", "distill.student_network=fast"), tmp_path / "y")
 
 
+def test_a_student_can_grow_its_mlp_alone() -> None:
+    """distill.student_network=wide_mlp keeps the teacher's LSTM 64 (its weights unchanged) and grows the MLP to
+    3 x 256; before any fit it is the teacher's unmasked policy."""
+    from omegaconf import OmegaConf
+
+    from formation.policies.distill import _load_student
+
+    cfg = _cfg("distill.student_network=wide_mlp")
+    teacher, env = _teacher()
+    base = load_checkpoint(Path(CONF).parent / teacher.checkpoint)
+    grown, spec, _ = _load_student(cfg, OmegaConf.to_container(cfg.distill), teacher, base)
+    assert spec["encoder_hidden"] == 64 and spec["hidden_dims"] == [256, 256, 256]
+    for key, value in teacher.actor.encoder.lstm.state_dict().items():
+        assert torch.equal(grown.encoder.lstm.state_dict()[key], value)
+    obs = env.observation
+    rows = (obs["own"].reshape(-1, 6), obs["entities"].reshape(-1, 8, 4), obs["entity_count"].reshape(-1))
+    with torch.no_grad():
+        assert torch.allclose(grown.logits(*rows), teacher.actor.logits(*rows), atol=1e-4)
+
+
 @pytest.mark.parametrize(("override", "message"), [
     ("method=ours_shield", "acts without masks"),
     ("method=orca_f", "learned method"),
@@ -297,6 +342,7 @@ def test_a_wider_student_grows_from_the_teachers_weights(tmp_path: Path) -> None
     ("distill.rounds=0", "distill.rounds=0"),
     ("distill.keep=1.5", "distill.keep=1.5"),
     ("distill.resume_window=keep", "distill.resume_window=keep: one of rebuild, empty"),
+    ("distill.bf16=fp16", "distill.bf16=fp16: false"),
     ("distill.max_minutes=-5", "distill.max_minutes=-5"),
     ("distill.max_minutes=soon", "distill.max_minutes='soon': not a number"),
     ("distill.keep=most", "distill.keep='most': not a number"),

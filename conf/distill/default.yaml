@@ -25,7 +25,8 @@ window: 8                # rounds whose rows the student is fitted to (older one
 epochs: 2                # passes over the window's rows per round
 lr: 1.0e-3
 batch_size: 4096
-bf16: false              # the LSTM under bf16 autocast while fitting (network.bf16 does so for MAPPO); it acts in fp32
+bf16: false              # true (= lstm): the LSTM under bf16 autocast while fitting (network.bf16 does so for MAPPO);
+                         # all: the whole forward (the MLP too); logits and loss fp32, and it acts in fp32
 validate:                # validation score every `every` rounds and after the last (episodes 0 = off)
   scenario: dense
   seed: 1000

@@ -45,6 +45,8 @@ ROW_KEYS = ("own", "entities", "entity_count", "target", "bind")
 # what a resume does with the row window: re-collect the earlier rounds' rows (as if the run had not stopped), or
 # start without them and with a generator seeded from the round (before session 24 the only way)
 RESUME_WINDOWS = ("rebuild", "empty")
+# distill.bf16: what of the student's forward runs under bf16 autocast while it is fitted (false = off, true = lstm)
+BF16_FITS = ("off", "lstm", "all")
 ROUND_SETTINGS = ("seed", "steps", "num_envs", "stages", "keep")  # what a round's rows depend on, besides the weights
 
 
@@ -103,26 +105,30 @@ def collect_round(env: FormationEnv, teacher: LearnedPolicy, student: LearnedPol
 
 
 def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: float, bind_weight: float,
-        batch_size: int = 4096, seed: int = 0, bf16: bool = False) -> dict[str, float]:
+        batch_size: int = 4096, seed: int = 0, bf16: str = "off") -> dict[str, float]:
     """Cross-entropy of the actor's logits against the teacher's distributions, bind rows weighted up.
 
-    ``bf16``: the LSTM under bf16 autocast while fitting (as MAPPO trains it; the loss stays fp32); the actor
-    acts as before afterwards. Returns the last epoch's loss, how often the actor's first choice is the
+    ``bf16`` (one of BF16_FITS): ``lstm``, the LSTM under bf16 autocast while fitting (as MAPPO trains it);
+    ``all``, the whole forward (the MLP's matmuls too); the logits and the loss stay fp32, and the actor acts
+    as before afterwards. Returns the last epoch's loss, how often the actor's first choice is the
     teacher's (``agreement``) and is a move the masks leave (``safe``), on all rows and on bind rows.
     """
     gen = torch.Generator().manual_seed(seed)
     n = data["bind"].shape[0]
     opt = torch.optim.Adam(actor.parameters(), lr=lr)
     acts_in = getattr(actor.encoder, "bf16", None)  # None: the nearest-entity encoder of method=mappo, no LSTM
+    if bf16 not in BF16_FITS:
+        raise ValueError(f"bf16={bf16!r}: one of {', '.join(BF16_FITS)}")
     if acts_in is not None:
-        actor.encoder.bf16 = bf16
+        actor.encoder.bf16 = bf16 != "off"
     actor.train()
     t0 = time.time()
     sums: dict[str, float] = {}
     for _ in range(epochs):
         sums = dict.fromkeys(("loss", "agree", "safe", "bind_agree", "bind_safe"), 0.0)
         for idx in torch.randperm(n, generator=gen).split(batch_size):
-            logits = actor.logits(data["own"][idx], data["entities"][idx], data["entity_count"][idx])
+            with torch.autocast(device_type=idx.device.type, dtype=torch.bfloat16, enabled=bf16 == "all"):
+                logits = actor.logits(data["own"][idx], data["entities"][idx], data["entity_count"][idx])
             target, bind = data["target"][idx], data["bind"][idx]
             w = 1.0 + bind_weight * bind.float()
             loss = (-(target * F.log_softmax(logits, -1)).sum(-1) * w).sum() / w.sum()
@@ -196,9 +202,18 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
         raise ConfigError(f"distill.max_minutes={dc['max_minutes']}: minutes >= 0 (0 = no budget)")
     if not 0.0 <= config_number("distill.keep", dc["keep"]) <= 1.0:
         raise ConfigError(f"distill.keep={dc['keep']}: a fraction in [0, 1]")
+    bf16_fit(dc.get("bf16", False))
     if dc.get("resume_window", "rebuild") not in RESUME_WINDOWS:
         raise ConfigError(f"distill.resume_window={dc['resume_window']}: one of {', '.join(RESUME_WINDOWS)}")
     return counts
+
+
+def bf16_fit(value: object) -> str:
+    """``distill.bf16`` as one of BF16_FITS: false/off, true/lstm (what true meant in session 24) or all."""
+    named = {False: "off", True: "lstm"}.get(value, value) if isinstance(value, bool) else value
+    if named not in BF16_FITS:
+        raise ConfigError(f"distill.bf16={value}: false (off), true (lstm: the LSTM) or all (the whole forward)")
+    return str(named)
 
 
 def _load_teacher(cfg: DictConfig, dc: dict, method: dict, env_cfg: Any) -> tuple[LearnedPolicy, Any, dict]:
@@ -401,7 +416,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         row = {"round": r, **row, "collect_seconds": time.time() - t0}
         row |= fit(student_actor, {k: torch.cat(v) for k, v in data.items()}, int(dc["epochs"]), float(dc["lr"]),
                    float(dc["bind_weight"]), int(dc["batch_size"]), seed=int(dc["seed"]) + r,
-                   bf16=bool(dc.get("bf16", False)))
+                   bf16=bf16_fit(dc.get("bf16", False)))
         # a clock budget ends the run after the round that reaches it (scored, like the last round)
         out_of_time = max_minutes > 0 and clock() >= max_minutes
         last = r == start + rounds - 1 or out_of_time
