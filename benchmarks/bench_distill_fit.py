@@ -6,16 +6,18 @@ student (same network, loss, optimiser and conf/distill settings; one pass), so 
 by measurement. Run it with the allocator setting of docs/training.md (MALLOC_*), as the distillation runs.
 
     python benchmarks/bench_distill_fit.py [--rows 270000] [--batch-sizes 2048 4096 8192 16384] [--threads 2]
-        [--bf16 [all]] [--student-network wide]
+        [--bf16 [all]] [--student-network wide] [--profile]
 
 ``--bf16`` fits with the LSTM under bf16 autocast (``distill.bf16=true``); ``--bf16 all`` puts the whole actor's
 forward under it (the MLP's matmuls too; ``distill.bf16=all``);
-``--student-network`` grows the student into a conf/network's widths first (``distill.student_network``).
+``--student-network`` grows the student into a conf/network's widths first (``distill.student_network``);
+``--profile`` prints where each pass's time goes (torch.profiler, by operator).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import sys
 import time
@@ -53,6 +55,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
     parser.add_argument("--bf16", nargs="?", const="lstm", choices=("lstm", "all"), default=None,
                         help="the LSTM under bf16 autocast (distill.bf16=true); all: the whole forward (=all)")
     parser.add_argument("--student-network", default=None, help="grow the student into this conf/network's widths")
+    parser.add_argument("--profile", action="store_true", help="print torch.profiler's top operators of each pass")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     env_cfg = load_env_config("dense")
@@ -70,10 +73,15 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
     results = []
     for batch in args.batch_sizes:
         actor = copy.deepcopy(start)  # every size starts from the same weights
+        profiler = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) if args.profile \
+            else contextlib.nullcontext()
         t0 = time.perf_counter()
-        fit(actor, data, epochs=1, lr=float(cfg.distill.lr), bind_weight=float(cfg.distill.bind_weight),
-            batch_size=batch, bf16=args.bf16 or "off")
+        with profiler:
+            fit(actor, data, epochs=1, lr=float(cfg.distill.lr), bind_weight=float(cfg.distill.bind_weight),
+                batch_size=batch, bf16=args.bf16 or "off")
         seconds = time.perf_counter() - t0
+        if args.profile:  # where a pass's time goes (the profiler slows it, so this pass's time is not comparable)
+            print(profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=8))
         results.append({"batch_size": batch, "seconds": seconds, "rows_per_s": args.rows / seconds})
         print(f"minibatch {batch:>6}: {seconds:6.2f} s per pass over {args.rows} rows, "
               f"{args.rows / seconds / 1000:.1f} k rows/s", flush=True)
