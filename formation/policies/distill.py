@@ -202,7 +202,6 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
         raise ConfigError(f"distill.max_minutes={dc['max_minutes']}: minutes >= 0 (0 = no budget)")
     if not 0.0 <= config_number("distill.keep", dc["keep"]) <= 1.0:
         raise ConfigError(f"distill.keep={dc['keep']}: a fraction in [0, 1]")
-    bf16_fit(dc.get("bf16", False))
     if dc.get("resume_window", "rebuild") not in RESUME_WINDOWS:
         raise ConfigError(f"distill.resume_window={dc['resume_window']}: one of {', '.join(RESUME_WINDOWS)}")
     return counts
@@ -210,7 +209,7 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
 
 def bf16_fit(value: object) -> str:
     """``distill.bf16`` as one of BF16_FITS: false/off, true/lstm (what true meant in session 24) or all."""
-    named = {False: "off", True: "lstm"}.get(value, value) if isinstance(value, bool) else value
+    named = {False: "off", True: "lstm"}[value] if isinstance(value, bool) else value
     if named not in BF16_FITS:
         raise ConfigError(f"distill.bf16={value}: false (off), true (lstm: the LSTM) or all (the whole forward)")
     return str(named)
@@ -335,6 +334,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     dc = OmegaConf.to_container(cfg.distill, resolve=True)
     method = OmegaConf.to_container(cfg.method, resolve=True)
     counts = _checked_counts(dc, method)
+    bf16 = bf16_fit(dc.get("bf16", False))
     rounds, steps, num_envs, window = (counts[k] for k in ("rounds", "steps", "num_envs", "window"))
     stages = [(int(a), int(b)) for a, b in dc["stages"]]
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot,
@@ -416,7 +416,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         row = {"round": r, **row, "collect_seconds": time.time() - t0}
         row |= fit(student_actor, {k: torch.cat(v) for k, v in data.items()}, int(dc["epochs"]), float(dc["lr"]),
                    float(dc["bind_weight"]), int(dc["batch_size"]), seed=int(dc["seed"]) + r,
-                   bf16=bf16_fit(dc.get("bf16", False)))
+                   bf16=bf16)
         # a clock budget ends the run after the round that reaches it (scored, like the last round)
         out_of_time = max_minutes > 0 and clock() >= max_minutes
         last = r == start + rounds - 1 or out_of_time
