@@ -13,6 +13,7 @@ environment at start, which run.py cannot do for itself):
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import math
@@ -20,7 +21,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -570,12 +571,6 @@ def train(cfg: DictConfig) -> Path:
         _warm_start(st, bc, writer, save)
         elapsed_before += time.time() - t_bc  # wall-clock figures include the warm start
         wall0 += time.time() - t_bc
-    stop_flag = [False]
-
-    def _on_signal(signum: int, frame: Any) -> None:
-        stop_flag[0] = True
-
-    old = signal.signal(signal.SIGTERM, _on_signal) if _main_thread() else None
     total = int(tc["iterations"])
     live = None
     if OmegaConf.select(cfg, "viewer.live", default=False):
@@ -583,31 +578,30 @@ def train(cfg: DictConfig) -> Path:
 
         live = LiveView(int(cfg.viewer.port), host=str(cfg.viewer.host))
     try:
-        if runner.current_learning_iteration >= total:
-            print(f"already at iteration {runner.current_learning_iteration} >= train.iterations={total}")
-        runner.train_loop(
-            total,
-            curriculum,
-            save,
-            writer,
-            out_dir / "metrics.jsonl",
-            max_seconds=float(_get(tc, "max_minutes", 0)) * 60.0,
-            save_interval=int(tc["save_interval"]),
-            keep_every=st["keep_every"],
-            progress=bool(_get(tc, "progress", True)),
-            log_every=int(_get(tc, "log_every", 10)),
-            desc=meta["method"],
-            stop_flag=stop_flag,
-            elapsed_before=elapsed_before,
-            actor_frozen_until=frozen["until"],
-            live=live,
-        )
+        with stop_on_sigterm() as stop_flag:
+            if runner.current_learning_iteration >= total:
+                print(f"already at iteration {runner.current_learning_iteration} >= train.iterations={total}")
+            runner.train_loop(
+                total,
+                curriculum,
+                save,
+                writer,
+                out_dir / "metrics.jsonl",
+                max_seconds=float(_get(tc, "max_minutes", 0)) * 60.0,
+                save_interval=int(tc["save_interval"]),
+                keep_every=st["keep_every"],
+                progress=bool(_get(tc, "progress", True)),
+                log_every=int(_get(tc, "log_every", 10)),
+                desc=meta["method"],
+                stop_flag=stop_flag,
+                elapsed_before=elapsed_before,
+                actor_frozen_until=frozen["until"],
+                live=live,
+            )
     finally:
         writer.close()
         if live is not None:
             live.close()
-        if old is not None:
-            signal.signal(signal.SIGTERM, old)
     path = out_dir / "last.pt"
     if not path.exists() or runner.current_learning_iteration == int(ckpt["iteration"] if ckpt else -1):
         path = save(runner.current_learning_iteration, "last.pt")
@@ -739,7 +733,22 @@ def _warm_start(st: dict[str, Any], bc: dict[str, Any], writer: Any, save: Calla
     save(0, "bc.pt")
 
 
-def _main_thread() -> bool:
+@contextlib.contextmanager
+def stop_on_sigterm() -> Iterator[list[bool]]:
+    """A flag that SIGTERM sets while the block runs, so a loop can stop after its step and checkpoint it (a
+    kill, e.g. a scheduler's, then loses nothing); the old handler comes back after. Outside the main thread,
+    where Python cannot install handlers, the flag is never set."""
     import threading
 
-    return threading.current_thread() is threading.main_thread()
+    flag = [False]
+
+    def _on_signal(signum: int, frame: Any) -> None:
+        flag[0] = True
+
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGTERM, _on_signal) if main else None
+    try:
+        yield flag
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, old)

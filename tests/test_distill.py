@@ -210,6 +210,35 @@ def test_a_clock_budget_ends_the_run_after_the_round_that_reaches_it(tmp_path: P
         distill(_cfg("distill.rounds=3", "distill.max_minutes=1e-9", f"distill.resume={path}"), tmp_path)
 
 
+def test_sigterm_ends_the_run_after_its_round(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                             capsys: pytest.CaptureFixture) -> None:
+    """A kill (SIGTERM) during round 1 ends the run after that round, checkpointed as any round is, so the resume
+    goes on as if the run had not stopped (round 2 as a straight run's)."""
+    import os
+    import signal
+
+    import formation.policies.distill as distill_module
+
+    collect, calls = distill_module.collect_round, []
+
+    def collect_and_kill(*args: object, **kwargs: object) -> tuple:
+        calls.append(1)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return collect(*args, **kwargs)
+
+    straight = distill(_cfg("distill.rounds=3", *RESUME), tmp_path / "straight")
+    monkeypatch.setattr(distill_module, "collect_round", collect_and_kill)
+    before = signal.getsignal(signal.SIGTERM)
+    stopped = distill(_cfg("distill.rounds=5", *RESUME), tmp_path / "stopped")
+    assert f"stopping after round 1: signal received; continue with distill.resume={stopped}" in capsys.readouterr().out
+    assert load_checkpoint(stopped)["distill"]["round"] == 1 and not (tmp_path / "stopped/round_02.pt").exists()
+    assert signal.getsignal(signal.SIGTERM) is before
+    monkeypatch.setattr(distill_module, "collect_round", collect)
+    resumed = distill(_cfg("distill.rounds=1", f"distill.resume={stopped}", *RESUME), tmp_path / "x")
+    assert _same_actor(load_checkpoint(straight.parent / "round_02.pt"), load_checkpoint(resumed))
+
+
 def test_the_last_round_inside_a_budget() -> None:
     """Session 23's run: budget 35.30 min, round 31 ended at 34.80, round 32 at 36.56 (the one that stopped it)."""
     clocks = [(30, 33.28), (31, 34.80), (32, 36.56)]

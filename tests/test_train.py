@@ -405,3 +405,30 @@ def test_a_resume_whose_time_budget_is_spent_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"train.max_minutes=1e-09 is spent; raise it"):
         train(_cfg(tmp_path, "train.iterations=5", "train.max_minutes=1e-9", f"train.resume={first}"))
     assert load_checkpoint(first)["iteration"] == 1
+
+
+def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                            capsys: pytest.CaptureFixture) -> None:
+    """A kill (SIGTERM, as a scheduler sends) during iteration 2 ends the run after it, checkpointed; the handler
+    is the old one again afterwards, and the run resumes from it."""
+    import os
+    import signal
+
+    from formation.policies.curriculum import DensityCurriculum
+
+    record, calls = DensityCurriculum.record, []
+
+    def record_and_kill(self: DensityCurriculum, *args: object) -> None:
+        calls.append(1)
+        if len(calls) == 40:  # inside iteration 2 (32 steps per iteration)
+            os.kill(os.getpid(), signal.SIGTERM)
+        record(self, *args)
+
+    monkeypatch.setattr(DensityCurriculum, "record", record_and_kill)
+    before = signal.getsignal(signal.SIGTERM)
+    path = train(_cfg(tmp_path, "train.iterations=6", "train.save_interval=100"))
+    assert "stopping after iteration 2: signal received" in capsys.readouterr().out
+    assert load_checkpoint(path)["iteration"] == 2 and [r["iteration"] for r in _metrics(tmp_path)] == [1, 2]
+    assert signal.getsignal(signal.SIGTERM) is before
+    monkeypatch.setattr(DensityCurriculum, "record", record)
+    assert load_checkpoint(train(_cfg(tmp_path, "train.iterations=3", f"train.resume={path}")))["iteration"] == 3

@@ -39,7 +39,7 @@ from formation.methods import compose_with, env_for_method
 from formation.policies.checkpoint import SIZE_KEYS, WIDTH_KEYS, check_network, load_checkpoint, save_checkpoint
 from formation.policies.learned import REPO_ROOT, LearnedPolicy, agent_rows, load_learned_policy
 from formation.policies.models import EntityActor, build_actor, to_world_actions, widen_actor_state
-from formation.train import training_episode_seed
+from formation.train import stop_on_sigterm, training_episode_seed
 
 ROW_KEYS = ("own", "entities", "entity_count", "target", "bind")
 # what a resume does with the row window: re-collect the earlier rounds' rows (as if the run had not stopped), or
@@ -178,8 +178,8 @@ def _student_spec(dc: dict, cfg: DictConfig, init: dict, teacher_spec: dict, sou
     return {**spec, **wanted}, True
 
 
-def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
-    """The student method and the counts of ``distill``, checked (one-line ConfigErrors)."""
+def _checked_counts(dc: dict, method: dict) -> tuple[dict[str, int], float]:
+    """The student method, the counts of ``distill`` and its ``max_minutes``, checked (one-line ConfigErrors)."""
     if method.get("kind") != "learned":
         raise ConfigError(f"method={method.get('name')}: distillation trains a learned method's actor")
     if method.get("edge_mask") or method.get("shield"):
@@ -192,19 +192,20 @@ def _checked_counts(dc: dict, method: dict) -> dict[str, int]:
     counts = {k: config_number(f"distill.{k}", dc[k], int)
               for k in ("rounds", "steps", "num_envs", "window", "epochs", "batch_size")}
     counts["validate.every"] = config_number("distill.validate.every", (dc.get("validate") or {}).get("every", 1), int)
+    max_minutes = config_number("distill.max_minutes", dc.get("max_minutes") or 0.0)
+    if max_minutes < 0:
+        raise ConfigError(f"distill.max_minutes={dc['max_minutes']}: minutes >= 0 (0 = no budget)")
     bad = [f"distill.{k}={v}" for k, v in counts.items() if v < 1]
     if bad:
         raise ConfigError(f"{', '.join(bad)}: must be >= 1")
     if dc.get("resume") and dc.get("init_from"):
         raise ConfigError("distill.resume and distill.init_from are exclusive: resume continues a run, init_from "
                           "starts a new one from a checkpoint's weights")
-    if config_number("distill.max_minutes", dc.get("max_minutes") or 0.0) < 0:
-        raise ConfigError(f"distill.max_minutes={dc['max_minutes']}: minutes >= 0 (0 = no budget)")
     if not 0.0 <= config_number("distill.keep", dc["keep"]) <= 1.0:
         raise ConfigError(f"distill.keep={dc['keep']}: a fraction in [0, 1]")
     if dc.get("resume_window", "rebuild") not in RESUME_WINDOWS:
         raise ConfigError(f"distill.resume_window={dc['resume_window']}: one of {', '.join(RESUME_WINDOWS)}")
-    return counts
+    return counts, float(max_minutes)
 
 
 def bf16_fit(value: object) -> str:
@@ -333,7 +334,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     """Run the rounds of ``cfg.distill`` for the student ``cfg.method``; returns the last checkpoint's path."""
     dc = OmegaConf.to_container(cfg.distill, resolve=True)
     method = OmegaConf.to_container(cfg.method, resolve=True)
-    counts = _checked_counts(dc, method)
+    counts, max_minutes = _checked_counts(dc, method)
     bf16 = bf16_fit(dc.get("bf16", False))
     rounds, steps, num_envs, window = (counts[k] for k in ("rounds", "steps", "num_envs", "window"))
     stages = [(int(a), int(b)) for a, b in dc["stages"]]
@@ -344,7 +345,6 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     resume = dc.get("resume")
     start = int(resumed["round"]) + 1 if resumed else 0
     minutes_before = float(resumed.get("elapsed_minutes", 0.0))
-    max_minutes = float(dc.get("max_minutes") or 0.0)
     if resumed and 0 < max_minutes <= minutes_before:  # the clock is read after a round: it would run one more
         raise ConfigError(f"distill.resume={resume}: the run has distilled {minutes_before:.1f} min, so "
                           f"distill.max_minutes={max_minutes:g} is spent; raise it (0 = no budget) to continue")
@@ -382,72 +382,76 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     def clock() -> float:  # the run's minutes, a resumed run's earlier ones included
         return minutes_before + (time.time() - t_all) / 60
 
-    # the round the window may reach back to: 0, or the round an `empty` resume started with no rows
-    window_first = start
-    rebuild = bool(resumed) and dc.get("resume_window", "rebuild") == "rebuild"
-    if rebuild and "generator_next" in resumed:
-        was = resumed.get("settings", {})
-        for key in ROUND_SETTINGS:  # the window's rows are collected again, so they must be collected the same way
-            if was.get(key) != dc.get(key):
-                raise ConfigError(f"distill.{key}={dc.get(key)}: the resumed run collected its rows with "
-                                  f"{was.get(key)}, and a resume collects its window again (keep it, or "
-                                  "distill.resume_window=empty to go on without those rows)")
-        window_first = int(resumed["window_first"])
-        for rows in _rebuilt_window(out_dir, resume, start, window, window_first, student, gen, collect):
-            for key in ROW_KEYS:
-                data[key].append(rows[key])
-        gen.set_state(resumed["generator_next"])
-    else:
-        if rebuild:  # a checkpoint written before session 24
-            print(f"distill.resume={resume}: the checkpoint has no generator state, so the row window starts empty "
-                  "(as distill.resume_window=empty)")
-        gen.manual_seed(int(dc["seed"]) + start)
+    with stop_on_sigterm() as stopping:  # a kill (SIGTERM) ends the run after its round, checkpointed
+        # the round the window may reach back to: 0, or the round an `empty` resume started with no rows
+        window_first = start
+        rebuild = bool(resumed) and dc.get("resume_window", "rebuild") == "rebuild"
+        if rebuild and "generator_next" in resumed:
+            was = resumed.get("settings", {})
+            for key in ROUND_SETTINGS:  # the window's rows are collected again, so they must be collected the same way
+                if was.get(key) != dc.get(key):
+                    raise ConfigError(f"distill.{key}={dc.get(key)}: the resumed run collected its rows with "
+                                      f"{was.get(key)}, and a resume collects its window again (keep it, or "
+                                      "distill.resume_window=empty to go on without those rows)")
+            window_first = int(resumed["window_first"])
+            for rows in _rebuilt_window(out_dir, resume, start, window, window_first, student, gen, collect):
+                for key in ROW_KEYS:
+                    data[key].append(rows[key])
+            gen.set_state(resumed["generator_next"])
+        else:
+            if rebuild:  # a checkpoint written before session 24
+                print(f"distill.resume={resume}: the checkpoint has no generator state, so the row window starts empty "
+                      "(as distill.resume_window=empty)")
+            gen.manual_seed(int(dc["seed"]) + start)
 
-    log_path = out_dir / "metrics.jsonl"
-    bar = tqdm(range(start, start + rounds), desc=f"distil {teacher.name} -> {method['name']}", unit="round")
-    path = out_dir / "last.pt"
-    clocks: list[tuple[int, float]] = []  # (round, elapsed_minutes) of this run's rounds
-    for r in bar:
-        t0 = time.time()
-        generator_start = gen.get_state()
-        rows, row = collect(r, student)
-        for k in ROW_KEYS:
-            data[k] = [*data[k], rows[k]][-window:]
-        row = {"round": r, **row, "collect_seconds": time.time() - t0}
-        row |= fit(student_actor, {k: torch.cat(v) for k, v in data.items()}, int(dc["epochs"]), float(dc["lr"]),
-                   float(dc["bind_weight"]), int(dc["batch_size"]), seed=int(dc["seed"]) + r,
-                   bf16=bf16)
-        # a clock budget ends the run after the round that reaches it (scored, like the last round)
-        out_of_time = max_minutes > 0 and clock() >= max_minutes
-        last = r == start + rounds - 1 or out_of_time
-        if val_cfg is not None and ((r - start + 1) % int(val.get("every", 1)) == 0 or last):
-            from formation.evaluate import validation_score
+        log_path = out_dir / "metrics.jsonl"
+        bar = tqdm(range(start, start + rounds), desc=f"distil {teacher.name} -> {method['name']}", unit="round")
+        path = out_dir / "last.pt"
+        clocks: list[tuple[int, float]] = []  # (round, elapsed_minutes) of this run's rounds
+        for r in bar:
+            t0 = time.time()
+            generator_start = gen.get_state()
+            rows, row = collect(r, student)
+            for k in ROW_KEYS:
+                data[k] = [*data[k], rows[k]][-window:]
+            row = {"round": r, **row, "collect_seconds": time.time() - t0}
+            row |= fit(student_actor, {k: torch.cat(v) for k, v in data.items()}, int(dc["epochs"]), float(dc["lr"]),
+                       float(dc["bind_weight"]), int(dc["batch_size"]), seed=int(dc["seed"]) + r,
+                       bf16=bf16)
+            # a clock budget ends the run after the round that reaches it (scored, like the last round)
+            out_of_time = max_minutes > 0 and clock() >= max_minutes
+            last = r == start + rounds - 1 or out_of_time
+            if val_cfg is not None and ((r - start + 1) % int(val.get("every", 1)) == 0 or last):
+                from formation.evaluate import validation_score
 
-            score = validation_score(student, val_cfg, int(val["episodes"]), int(val["seed"]))
-            row |= {f"val_{k}": v for k, v in score.items()}
-            bar.set_postfix(val=f"{100 * score['success']:.1f}%", safe=f"{row['bind_safe']:.2f}")
-        row["elapsed_minutes"] = clock()
-        clocks.append((r, row["elapsed_minutes"]))
-        with log_path.open("a") as f:
-            f.write(json.dumps(row) + "\n")
-        payload = carried | {"method": str(method["name"]), "network": student_spec,
-                             "actor_state_dict": student_actor.state_dict(),
-                             "distill": {"teacher": teacher.name, "teacher_checkpoint": teacher.checkpoint, **row,
-                                         "earlier_minutes": earlier,
-                                         # what a resume needs to re-collect this round and to go on after it
-                                         "generator_start": generator_start, "generator_next": gen.get_state(),
-                                         "window_first": window_first,
-                                         "command": " ".join(sys.argv), "resumed_from": str(resume or ""),
-                                         "settings": dc}}  # the full distill config: defaults change
-        path = save_checkpoint(out_dir / "last.pt", payload)
-        save_checkpoint(out_dir / f"round_{r:02d}.pt", payload)
-        if out_of_time:
-            inside = last_round_inside(clocks, max_minutes)
-            within = ("no round of this run ended inside it" if inside is None else
-                      f"the last round inside it is {inside} ({out_dir / f'round_{inside:02d}.pt'})")
-            print(f"distill.max_minutes={max_minutes:g} reached after round {r} ({row['elapsed_minutes']:.1f} min); "
-                  + within)
-            break
+                score = validation_score(student, val_cfg, int(val["episodes"]), int(val["seed"]))
+                row |= {f"val_{k}": v for k, v in score.items()}
+                bar.set_postfix(val=f"{100 * score['success']:.1f}%", safe=f"{row['bind_safe']:.2f}")
+            row["elapsed_minutes"] = clock()
+            clocks.append((r, row["elapsed_minutes"]))
+            with log_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            payload = carried | {"method": str(method["name"]), "network": student_spec,
+                                 "actor_state_dict": student_actor.state_dict(),
+                                 "distill": {"teacher": teacher.name, "teacher_checkpoint": teacher.checkpoint, **row,
+                                             "earlier_minutes": earlier,
+                                             # what a resume needs to re-collect this round and to go on after it
+                                             "generator_start": generator_start, "generator_next": gen.get_state(),
+                                             "window_first": window_first,
+                                             "command": " ".join(sys.argv), "resumed_from": str(resume or ""),
+                                             "settings": dc}}  # the full distill config: defaults change
+            path = save_checkpoint(out_dir / "last.pt", payload)
+            save_checkpoint(out_dir / f"round_{r:02d}.pt", payload)
+            if out_of_time:
+                inside = last_round_inside(clocks, max_minutes)
+                within = ("no round of this run ended inside it" if inside is None else
+                          f"the last round inside it is {inside} ({out_dir / f'round_{inside:02d}.pt'})")
+                print(f"distill.max_minutes={max_minutes:g} reached after round {r} "
+                      f"({row['elapsed_minutes']:.1f} min); " + within)
+                break
+            if stopping[0]:
+                print(f"stopping after round {r}: signal received; continue with distill.resume={path}")
+                break
     print(f"checkpoint: {path} (round {r})")
     return path
 
