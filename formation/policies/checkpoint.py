@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +46,20 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> dict[str, An
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    try:
+        with warnings.catch_warnings():  # torch warns before it fails on a TorchScript archive
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unreadable file: truncated, an export, text, another pickle
+        # torch's own message suggests weights_only=False for some of these, which would run the file's code: not
+        # passed on
+        if "TorchScript" in str(err):
+            why = "a TorchScript export (mode=export's policy.pt is for formation.runtime; give a training " \
+                  "checkpoint such as <run>/last.pt)"
+        else:
+            why = f"truncated, not a torch file, or holding more than tensors and plain data ({type(err).__name__})"
+        raise ValueError(f"{path} is not a formation training checkpoint: weights_only torch.load cannot read "
+                         f"it, {why}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise ValueError(f"{path} is not a formation training checkpoint (format {FORMAT})")
     return ckpt
