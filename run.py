@@ -13,7 +13,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from formation.env import ConfigError, build_env_config
+from formation.env import ConfigError, build_env_config, config_number
 
 
 def _label(cfg: DictConfig) -> str:
@@ -41,7 +41,7 @@ def _overrides() -> list[str]:
 
 
 def _run(cfg: DictConfig) -> None:
-    torch.set_num_threads(int(cfg.threads))
+    torch.set_num_threads(config_number("threads", cfg.threads, int, at_least=1))
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
     if cfg.mode == "eval":
@@ -49,6 +49,9 @@ def _run(cfg: DictConfig) -> None:
         from formation.methods import env_for_method, make_method
 
         label = _label(cfg)  # a bad label fails before the episodes are played
+        episodes, seed, num_envs, record = (config_number(f"eval.{k}", cfg.eval[k], int, **bounds) for k, bounds in
+                                            (("episodes", {"at_least": 1}), ("seed", {}), ("num_envs", {"at_least": 1}),
+                                             ("record", {"at_least": 0})))
         policy = make_method(cfg, env_cfg)
         env_cfg = env_for_method(policy, env_cfg)
         live = None
@@ -57,13 +60,12 @@ def _run(cfg: DictConfig) -> None:
 
             live = LiveView(int(cfg.viewer.port), host=str(cfg.viewer.host))
         try:
-            result = evaluate(policy, env_cfg, episodes=int(cfg.eval.episodes), seed=int(cfg.eval.seed),
-                              num_envs=int(cfg.eval.num_envs), record=int(cfg.eval.record), device=cfg.device,
-                              live=live)
+            result = evaluate(policy, env_cfg, episodes=episodes, seed=seed, num_envs=num_envs, record=record,
+                              device=cfg.device, live=live)
         finally:
             if live is not None:
                 live.close()
-        s = write_results(result, out_dir, label, cfg.scenario.name, int(cfg.eval.seed), env_cfg,
+        s = write_results(result, out_dir, label, cfg.scenario.name, seed, env_cfg,
                           figure=bool(cfg.eval.figure), checkpoint=getattr(policy, "checkpoint", None),
                           extra={"base_method": str(cfg.method.name), "overrides": _overrides()})
         lo, hi = s["success_ci95"]

@@ -61,9 +61,15 @@ def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:
     """The Policy named by cfg.method.name, built from its config (learned ones load a checkpoint)."""
     name = cfg.method.name
     params: dict[str, Any] = OmegaConf.to_container(cfg.method, resolve=True)  # type: ignore[assignment]
+    if params.get("kind") != "learned" and OmegaConf.select(cfg, "eval.checkpoint"):
+        # a baseline has no weights: its numbers would pass for the checkpoint's
+        raise ConfigError(f"eval.checkpoint={cfg.eval.checkpoint}: method={name} has no weights to load; evaluate "
+                          "the checkpoint with the learned method it was trained as (e.g. method=ours)")
     if name == "straight":
+        from formation.baselines import check_baseline_settings
         from formation.baselines.straight import StraightPolicy
 
+        check_baseline_settings(name, params)
         return StraightPolicy(env_cfg.max_speed, params["goal_gain"], params["formation_gain"])
     if params.get("kind") == "learned":  # ours, mappo, ours_edge, or any config of that kind
         from formation.policies.learned import load_learned_policy

@@ -338,9 +338,24 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     """Build env, curriculum, adapter and runner from the config (shared by train and the benchmark)."""
     s = resolve_settings(cfg)
     tc, net, method = s["train"], s["network"], s["method"]
-    for key, kind in (("iterations", int), ("num_envs", int), ("num_steps", int), ("save_interval", int),
-                      ("log_every", int), ("max_minutes", float), ("reward_scale", float)):
-        config_number(f"train.{key}", _get(tc, key, 0), kind)  # before anything is built
+    # before anything is built: a bad number would fail deep in rsl-rl (or not at all: reward_scale=0 zeroes every
+    # reward, curriculum.threshold > 1 never advances)
+    for key, kind, bounds in (("iterations", int, {"at_least": 1}), ("num_envs", int, {"at_least": 1}),
+                              ("num_steps", int, {"at_least": 1}), ("save_interval", int, {"at_least": 1}),
+                              ("log_every", int, {"at_least": 1}), ("max_minutes", float, {"at_least": 0}),
+                              ("reward_scale", float, {"above": 0})):
+        config_number(f"train.{key}", _get(tc, key, 0), kind, **bounds)
+    for key in ("num_learning_epochs", "num_mini_batches"):
+        config_number(f"train.ppo.{key}", tc["ppo"][key], int, at_least=1)
+    cur = tc.get("curriculum") or {}
+    if cur.get("enabled", True):
+        config_number("train.curriculum.threshold", cur.get("threshold", 0.8), float, above=0, at_most=1)
+        config_number("train.curriculum.min_episodes", cur.get("min_episodes", 1), int, at_least=1)
+        config_number("train.curriculum.window", cur.get("window", 1), int, at_least=1)
+        config_number("train.curriculum.replay", cur.get("replay", 0.0), float, at_least=0, at_most=1)
+    if method.get("kind") != "learned":
+        raise ConfigError(f"method={method.get('name')}: mode=train trains a learned method (ours, mappo, ...); "
+                          f"{method.get('name')} is a {method.get('kind', 'non-learned')} method with no weights")
     for key in TERMINAL_SETTINGS:
         if method.get(key) is not None:
             raise ConfigError(f"method.{key}={method[key]}: the terminal approach replaces the policy's moves, which "

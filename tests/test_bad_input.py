@@ -28,3 +28,30 @@ def test_an_unreadable_checkpoint_is_one_line_without_torchs_unsafe_advice(tmp_p
         message = str(err.value)
         assert str(path) in message and why in message and "\n" not in message
         assert "weights_only` set to `False`" not in message  # torch's advice would run the file's code
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize(("overrides", "message"), [
+    (["threads=0"], "error: threads=0: must be >= 1"),  # was torch's traceback
+    (["eval.episodes=2.5"], "error: eval.episodes=2.5: not a whole number"),  # ran 2 episodes
+    (["eval.episodes=abc"], "error: eval.episodes='abc': not a number"),
+    (["eval.record=-1"], "error: eval.record=-1: must be >= 0"),
+    # a baseline has no weights: its numbers passed for the checkpoint's
+    (["eval.checkpoint=outputs/x/last.pt"], "error: eval.checkpoint=outputs/x/last.pt: method=orca_f has no weights"),
+    (["method.time_horizon=0"], "error: method.time_horizon=0: must be > 0"),  # was a ZeroDivisionError
+    (["method.time_horizon=-5"], "error: method.time_horizon=-5: must be > 0"),  # ran on
+    (["method=apf_f", "method.static_gain=-1"], "error: method.static_gain=-1: must be >= 0"),
+    (["method=straight", "method.goal_gain=x"], "error: method.goal_gain='x': not a number"),
+])
+def test_bad_run_settings_are_one_line(tmp_path: Path, overrides: list[str], message: str) -> None:
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "run.py", "method=orca_f", "scenario=sparse", "eval.episodes=1",
+                           *overrides, f"hydra.run.dir={tmp_path}"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 2 and message in out and "Traceback" not in out, out[-500:]
+    assert not (tmp_path / "results.json").exists()

@@ -386,6 +386,30 @@ def test_a_mistyped_number_fails_in_one_line_naming_it(tmp_path: Path, override:
         train(_cfg(tmp_path, override))
 
 
+@pytest.mark.parametrize(("override", "message"), [
+    ("train.save_interval=0", "train.save_interval=0: must be >= 1"),  # was a ZeroDivisionError after iteration 1
+    ("train.iterations=-2", "train.iterations=-2: must be >= 1"),  # wrote an untrained last.pt and exited 0
+    ("train.num_steps=0", "train.num_steps=0: must be >= 1"),  # rsl-rl's message named num_mini_batches
+    ("train.iterations=2.5", "train.iterations=2.5: not a whole number"),
+    ("train.reward_scale=0", "train.reward_scale=0: must be > 0"),  # every reward would be zero
+    ("train.curriculum.threshold=2", "train.curriculum.threshold=2: must be <= 1"),  # would never advance
+    ("train.curriculum.replay=-0.1", "train.curriculum.replay=-0.1: must be >= 0"),
+    ("train.ppo.num_mini_batches=0", "train.ppo.num_mini_batches=0: must be >= 1"),
+])
+def test_an_impossible_training_setting_fails_before_anything_runs(tmp_path: Path, override: str,
+                                                                   message: str) -> None:
+    with pytest.raises(ConfigError, match=message.replace(".", r"\.")):
+        train(_cfg(tmp_path, override))
+    assert not (tmp_path / "last.pt").exists()
+
+
+@pytest.mark.parametrize("method", ["orca_f", "apf_f", "straight"])
+def test_a_baseline_is_not_trained(tmp_path: Path, method: str) -> None:
+    """mode=train method=orca_f trained an LSTM policy and saved it as orca_f, whose evaluation then ignored it."""
+    with pytest.raises(ConfigError, match=f"method={method}: mode=train trains a learned method"):
+        train(_cfg(tmp_path, method=method))
+
+
 def test_the_cost_recipe_comes_from_the_network_group_unless_train_sets_a_number() -> None:
     from formation.train import resolve_settings
 

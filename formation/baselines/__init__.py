@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from formation.env import config_number
 from formation.methods import scenario_params
 from formation.policies.base import Policy
 
@@ -12,9 +13,30 @@ BASELINES = ("orca_f", "apf_f")
 __all__ = ["BASELINES", "make_baseline", "scenario_params"]
 
 
+# What each baseline setting may be (a bad one failed deep inside, e.g. time_horizon=0 as a division by zero, or
+# ran on with nonsense, e.g. a negative horizon): "positive" > 0, "non-negative" >= 0, "count" a whole number >= 1.
+_BOUNDS = {
+    "positive": ("time_horizon", "time_horizon_obst", "time_horizon_wall", "neighbor_dist", "min_gap",
+                 "agent_influence", "dynamic_influence", "static_influence", "wall_influence"),
+    "non-negative": ("goal_gain", "formation_gain", "agent_margin", "obstacle_margin", "wall_margin",
+                     "agent_gain", "dynamic_gain", "static_gain", "wall_gain"),
+    "count": ("max_neighbors",),
+}
+
+
+def check_baseline_settings(name: str, cfg: Mapping[str, Any]) -> None:
+    """One-line ConfigError for the first baseline setting of ``cfg`` out of its range (see _BOUNDS)."""
+    for kind, keys in _BOUNDS.items():
+        for key in keys:
+            if key in cfg:
+                bounds = {"positive": {"above": 0}, "non-negative": {"at_least": 0}, "count": {"at_least": 1}}[kind]
+                config_number(f"method.{key}", cfg[key], int if kind == "count" else float, **bounds)
+
+
 def make_baseline(name: str, cfg: Mapping[str, Any], env_cfg: Any) -> Policy:
     """The baseline policy `name` with the gains of `cfg` (a conf/method dict) for the world `env_cfg`."""
     cfg = scenario_params(cfg, getattr(env_cfg, "scenario", ""))
+    check_baseline_settings(name, cfg)
     if name == "orca_f":
         from formation.baselines.orca_f import OrcaFPolicy
 

@@ -24,13 +24,25 @@ class ConfigError(ValueError):
     """A configuration value that cannot work; the message names it in one line."""
 
 
-def config_number(name: str, value: Any, kind: type = float) -> Any:
+def config_number(name: str, value: Any, kind: type = float, at_least: float | None = None,
+                  above: float | None = None, at_most: float | None = None) -> Any:
     """``kind(value)``, or a ConfigError naming ``name``: Hydra passes a mistyped value on as a string, and
-    int() of it would fail later, far from the setting."""
+    int() of it would fail later, far from the setting. ``kind=int`` refuses a fraction (int(2.5) would silently
+    be 2); ``at_least``, ``above`` and ``at_most`` bound the value."""
     try:
-        return kind(value)
+        if kind is int and isinstance(value, float) and not value.is_integer():
+            raise ValueError
+        number = kind(value)
     except (TypeError, ValueError):
-        raise ConfigError(f"{name}={value!r}: not a number") from None
+        what = "not a whole number" if kind is int and isinstance(value, float) else "not a number"
+        raise ConfigError(f"{name}={value!r}: {what}") from None
+    if at_least is not None and not number >= at_least:
+        raise ConfigError(f"{name}={value!r}: must be >= {at_least:g}")
+    if above is not None and not number > above:
+        raise ConfigError(f"{name}={value!r}: must be > {above:g}")
+    if at_most is not None and not number <= at_most:
+        raise ConfigError(f"{name}={value!r}: must be <= {at_most:g}")
+    return number
 
 
 def action_table(speed_levels: Any, num_directions: int) -> torch.Tensor:
