@@ -54,6 +54,7 @@ def evaluate(policy: Policy, env_cfg: EnvConfig, episodes: int = 100, seed: int 
     env = env or FormationEnv(env_cfg, num_envs=B, seed=seed, device=device)
     obs, _ = env.reset(seed=seed, options={"episode_ids": torch.arange(B)})
     policy.reset(None)
+    policy.seed(seed)  # a sampling policy's draws repeat with the episodes
     rows: dict[int, dict[str, Any]] = {}
     frames: dict[int, list[tuple[np.ndarray, ...]]] = {}
 

@@ -336,3 +336,20 @@ def test_shield_keeps_a_goal_seeking_learned_policy_off_the_obstacles():
     assert plain["collision_rate"] == 1.0
     shielded = summarize(evaluate(policy, env_cfg, episodes=20, seed=0, progress=False).episodes, "goal", "sparse", 0)
     assert shielded["failure_causes"]["collision_static"] == 0 and shielded["failure_causes"]["collision_dynamic"] <= 1
+
+
+def test_a_sampling_policy_repeats_with_the_seed() -> None:
+    """eval.greedy=false: the draws come from a generator seeded with the episodes' seed, so the same evaluation
+    gives the same episodes again (it gave other ones on every run before)."""
+    from formation.methods import env_for_method
+    from formation.policies.learned import REPO_ROOT, load_learned_policy
+
+    path = REPO_ROOT / "formation/policies/shipped/ours.pt"
+    runs = {}
+    for name, greedy, seed in (("a", False, 0), ("b", False, 0), ("greedy", True, 0)):
+        policy = load_learned_policy(path, greedy=greedy)
+        env_cfg = env_for_method(policy, SPARSE)
+        runs[name] = evaluate(policy, env_cfg, episodes=3, seed=seed, num_envs=3, progress=False).episodes
+    cols = ["time_s", "formation_error", "path_length_m"]
+    pd.testing.assert_frame_equal(runs["a"], runs["b"])
+    assert not runs["a"][cols].equals(runs["greedy"][cols])  # it does sample

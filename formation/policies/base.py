@@ -24,3 +24,6 @@ class Policy(ABC):
 
     def reset(self, done_mask: torch.Tensor | None = None) -> None:  # noqa: B027 - optional hook
         """Forget per-episode state of the worlds in ``done_mask`` (all when None)."""
+
+    def seed(self, seed: int) -> None:  # noqa: B027 - optional hook
+        """Seed the method's own randomness, if it has any (evaluation calls it with the episodes' seed)."""

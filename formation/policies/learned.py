@@ -96,6 +96,13 @@ class LearnedPolicy(Policy):
             a = self.terminal.choose(a, own[:, :2], world_bad, own[:, 4:6])
         return a.view(b, n)
 
+    def seed(self, seed: int) -> None:
+        """Sampled actions (``greedy=False``) come from a generator seeded here, so a sampled evaluation repeats
+        (for the same batch of worlds: the draws follow the rows of the batch); greedy ones draw nothing."""
+        if not self.greedy:
+            device = next(self.actor.parameters()).device
+            self.generator = torch.Generator(device=device).manual_seed(seed)
+
     def reset(self, done_mask: torch.Tensor | None = None) -> None:
         """The actor is memoryless across steps: nothing to reset."""
 
