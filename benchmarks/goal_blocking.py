@@ -81,11 +81,42 @@ def main() -> None:
     ap.add_argument("--results", type=Path, help="an evaluation run folder: split its timeouts by coverage")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
-    if args.results:
-        import json
+    if args.episodes < 1:
+        ap.error(f"--episodes {args.episodes}: must be >= 1")
+    if not args.tail > 0 or not args.earliest >= 0:
+        ap.error(f"--tail {args.tail:g} must be > 0 and --earliest {args.earliest:g} >= 0 (seconds)")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        ap.error(f"--seeds {args.seeds}: comma-separated whole numbers, e.g. 0,1000")
+    try:
+        run(args, seeds)
+    except (ConfigError, FileNotFoundError, KeyError, ValueError) as err:  # bad input: one line
+        raise SystemExit(f"error: {err}") from None
 
-        summary = json.loads((args.results / "results.json").read_text())
-        eps = pd.read_csv(args.results / "episodes.csv")
+
+def _read_run(folder: Path) -> tuple[dict, pd.DataFrame]:
+    """An evaluation run folder's results.json and episodes.csv, or a one-line error naming what is wrong."""
+    import json
+
+    for name in ("results.json", "episodes.csv"):
+        if not (folder / name).is_file():
+            raise FileNotFoundError(f"--results {folder}: no {name} there (give an evaluation's run folder)")
+    try:
+        summary = json.loads((folder / "results.json").read_text())
+        eps = pd.read_csv(folder / "episodes.csv")
+    except (json.JSONDecodeError, pd.errors.EmptyDataError, pd.errors.ParserError) as err:
+        raise ValueError(f"--results {folder}: unreadable ({type(err).__name__}: {err})") from None
+    missing = [k for k in ("method", "scenario", "seed") if k not in summary]
+    missing += [c for c in ("episode", "cause") if c not in eps.columns]
+    if missing:
+        raise ValueError(f"--results {folder}: results.json / episodes.csv lack {', '.join(missing)}")
+    return summary, eps
+
+
+def run(args: argparse.Namespace, seeds: list[int]) -> None:
+    if args.results:
+        summary, eps = _read_run(args.results)
         out = torch.as_tensor(eps.loc[eps["cause"] == "timeout", "episode"].to_numpy().copy())
         world = run_env_config(args.results, summary["scenario"])
         by_radius, dt = covered_slots(world, int(summary["seed"]), int(eps["episode"].max()) + 1)
@@ -97,7 +128,7 @@ def main() -> None:
         return
     rows = []
     for scenario in args.scenarios.split(","):
-        for seed in (int(s) for s in args.seeds.split(",")):
+        for seed in seeds:
             by_radius, dt = covered_slots(load_env_config(scenario), seed, args.episodes)
             tail, earliest = round(args.tail / dt), math.floor(args.earliest / dt)
             for how, covered in by_radius.items():

@@ -330,8 +330,11 @@ def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFr
                 continue
             sa, sb = _episodes(folder, ca["source"]), _episodes(folder, cb["source"])
             if not sa.index.equals(sb.index) or len(sa) != int(ca["episodes"]):
+                short = [f"{folder / Path(c['source']).parent / 'episodes.csv'} has {len(e)}"
+                         for c, e in ((ca, sa), (cb, sb)) if len(e) != int(ca["episodes"])]
                 notes.append(f"paired {a},{b} in {scenario}: the episodes.csv files do not hold the same "
-                             f"{int(ca['episodes'])} episodes (seed {seed}), skipped")
+                             f"{int(ca['episodes'])} episodes (seed {seed}"
+                             + (f"; {', '.join(short)}" if short else "") + "), skipped")
                 continue
             rows.append(_paired_row(scenario, int(seed), a, b, sa, sb))
             pool_a.append(sa.reset_index(drop=True))
@@ -339,7 +342,8 @@ def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFr
         if len(pool_a) > 1:
             rows.append(_paired_row(scenario, "pooled", a, b, pd.concat(pool_a), pd.concat(pool_b)))
     if not rows:
-        raise ReportError(f"--paired {a},{b}: no scenario where both ran the same episodes below {folder}")
+        why = f": {'; '.join(notes)}" if notes else ""  # what kept each scenario out (a truncated file, ...)
+        raise ReportError(f"--paired {a},{b}: no scenario where both ran the same episodes below {folder}{why}")
     return pd.DataFrame(rows), notes
 
 

@@ -25,6 +25,7 @@ import argparse
 import dataclasses
 import itertools
 import math
+import sys
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -329,23 +330,51 @@ def success_figure(table: pd.DataFrame, path: Path, title: str = "") -> Path:
 # --------------------------------------------------------------------------------------
 # Combining methods: python -m formation.robustness <folder> ...
 # --------------------------------------------------------------------------------------
+# the columns the combined tables and figure read
+COMBINED_COLUMNS = ("method", *CELL_KEYS, "episodes", "seed", "success_rate", "success_ci_lo", "success_ci_hi",
+                    "collision_rate", "timeout_rate", "out_of_bounds_rate", "mean_time_s", "formation_error")
+
+
+def _read_cells(path: Path) -> pd.DataFrame:
+    """One robustness.csv, or a one-line ConfigError naming it (empty, not CSV, truncated, other columns)."""
+    try:
+        table = pd.read_csv(path)
+    except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: not a robustness table ({type(err).__name__}: "
+                          f"{str(err).splitlines()[0] if str(err) else ''})") from None
+    missing = [c for c in COMBINED_COLUMNS if c not in table.columns]
+    if missing:
+        raise ConfigError(f"{path}: missing columns {', '.join(missing)} (truncated, or not written by "
+                          "mode=robustness?)")
+    return table
+
+
 def combine(folders: Sequence[str | Path], out_dir: str | Path | None = None,
             methods: Sequence[str] | None = None, figure: bool = True) -> pd.DataFrame:
     """Concatenate every robustness.csv under ``folders`` (the newest file wins for a method's cell)."""
+    for f in folders:
+        if not Path(f).is_dir():
+            raise ConfigError(f"{f}: {'not a folder' if Path(f).exists() else 'no such folder'}")
     files = sorted({p for f in folders for p in Path(f).rglob("robustness.csv")}, key=lambda p: p.stat().st_mtime)
     if not files:
-        raise FileNotFoundError(f"no robustness.csv under {', '.join(map(str, folders))}")
-    table = pd.concat([pd.read_csv(p) for p in files], ignore_index=True)
+        raise ConfigError(f"no robustness.csv under {', '.join(map(str, folders))} (run python run.py "
+                          "mode=robustness method=<m> first)")
+    out = Path(out_dir) if out_dir else Path(folders[0])
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: a file, not a folder")
+    table = pd.concat([_read_cells(p) for p in files], ignore_index=True)
     table = table.drop_duplicates(subset=["method", *CELL_KEYS], keep="last")
     if methods:
         missing = [m for m in methods if m not in set(table["method"])]
+        if len(missing) == len(methods):
+            raise ConfigError(f"--methods {','.join(methods)}: none of them is in {len(files)} robustness.csv "
+                              f"(they hold {', '.join(_methods(table))})")
         if missing:
             print(f"note: no robustness results for {', '.join(missing)}")
         table = table[table["method"].isin(methods)]
     order = {m: i for i, m in enumerate(METHOD_ORDER)}
     rank = table["method"].map(order).fillna(len(order))
     table = table.iloc[rank.argsort(kind="stable")].reset_index(drop=True)  # methods in paper order, cells kept
-    out = Path(out_dir) if out_dir else Path(folders[0])
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "robustness_combined.csv", index=False)
     (out / "robustness_combined.md").write_text(markdown_report(table, "Robustness: " + ", ".join(_methods(table))))
@@ -362,7 +391,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--methods", default=None, help="comma-separated methods to keep, e.g. ours,mappo,orca_f,apf_f")
     ap.add_argument("--no-figure", action="store_true")
     args = ap.parse_args(argv)
-    combine(args.folders, args.out, args.methods.split(",") if args.methods else None, figure=not args.no_figure)
+    try:
+        combine(args.folders, args.out, args.methods.split(",") if args.methods else None, figure=not args.no_figure)
+    except ConfigError as err:  # bad input: one line, as run.py and formation.report print it
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -55,3 +55,33 @@ def test_bad_run_settings_are_one_line(tmp_path: Path, overrides: list[str], mes
     out = proc.stdout + proc.stderr
     assert proc.returncode == 2 and message in out and "Traceback" not in out, out[-500:]
     assert not (tmp_path / "results.json").exists()
+
+
+def test_combining_bad_robustness_folders_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """python -m formation.robustness: each of these was a traceback (or an empty table, then a matplotlib error)."""
+    import pandas as pd
+
+    from formation.robustness import COMBINED_COLUMNS, main
+
+    good = tmp_path / "good"
+    good.mkdir()
+    row = {c: 0.0 for c in COMBINED_COLUMNS} | {"method": "orca_f", "scenario": "dense", "dynamics": "ideal"}
+    pd.DataFrame([row]).to_csv(good / "robustness.csv", index=False)
+    (tmp_path / "file.txt").write_text("x")
+    empty, cut = tmp_path / "empty", tmp_path / "cut"
+    for folder, text in ((empty, ""), (cut, (good / "robustness.csv").read_text().splitlines()[0][:60] + "\n")):
+        folder.mkdir()
+        (folder / "robustness.csv").write_text(text)
+    cases = [([str(tmp_path / "nowhere")], "no such folder"),
+             ([str(tmp_path / "file.txt")], "not a folder"),
+             ([str(empty)], "robustness.csv: not a robustness table (EmptyDataError"),
+             ([str(cut)], "robustness.csv: missing columns"),
+             ([str(good), "--methods", "foo"], "--methods foo: none of them is in 1 robustness.csv (they hold orca_f)"),
+             ([str(good), "--out", str(tmp_path / "file.txt")], "a file, not a folder")]
+    for argv, message in cases:
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and message in err and err.count("\n") == 1, (argv, err)
+    main([str(good), "--no-figure"])  # and the good folder combines
+    assert (good / "robustness_combined.csv").is_file()

@@ -79,3 +79,18 @@ def test_results_rebuild_the_runs_own_world(tmp_path: Path, capsys: pytest.Captu
     OmegaConf.save(OmegaConf.create({"env": {}, "scenario": {}}), run / ".hydra" / "config.yaml")
     with pytest.raises(SystemExit, match="cannot rebuild its world"):
         goal_blocking.run_env_config(run, "dense")
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--scenarios", "foo", "--episodes", "2"], "error: unknown scenario 'foo'"),
+    (["--episodes", "-3"], "--episodes -3: must be >= 1"),
+    (["--seeds", "a,b"], "--seeds a,b: comma-separated whole numbers"),
+    (["--results", "nowhere"], "error: --results nowhere: no results.json there"),
+])
+def test_bad_arguments_are_one_line(argv: list[str], message: str, monkeypatch: pytest.MonkeyPatch,
+                                    capsys: pytest.CaptureFixture) -> None:
+    monkeypatch.setattr("sys.argv", ["goal_blocking.py", *argv])
+    with pytest.raises(SystemExit) as stop:
+        goal_blocking.main()
+    said = str(stop.value.code) if isinstance(stop.value.code, str) else capsys.readouterr().err
+    assert message in said and "Traceback" not in said

@@ -185,6 +185,7 @@ def test_paired_comparison_counts_the_discordant_episodes(tmp_path: Path, capsys
     assert counts == ("dense", 16, 10, 8, 2)
     assert row["difference"] == pytest.approx(0.3) and row["p_value"] == pytest.approx(binomtest(8, 10).pvalue)
     assert "not the same episodes" in out.err and "do not hold the same 20 episodes" in out.err
+    assert f"{tmp_path / '7_orca_f_empty' / 'episodes.csv'} has 19" in out.err  # which file is short
     assert "## Paired: ours (LSTM) against ORCA-F" in out.out
     assert "## Paired" in (tmp_path / "results.md").read_text()
     # Rerun without --paired: results.md loses the section, so the old paired.csv must not stay behind.
@@ -195,6 +196,16 @@ def test_paired_comparison_counts_the_discordant_episodes(tmp_path: Path, capsys
     (tmp_path / "paired.csv").write_text("mine\n")
     assert main([str(tmp_path)]) == 0
     assert (tmp_path / "paired.csv").read_text() == "mine\n"
+
+
+def test_a_pair_with_only_a_truncated_file_says_why(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """No pairable scenario: the error names the short episodes.csv (it said only 'no scenario where both ran')."""
+    _episodes_csv(put(tmp_path / "0_ours_empty", "ours", "empty", 20, n=20), [True] * 20)
+    _episodes_csv(put(tmp_path / "1_orca_f_empty", "orca_f", "empty", 20, n=20), [True] * 3)
+    assert main([str(tmp_path), "--paired", "ours,orca_f"]) == 2
+    err = capsys.readouterr().err
+    assert "no scenario where both ran the same episodes" in err and err.count("\n") == 1
+    assert f"{tmp_path / '1_orca_f_empty' / 'episodes.csv'} has 3" in err
 
 
 def test_several_seeds_are_cells_of_their_own_and_pool(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
