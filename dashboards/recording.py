@@ -395,6 +395,7 @@ def write_recording(
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
     try:
+        os.fchmod(fd, shareable_mode())
         with os.fdopen(fd, "wb") as fh:
             np.savez_compressed(fh, **payload)  # type: ignore[arg-type]
         os.replace(tmp, p)
@@ -405,6 +406,14 @@ def write_recording(
             pass
         raise
     return p
+
+
+def shareable_mode() -> int:
+    """The mode a plain open() would give a new file (0o666 less the umask): mkstemp makes its files 0o600, which
+    kept recordings and exported pages from collaborators on a shared machine."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 def find_recordings(path: str | os.PathLike[str]) -> list[Path]:

@@ -36,6 +36,7 @@ from dashboards.recording import (
     find_recordings,
     load_recording,
     read_meta,
+    shareable_mode,
 )
 from dashboards.scene import (
     AGENT_COLORS,
@@ -305,6 +306,7 @@ def export_html(
     try:
         out_path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=out_path.name + ".", suffix=".tmp", dir=out_path.parent)
+        os.fchmod(fd, shareable_mode())
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(html)
         os.replace(tmp, out_path)

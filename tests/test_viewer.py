@@ -67,6 +67,18 @@ def test_write_then_load_round_trip(tmp_path: Path) -> None:
     with np.load(path, allow_pickle=False) as npz:  # plain data, no pickle
         assert npz["meta"].dtype.kind == "U" and npz["meta"].ndim == 0
     assert [p.name for p in tmp_path.rglob("*")] == ["sub", "ep.npz"]  # no temp file left behind
+    mask = os.umask(0o022)
+    try:  # readable as any file the run writes (mkstemp's 0o600 kept it from collaborators)
+        again = write_recording(tmp_path / "shared.npz", meta=meta, **arrays)
+        assert again.stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(mask)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def _save(path: Path, arrays: dict[str, Any], meta: Any) -> Path:
@@ -246,6 +258,7 @@ def test_cli_export_writes_a_standalone_html(tmp_path: Path, capsys: pytest.Capt
     assert main([str(tmp_path / "runs"), "--export", str(out), "--compare", "side", "--method", "b"]) == 0
     assert "wrote" in capsys.readouterr().out
     html = out.read_text()
+    assert out.stat().st_mode & 0o777 == 0o666 & ~_umask()  # not mkstemp's 0o600
     assert html.startswith("<!doctype html>") and "__VISER_EMBED_DATA__" in html
     assert "<script src=" not in html and '<link rel="stylesheet"' not in html  # nothing to fetch
 
