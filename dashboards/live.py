@@ -77,7 +77,7 @@ class LiveView:
         self.frames_drawn = 0
         self.draw_seconds = 0.0  # CPU time spent drawing in the background thread
         try:
-            self.server = make_server(host, port)
+            self.server = make_server(host, port, option="viewer.port=")
         except ViewerError as err:
             self._warn("port", f"{err}; using a free port instead")
             self.server = make_server(host, 0)

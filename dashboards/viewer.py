@@ -200,8 +200,12 @@ def _quiet_stdout() -> Iterator[None]:
         yield
 
 
-def check_port_free(host: str, port: int) -> None:
-    """Raise ViewerError if ``host:port`` cannot be listened on (viser itself would silently move on)."""
+def check_port_free(host: str, port: int, option: str = "--port") -> None:
+    """Raise ViewerError if ``host:port`` cannot be listened on (viser itself would silently move on); the
+    message names ``option``, the setting that chose the port (run.py's is viewer.port)."""
+    if not 0 <= port <= 65535:
+        given = f"{option}{port}" if option.endswith("=") else f"{option} {port}"
+        raise ViewerError(f"{given}: a port is a number from 0 (any free port) to 65535")
     if port == 0:
         return
     try:
@@ -215,20 +219,20 @@ def check_port_free(host: str, port: int) -> None:
             s.bind(addr)
         except OSError as err:
             if err.errno == errno.EADDRINUSE:
-                raise ViewerError(f"port {port} on {host} is already in use (choose another with --port)") from None
+                raise ViewerError(f"port {port} on {host} is already in use (choose another with {option})") from None
             if err.errno == errno.EACCES:
                 raise ViewerError(f"no permission to listen on port {port} (use a port above 1023)") from None
             raise ViewerError(f"cannot listen on {host}:{port}: {err.strerror}") from None
 
 
-def make_server(host: str, port: int) -> viser.ViserServer:
+def make_server(host: str, port: int, option: str = "--port") -> viser.ViserServer:
     """A viser server on exactly ``host:port`` (port 0: any free port); ViewerError if it is taken."""
-    check_port_free(host, port)
+    check_port_free(host, port, option)
     with _quiet_stdout():
         server = viser.ViserServer(host=host, port=port, verbose=False)
     if port != 0 and server.get_port() != port:  # lost a race for the port
         server.stop()
-        raise ViewerError(f"port {port} on {host} is already in use (choose another with --port)")
+        raise ViewerError(f"port {port} on {host} is already in use (choose another with {option})")
     setup_scene(server)
     return server
 

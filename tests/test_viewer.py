@@ -241,7 +241,7 @@ def test_cli_errors_exit_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureF
             "missing": ([str(tmp_path / "nope.npz")], "no such file"),
             "truncated": ([str(tmp_path / "bad.npz")], "truncated"),
             "empty folder": ([str(empty)], "no recordings"),
-            "port in use": ([str(good), "--port", str(port)], "already in use"),
+            "port in use": ([str(good), "--port", str(port)], "already in use (choose another with --port)"),
             "unknown method": ([str(good), "--method", "zzz"], "zzz"),
         }
         for name, (argv, needle) in cases.items():
@@ -678,7 +678,7 @@ def _screenshot(page: Any) -> np.ndarray:
 # -- live view ------------------------------------------------------------------------------------------
 
 
-def test_live_view_is_cheap_and_never_raises_without_a_browser() -> None:
+def test_live_view_is_cheap_and_never_raises_without_a_browser(capsys: pytest.CaptureFixture[str]) -> None:
     from dashboards.live import LiveView
 
     with socket.socket() as busy:
@@ -686,6 +686,12 @@ def test_live_view_is_cheap_and_never_raises_without_a_browser() -> None:
         busy.listen()
         taken = busy.getsockname()[1]
         live = LiveView(taken)  # a taken port falls back to a free one instead of failing the run
+    said = capsys.readouterr().err  # naming run.py's setting (it said --port, the viewer's option)
+    assert f"port {taken} on 127.0.0.1 is already in use (choose another with viewer.port=)" in said
+    bad = LiveView(-5)  # it blamed the host ("cannot listen on host '127.0.0.1': Servname not supported")
+    bad.close()
+    assert "viewer.port=-5: a port is a number from 0 (any free port) to 65535; using a free port" in \
+        capsys.readouterr().err
     try:
         assert live.port != taken
         a, o = np.zeros((4, 2), np.float32), np.zeros((25, 2), np.float32)
