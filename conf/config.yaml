@@ -20,6 +20,8 @@ viewer:
   host: 127.0.0.1   # localhost only unless told otherwise
   port: 8081
 threads: 1          # torch threads; 2 only on an otherwise idle machine (PERF-NOTES)
+export:             # mode=export (declared, so a mistyped option fails instead of being ignored)
+  random_init: false  # true: export a randomly initialised network (to test the deployment chain before training)
 
 hydra:
   run:

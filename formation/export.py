@@ -15,7 +15,7 @@ Observations are the raw ones of docs/CONTRACTS.md (heading and speed, unscaled 
 exported graph contains the feature transform, the observation normaliser, the LSTM (or the nearest-
 entity encoder of method=mappo) and the MLP, so nothing has to be re-implemented on the robot.
 
-Without a trained checkpoint the export fails with a one-line error; ``+export.random_init=true``
+Without a trained checkpoint the export fails with a one-line error; ``export.random_init=true``
 exports a randomly initialised network instead (to test the deployment chain before training ends).
 Every export is checked before it is written off as done: onnxruntime's and TorchScript's outputs
 must equal the live policy's (:class:`formation.policies.learned.LearnedPolicy`) on random
@@ -144,7 +144,7 @@ def random_actor(spec: dict[str, Any], seed: int = 0) -> EntityActor:
 def load_actor(cfg: DictConfig, env_cfg: EnvConfig) -> tuple[EntityActor, dict[str, Any]]:
     """The method's trained actor (eval.checkpoint, else the shipped method.checkpoint) and its spec.
 
-    ``+export.random_init=true`` (or no checkpoint and ``export.random_init``) gives a random network.
+    ``export.random_init=true`` gives a random network.
     """
     if str(OmegaConf.select(cfg, "method.kind", default="")) != "learned":
         raise ConfigError(f"mode=export applies to learned methods (ours, mappo), not method={cfg.method.name}")
@@ -158,7 +158,7 @@ def load_actor(cfg: DictConfig, env_cfg: EnvConfig) -> tuple[EntityActor, dict[s
     try:
         policy = load_learned_policy(cfg, env_cfg)
     except FileNotFoundError as err:
-        raise FileNotFoundError(f"{err}; or pass +export.random_init=true to export an untrained network") from err
+        raise FileNotFoundError(f"{err}; or pass export.random_init=true to export an untrained network") from err
     path = Path(policy.checkpoint)  # the file load_learned_policy chose (eval, per-scenario or shipped)
     if not path.is_absolute():
         path = REPO_ROOT / path
@@ -373,7 +373,7 @@ def env_meta(env_cfg: EnvConfig) -> dict[str, Any]:
 def _run_time_settings(cfg: DictConfig, env_cfg: EnvConfig) -> dict[str, Any]:
     """What FormationRuntime applies around the network, for env_cfg's scenario (``per_scenario`` applied, as
     the evaluated policy has it): the masks' settings and the terminal approach, checked (also for
-    ``+export.random_init=true``, which loads no policy)."""
+    ``export.random_init=true``, which loads no policy)."""
     from formation.methods import scenario_params
     from formation.policies.learned import masks_for_method, terminal_for_method
 

@@ -85,3 +85,14 @@ def test_combining_bad_robustness_folders_is_one_line(tmp_path: Path, capsys: py
         assert stop.value.code == 2 and message in err and err.count("\n") == 1, (argv, err)
     main([str(good), "--no-figure"])  # and the good folder combines
     assert (good / "robustness_combined.csv").is_file()
+
+
+def test_a_mistyped_export_option_is_refused() -> None:
+    """export.* is declared in conf/config.yaml: with '+export.<typo>' the typo was accepted and ignored."""
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import ConfigCompositionException
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        assert compose("config", overrides=["mode=export", "export.random_init=true"]).export.random_init is True
+        with pytest.raises(ConfigCompositionException, match="export.random_nit"):
+            compose("config", overrides=["mode=export", "export.random_nit=true"])

@@ -28,7 +28,7 @@ def _cfg(method: str, *extra: str) -> DictConfig:
     shipped = cfg.method.checkpoint
     if not (shipped and ((REPO_ROOT / str(shipped)).is_file() or Path(str(shipped)).is_file())):
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-            cfg = compose("config", overrides=[f"method={method}", "mode=export", "+export.random_init=true", *extra])
+            cfg = compose("config", overrides=[f"method={method}", "mode=export", "export.random_init=true", *extra])
     return cfg
 
 
@@ -173,7 +173,7 @@ def test_masked_export_carries_the_masks_to_the_runtime(tmp_path: Path, method: 
         assert FormationRuntime(ruled.onnx, offsets, terminal_radius=1.0)._terminal.radius == 1.0
         assert FormationRuntime(ruled.onnx, offsets, terminal_radius=False)._terminal is None  # False: off
     with pytest.raises(ValueError, match="method.terminal_radius=-0.5: must be a finite distance"):
-        export(_cfg(method, "method.terminal_radius=-0.5", "+export.random_init=true"), env_cfg, tmp_path / "bad")
+        export(_cfg(method, "method.terminal_radius=-0.5", "export.random_init=true"), env_cfg, tmp_path / "bad")
 
 
 def test_policy_json_takes_the_scenario_s_mask_settings() -> None:
@@ -196,12 +196,12 @@ def test_policy_json_takes_the_scenario_s_mask_settings() -> None:
     for bad, match in (("method.edge_margin=wide", "method.edge_margin='wide'"),
                        ("method.shield_moving_min_speed=true", "shield_moving_min_speed=True"),
                        ("method.shield_moving_horizon=null", "needs shield_moving_horizon")):
-        cfg = _cfg("ours_distill_shield", "+export.random_init=true", bad,
+        cfg = _cfg("ours_distill_shield", "export.random_init=true", bad,
                    *(["method.shield_moving_min_speed=0.25"] if "horizon=null" in bad else []))
         env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
         with pytest.raises(ValueError, match=match):
             _run_time_settings(cfg, env_cfg)
-    off = _cfg("ours", "+export.random_init=true")  # no mask: the defaults, marked off
+    off = _cfg("ours", "export.random_init=true")  # no mask: the defaults, marked off
     got = _run_time_settings(off, build_env_config(off.env, off.scenario, off.reward, off.robot))
     assert (got["edge_mask"], got["shield"], got["shield_moving_horizon"], got["terminal_radius"]) == (False, False,
                                                                                                       None, None)
