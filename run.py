@@ -40,6 +40,11 @@ def _overrides() -> list[str]:
         return []
 
 
+def _overridden(key: str) -> bool:
+    """Whether the command line set ``key`` (env.max_entities=4, +..., ++...)."""
+    return any(o.split("=", 1)[0].lstrip("+~") == key for o in _overrides())
+
+
 def _run(cfg: DictConfig) -> None:
     torch.set_num_threads(config_number("threads", cfg.threads, int, at_least=1))
     out_dir = Path(HydraConfig.get().runtime.output_dir)
@@ -53,7 +58,13 @@ def _run(cfg: DictConfig) -> None:
                                             (("episodes", {"at_least": 1}), ("seed", {}), ("num_envs", {"at_least": 1}),
                                              ("record", {"at_least": 0})))
         policy = make_method(cfg, env_cfg)
-        env_cfg = env_for_method(policy, env_cfg)
+        trained_k = getattr(policy, "max_entities", None)
+        if trained_k is not None and trained_k != env_cfg.max_entities and _overridden("env.max_entities"):
+            # asked for on the command line: honoured (a sensing ablation), not replaced by the trained K
+            print(f"note: env.max_entities={env_cfg.max_entities}: {cfg.method.name} was trained on the "
+                  f"{trained_k} nearest entities and sees {env_cfg.max_entities} here", file=sys.stderr)
+        else:
+            env_cfg = env_for_method(policy, env_cfg)
         live = None
         if cfg.viewer.live:
             from dashboards.live import LiveView
@@ -67,7 +78,8 @@ def _run(cfg: DictConfig) -> None:
                 live.close()
         s = write_results(result, out_dir, label, cfg.scenario.name, seed, env_cfg,
                           figure=bool(cfg.eval.figure), checkpoint=getattr(policy, "checkpoint", None),
-                          extra={"base_method": str(cfg.method.name), "overrides": _overrides()})
+                          extra={"base_method": str(cfg.method.name), "overrides": _overrides(),
+                                 "max_entities": env_cfg.max_entities})  # the K nearest entities it saw
         lo, hi = s["success_ci95"]
         t = "-" if s["mean_time_s"] is None else f"{s['mean_time_s']:.1f} s"
         print(f"{s['method']} on {s['scenario']} ({s['episodes']} episodes, seed {s['seed']}): "

@@ -1,4 +1,5 @@
-"""Bad input fails in one line naming the bad value (the checks a user audit found missing in session 26)."""
+"""Bad input fails in one line naming the bad value, and settings are not silently replaced (the checks a user
+audit found missing in session 26)."""
 
 from __future__ import annotations
 
@@ -96,3 +97,23 @@ def test_a_mistyped_export_option_is_refused() -> None:
         assert compose("config", overrides=["mode=export", "export.random_init=true"]).export.random_init is True
         with pytest.raises(ConfigCompositionException, match="export.random_nit"):
             compose("config", overrides=["mode=export", "export.random_nit=true"])
+
+
+def test_an_explicit_env_max_entities_is_honoured_for_a_learned_method(tmp_path: Path) -> None:
+    """env.max_entities=4 on the command line was replaced by the checkpoint's K (8) without a word, while
+    results.json listed the override; now the policy sees 4, says so, and results.json records the K it saw."""
+    import json
+    import subprocess
+    import sys
+
+    said, seen = {}, {}
+    for name, extra in (("asked", ["env.max_entities=4"]), ("default", [])):
+        proc = subprocess.run([sys.executable, "run.py", "method=ours", "scenario=dense", "eval.episodes=4",
+                               "eval.record=0", "eval.figure=false", *extra, f"hydra.run.dir={tmp_path / name}"],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr[-500:]
+        said[name] = proc.stderr
+        seen[name] = json.loads((tmp_path / name / "results.json").read_text())["max_entities"]
+    assert seen == {"asked": 4, "default": 8}
+    assert "note: env.max_entities=4: ours was trained on the 8 nearest entities and sees 4 here" in said["asked"]
+    assert "note:" not in said["default"]
