@@ -340,7 +340,8 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     tc, net, method = s["train"], s["network"], s["method"]
     # before anything is built: a bad number would fail deep in rsl-rl (or not at all: reward_scale=0 zeroes every
     # reward, curriculum.threshold > 1 never advances)
-    for key, kind, bounds in (("iterations", int, {"at_least": 1}), ("num_envs", int, {"at_least": 1}),
+    # (iterations=0 is allowed: with train.init_from it writes the starting weights as iteration 0)
+    for key, kind, bounds in (("iterations", int, {"at_least": 0}), ("num_envs", int, {"at_least": 1}),
                               ("num_steps", int, {"at_least": 1}), ("save_interval", int, {"at_least": 1}),
                               ("log_every", int, {"at_least": 1}), ("max_minutes", float, {"at_least": 0}),
                               ("reward_scale", float, {"above": 0})):

@@ -545,3 +545,41 @@ def test_mecanum_dynamics_tracks_commands():
     for _ in range(10):
         env.step(cmd)
     assert torch.allclose(env.agent_vel[..., 0], torch.full((2, 3), 0.5), atol=0.02)
+
+
+def test_episodes_that_go_on_after_a_failure_are_booked_by_their_first_one() -> None:
+    """terminate_on_collision=false: the outcome is the first failure, as the terminating default books it (the
+    same trajectory up to it), not the timeout the episode ends with (it reported 0 % collisions, 100 % timeouts)."""
+    from formation.baselines.straight import StraightPolicy
+    from formation.evaluate import evaluate
+
+    booked = {}
+    for stop in (True, False):
+        cfg = load_env_config("sparse", terminate_on_collision=stop)
+        policy = StraightPolicy(cfg.max_speed, 1.0, 1.0)
+        booked[stop] = evaluate(policy, cfg, episodes=6, seed=0, num_envs=6, progress=False).episodes
+    cols = ["cause", "collision", "out_of_bounds", "timeout", "success"]
+    assert booked[True][cols].equals(booked[False][cols])
+    assert booked[False]["collision"].all() and not booked[False]["timeout"].any()
+
+
+def test_bad_actions_and_ids_fail_clearly() -> None:
+    env = make_env("sparse", num_envs=2, seed=0)
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step"):  # it stepped all agents at the origin
+        env.step(torch.zeros(2, 3, dtype=torch.long))
+    env.reset()
+    for bad in (float("nan"), float("inf")):  # NaN made every later position NaN, booked as a timeout
+        with pytest.raises(ValueError, match="velocity actions must be finite"):
+            env.step(torch.full((2, 3, 2), bad))
+    with pytest.raises(ValueError, match="got bool"):
+        env.step(torch.zeros(2, 3, dtype=torch.bool))
+    for ids in ([7], [0.5, 1.0], [-1, 0]):  # broadcast, truncated, or accepted before
+        with pytest.raises(ValueError, match=r"episode_ids'\] must be 2 whole numbers >= 0"):
+            env.reset(options={"episode_ids": ids})
+    # gymnasium-style actions (numpy, any integer type) step as the same tensor would
+    sample = env.action_space.sample()
+    twin = make_env("sparse", num_envs=2, seed=0)
+    env.reset(), twin.reset()
+    a, b = env.step(sample)[0], twin.step(torch.as_tensor(sample, dtype=torch.int64))[0]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    env.step(torch.zeros(2, 3, dtype=torch.int8))

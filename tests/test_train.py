@@ -388,7 +388,7 @@ def test_a_mistyped_number_fails_in_one_line_naming_it(tmp_path: Path, override:
 
 @pytest.mark.parametrize(("override", "message"), [
     ("train.save_interval=0", "train.save_interval=0: must be >= 1"),  # was a ZeroDivisionError after iteration 1
-    ("train.iterations=-2", "train.iterations=-2: must be >= 1"),  # wrote an untrained last.pt and exited 0
+    ("train.iterations=-2", "train.iterations=-2: must be >= 0"),  # wrote an untrained last.pt and exited 0
     ("train.num_steps=0", "train.num_steps=0: must be >= 1"),  # rsl-rl's message named num_mini_batches
     ("train.iterations=2.5", "train.iterations=2.5: not a whole number"),
     ("train.reward_scale=0", "train.reward_scale=0: must be > 0"),  # every reward would be zero

@@ -128,6 +128,8 @@ class FormationEnv(VectorEnv):
         self._next_episode = 0
         self._prev_goal_dist = torch.zeros(B, N, dtype=f32, device=dev)
         self._collided = torch.zeros(B, dtype=torch.bool, device=dev)
+        # the first failure's cause code per world (-1: none yet), kept where episodes go on after one
+        self._first_cause = torch.full((B,), -1, dtype=torch.int64, device=dev)
         self._acc_f = torch.zeros(B, dtype=f32, device=dev)
         self._acc_derr = torch.zeros(B, dtype=f32, device=dev)
         self._acc_path = torch.zeros(B, dtype=f32, device=dev)
@@ -193,12 +195,22 @@ class FormationEnv(VectorEnv):
         self._one_count = _shared_count(nd, ns)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
-        """Start episodes 0..B-1 of `seed` (or `options["episode_ids"]`, a [B] tensor) in every world."""
+        """Start episodes 0..B-1 of `seed` (or `options["episode_ids"]`, a [B] tensor) in every world.
+
+        Without a seed the current one is kept, so reset() replays the same episodes 0..B-1 (the evaluation
+        protocol); auto-resets go on to new ids, and `seed=` or `episode_ids` start others."""
         if seed is not None:
             self.seed = int(seed)
         ids = (options or {}).get("episode_ids")
-        ids = torch.arange(self.num_envs, device=self.device) if ids is None else torch.as_tensor(
-            ids, dtype=torch.int64, device=self.device)
+        if ids is None:
+            ids = torch.arange(self.num_envs, device=self.device)
+        else:
+            given = torch.as_tensor(ids, device=self.device)
+            if given.is_floating_point() or given.dtype == torch.bool or given.shape != (self.num_envs,) \
+                    or bool((given < 0).any()):
+                raise ValueError(f"options['episode_ids'] must be {self.num_envs} whole numbers >= 0, one per world "
+                                 f"(got {given.dtype} of shape {tuple(given.shape)})")
+            ids = given.to(torch.int64)
         self._next_episode = int(ids.max()) + 1
         self._reset_worlds(torch.arange(self.num_envs, device=self.device), ids)
         self._obs = self._observe_state()
@@ -249,6 +261,7 @@ class FormationEnv(VectorEnv):
         self.episode_id[idx] = episode_ids
         self._prev_goal_dist[idx] = (self.goal_pos[idx] - self.agent_pos[idx]).norm(dim=-1)
         self._collided[idx] = False
+        self._first_cause[idx] = -1
         self._acc_f[idx] = 0.0
         self._acc_derr[idx] = 0.0
         self._acc_path[idx] = 0.0
@@ -262,21 +275,32 @@ class FormationEnv(VectorEnv):
     # ------------------------------------------------------------------ step
     def velocity_command(self, actions: torch.Tensor) -> torch.Tensor:
         """Discrete indices [B, N] or continuous velocities [B, N, 2] -> clipped velocities [B, N, 2]."""
-        if actions.dtype in (torch.int64, torch.int32, torch.int16, torch.uint8):
+        if not isinstance(actions, torch.Tensor):  # e.g. action_space.sample(), a numpy array
+            try:
+                actions = torch.as_tensor(np.asarray(actions), device=self.device)
+            except (TypeError, ValueError, RuntimeError):
+                raise ValueError(f"actions must be a tensor or array, got {type(actions).__name__}") from None
+        if actions.dtype == torch.bool:
+            raise ValueError("actions must be integer indices [B, N] or float velocities [B, N, 2], got bool")
+        if not actions.is_floating_point():
             if actions.shape != (self.num_envs, self.num_agents):
                 raise ValueError(f"discrete actions must have shape {(self.num_envs, self.num_agents)}, "
                                  f"got {tuple(actions.shape)}")
             lo, hi = torch.aminmax(actions)
             if lo < 0 or hi >= self.cfg.num_actions:
                 raise ValueError(f"action indices must lie in 0..{self.cfg.num_actions - 1}")
-            return self.action_table[actions]
+            return self.action_table[actions.long()]
         if actions.shape != (self.num_envs, self.num_agents, 2):
             raise ValueError(f"velocity actions must have shape {(self.num_envs, self.num_agents, 2)}, "
                              f"got {tuple(actions.shape)}")
+        if not bool(torch.isfinite(actions).all()):  # a NaN would make every later state NaN, silently
+            raise ValueError("velocity actions must be finite (got NaN or inf)")
         return clip_norm(actions.to(self.agent_pos.dtype), self.cfg.max_speed)
 
     def step(self, actions: torch.Tensor) -> tuple[dict, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         cfg = self.cfg
+        if self._obs is None:
+            raise RuntimeError("call reset() before step(): the worlds hold no episode yet")
         cmd = self.velocity_command(actions)
         if cfg.action_delay:
             self._cmd_queue = torch.cat([self._cmd_queue, cmd.unsqueeze(0)])
@@ -295,20 +319,32 @@ class FormationEnv(VectorEnv):
         terminated, truncated, done = events["terminated"], events["truncated"], events["done"]
 
         info: dict[str, Any] = {"reward_terms": terms, "done": done}
+        # the step's event, by priority (several in one step: the agent collision is named first)
+        cause = torch.full_like(self.step_count, CAUSES.index("timeout"))
+        for name in ("out_of_bounds", "collision_static", "collision_dynamic", "collision_agent", "success"):
+            cause = torch.where(events[name], CAUSES.index(name), cause)
+        collision = events["collision_agent"] | events["collision_dynamic"] | events["collision_static"]
+        out_of_bounds, timeout = events["out_of_bounds"], truncated
+        if not cfg.terminate_on_collision:
+            # episodes go on after a failure: the outcome is the first one (its step ended nothing), not the
+            # timeout the episode ends with
+            failed = collision | out_of_bounds
+            self._first_cause = torch.where(failed & (self._first_cause < 0), cause, self._first_cause)
+            first = self._first_cause
+            cause = torch.where(first >= 0, first, cause)
+            collision = (first == CAUSES.index("collision_agent")) | (first == CAUSES.index("collision_dynamic")) \
+                | (first == CAUSES.index("collision_static"))
+            out_of_bounds = first == CAUSES.index("out_of_bounds")
+            timeout = truncated & (first < 0)
         if done.any():
             idx = done.nonzero().squeeze(-1)
             steps = self.step_count.to(torch.float32)
-            cause = torch.full_like(self.step_count, CAUSES.index("timeout"))
-            # A world that collided earlier (continue mode) keeps the first failure's kind of cause only
-            # approximately; the terminating default records the exact cause of the ending step.
-            for name in ("out_of_bounds", "collision_static", "collision_dynamic", "collision_agent", "success"):
-                cause = torch.where(events[name], CAUSES.index(name), cause)
             info["episode"] = {
                 "episode_id": self.episode_id.clone(),
                 "success": events["success"],
-                "collision": events["collision_agent"] | events["collision_dynamic"] | events["collision_static"],
-                "out_of_bounds": events["out_of_bounds"],
-                "timeout": truncated,
+                "collision": collision,
+                "out_of_bounds": out_of_bounds,
+                "timeout": timeout,
                 "cause": cause,
                 "time_s": steps * cfg.dt,
                 "formation_error": self._acc_f / steps,
@@ -336,6 +372,7 @@ class FormationEnv(VectorEnv):
                     final = dict(final)  # its noise is drawn from self.seed, which a later reset(seed) changes
                 info["final_obs"] = final
             self._next_episode += n
+            self._first_cause[idx] = -1  # their next episodes have failed nowhere yet (the fused step reset the rest)
         for name, value in (fresh or {}).items():
             setattr(self, name, value)
         self._obs = obs
