@@ -92,8 +92,9 @@ def formation_offsets(canonical: ArrayLike, heading: float) -> np.ndarray:
     return np.stack([c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]], -1)
 
 
-def _t(x: ArrayLike | None, shape: tuple[int, ...]) -> torch.Tensor:
-    """float32 tensor of ``shape`` (``-1`` entries free); None -> an empty ``[0, 2]``."""
+def _t(x: ArrayLike | None, shape: tuple[int, ...], name: str = "input") -> torch.Tensor:
+    """float32 tensor of ``shape`` (``-1`` entries free); None -> an empty ``[0, 2]``. A NaN or inf fails: a
+    tracker's dropout would otherwise reach the policy as a stand-still (NaN logits) or hide an obstacle."""
     if x is None:
         return torch.zeros(0, 2, dtype=torch.float32)
     if isinstance(x, torch.Tensor):
@@ -105,7 +106,9 @@ def _t(x: ArrayLike | None, shape: tuple[int, ...]) -> torch.Tensor:
     if t.numel() == 0:
         t = t.reshape(0, *shape[1:])
     if t.dim() != len(shape) or any(s not in (-1, d) for s, d in zip(shape, t.shape, strict=True)):
-        raise ValueError(f"expected shape {shape} (-1 = any), got {tuple(t.shape)}")
+        raise ValueError(f"{name}: expected shape {shape} (-1 = any), got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} holds NaN or inf (a lost track?): give finite values, or leave the body out")
     return t
 
 
@@ -214,7 +217,7 @@ class FormationRuntime:
         self.half_length = float(DEFAULT_CONFIG["half_length"] if half_length is None else half_length)
         self.half_width = float(DEFAULT_CONFIG["half_width"] if half_width is None else half_width)
         self.yaw_gain, self.yaw_ref = float(yaw_gain), float(yaw_ref)
-        self.offsets = _t(offsets, (-1, 2))
+        self.offsets = _t(offsets, (-1, 2), "offsets")
         self.num_agents = self.offsets.shape[0]
         if not 0 <= index < self.num_agents:
             raise ValueError(f"index={index} outside 0..{self.num_agents - 1}")
@@ -263,7 +266,7 @@ class FormationRuntime:
 
     def set_offsets(self, offsets: ArrayLike) -> None:
         """New formation offsets ``[N, 2]`` (world axes), e.g. for a new mission with another heading."""
-        off = _t(offsets, (self.num_agents, 2))
+        off = _t(offsets, (self.num_agents, 2), "offsets")
         self.offsets = off
 
     # ------------------------------------------------------------------ observation
@@ -286,16 +289,16 @@ class FormationRuntime:
         The environment's observation function for one world (b = 1), noise off.
         """
         n, K = self.num_agents, self.max_entities
-        ap = _t(team_positions, (n, 2)).unsqueeze(0)
-        av = _t(team_velocities, (n, 2)).unsqueeze(0)
-        gp = _t(goals, (-1, 2))
-        op = _t(obstacle_positions, (-1, 2)).unsqueeze(0)
+        ap = _t(team_positions, (n, 2), "team_positions").unsqueeze(0)
+        av = _t(team_velocities, (n, 2), "team_velocities").unsqueeze(0)
+        gp = _t(goals, (-1, 2), "goals")
+        op = _t(obstacle_positions, (-1, 2), "obstacle_positions").unsqueeze(0)
         if self._shield is not None and obstacle_velocities is None and op.shape[1] and not self._warned_still:
             warnings.warn("FormationRuntime: the collision shield is on but no obstacle_velocities were given; it "
                           "treats every obstacle as standing still", stacklevel=2)
             self._warned_still = True
-        ov = _t(obstacle_velocities, (op.shape[1], 2)).unsqueeze(0) if obstacle_velocities is not None \
-            else torch.zeros_like(op)
+        ov = torch.zeros_like(op) if obstacle_velocities is None else \
+            _t(obstacle_velocities, (op.shape[1], 2), "obstacle_velocities").unsqueeze(0)
         if ov.shape != op.shape:
             raise ValueError(f"obstacle velocities {tuple(ov.shape[1:])} do not match positions {tuple(op.shape[1:])}")
         sel = torch.arange(n) if rows is None else torch.as_tensor(list(rows), dtype=torch.long)
@@ -337,15 +340,16 @@ class FormationRuntime:
     ) -> Observation:
         """This robot's observation (a batch of one)."""
         pos, vel = self._team(position, velocity, partner_positions, partner_velocities)
-        return self.observe_team(pos, vel, _t(goal, (2,)).view(1, 2), obstacle_positions, obstacle_velocities,
+        return self.observe_team(pos, vel, _t(goal, (2,), "goal").view(1, 2), obstacle_positions, obstacle_velocities,
                                  rows=[self.index], obstacle_static=obstacle_static)
 
     def _team(self, position: ArrayLike, velocity: ArrayLike, partner_positions: ArrayLike,
               partner_velocities: ArrayLike) -> tuple[torch.Tensor, torch.Tensor]:
         n, i = self.num_agents, self.index
-        pp, pv = _t(partner_positions, (n - 1, 2)), _t(partner_velocities, (n - 1, 2))
-        pos = torch.cat([pp[:i], _t(position, (2,)).view(1, 2), pp[i:]])
-        vel = torch.cat([pv[:i], _t(velocity, (2,)).view(1, 2), pv[i:]])
+        pp = _t(partner_positions, (n - 1, 2), "partner_positions")
+        pv = _t(partner_velocities, (n - 1, 2), "partner_velocities")
+        pos = torch.cat([pp[:i], _t(position, (2,), "position").view(1, 2), pp[i:]])
+        vel = torch.cat([pv[:i], _t(velocity, (2,), "velocity").view(1, 2), pv[i:]])
         return pos, vel
 
     # ------------------------------------------------------------------ decisions

@@ -3,6 +3,7 @@
 import math
 
 import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 
@@ -512,6 +513,15 @@ def test_pettingzoo_parallel_api():
     from formation.env.pettingzoo_env import FormationParallelEnv
 
     parallel_api_test(FormationParallelEnv(load_env_config("sparse")), num_cycles=200)
+    env = FormationParallelEnv(load_env_config("sparse"))
+    env.reset(seed=0)
+    agents = list(env.agents)
+    for bad, message in (({a: 3 for a in agents[:-1]}, "missing"),  # it moved the forgotten agent by action 0
+                         ({**{a: 3 for a in agents}, "robot_9": 1}, "unknown"),
+                         ({**{a: 3 for a in agents}, agents[0]: 2.7}, "one whole action index")):  # it took 2
+        with pytest.raises(ValueError, match=message):
+            env.step(bad)
+    env.step({a: np.int64(3) for a in agents})  # numpy integers, as action_space(a).sample() gives
 
 
 def test_action_delay_executes_commands_k_steps_late():

@@ -118,6 +118,22 @@ def test_actions_equal_policy_in_env(exported: tuple[Path, LearnedPolicy]) -> No
     assert [c.action for c in ts.act_team(**_world(env, 2))] == want[2].tolist()
 
 
+def test_a_non_finite_input_fails_naming_it(exported: tuple[Path, LearnedPolicy]) -> None:
+    """A tracker's dropout (NaN) made the robot stand still (NaN logits) or, in an obstacle, drop that obstacle
+    from the observation and drive on; now it fails, naming the input."""
+    rt = FormationRuntime(exported[0], [[1.0, 0.0], [-0.5, 0.87], [-0.5, -0.87]], index=0)
+    nan, inf = float("nan"), float("inf")
+    good = {"position": [0.0, 0.0], "velocity": [0.0, 0.0], "goal": [5.0, 0.0],
+            "partner_positions": [[-1.5, 0.87], [-1.5, -0.87]], "partner_velocities": [[0, 0], [0, 0]],
+            "obstacle_positions": [[2.0, 0.0]], "obstacle_velocities": [[0.0, 0.0]]}
+    rt.observe(**good)
+    for name, value in (("position", [nan, 0.0]), ("velocity", [inf, 0.0]), ("goal", [0.0, nan]),
+                        ("partner_positions", [[nan, nan], [-1.5, -0.87]]), ("obstacle_positions", [[nan, nan]]),
+                        ("obstacle_velocities", [[0.0, -inf]])):
+        with pytest.raises(ValueError, match=f"^{name} holds NaN or inf"):
+            rt.observe(**(good | {name: value}))
+
+
 def test_wheel_speeds_follow_heading(exported: tuple[Path, LearnedPolicy]) -> None:
     """A robot turned by 90 degrees drives a world +x command as robot-frame -y (sideways)."""
     rt = FormationRuntime(exported[0], [[1.0, 0.0], [-0.5, 0.87], [-0.5, -0.87]], index=0)

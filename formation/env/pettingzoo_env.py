@@ -52,7 +52,19 @@ class FormationParallelEnv(ParallelEnv):
         return dict(self._last), {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
-        act = torch.tensor([[int(actions.get(a, 0)) for a in self.possible_agents]], dtype=torch.int64)
+        missing = [a for a in self.agents if a not in actions]
+        unknown = [a for a in actions if a not in self.possible_agents]
+        if missing or unknown:  # a default move for a forgotten agent would pass silently
+            raise ValueError(f"actions need one entry per agent {self.agents}: "
+                             + "; ".join(x for x in (missing and f"missing {missing}", unknown and f"unknown {unknown}")
+                                         if x))
+        picked = []
+        for a in self.possible_agents:
+            v = np.asarray(actions[a])
+            if v.shape != () or not np.issubdtype(v.dtype, np.integer):  # int(2.7) would be move 2
+                raise ValueError(f"actions[{a!r}]={actions[a]!r}: one whole action index 0..{self._act_space.n - 1}")
+            picked.append(int(v))
+        act = torch.tensor([picked], dtype=torch.int64)
         obs, reward, term, trunc, info = self._env.step(act)
         done = bool(info["done"][0])
         flat = self._flat(info["final_obs"]) if done else self._flat(obs)
