@@ -16,7 +16,7 @@
 #   steady state: mean error < 0.4 %; mean speed over a 0.1 s decision period within 1 mm/s.
 # So every wheel step up to a full reversal enters the 2 % band inside one 0.1 s decision period
 # (a reversal only just); still, in the first decision period after a step from rest a robot
-# covers only 80-91 % of the commanded distance. Caveat on plausibility: the motor model has no
+# covers only 76-91 % of the commanded distance (the full-speed diagonals least: 2.4 cm short). Caveat on plausibility: the motor model has no
 # traction limit, and a 1 m/s step in 40 ms is ~25 m/s^2, beyond what rollers grip (a few m/s^2);
 # a real chassis would be slower on large steps, so these numbers flatter large steps. Integer encoder counts make the instantaneous speed jitter by about +-0.01 m/s
 # (1 count per period at 100 Hz is 0.0195 m/s); the integrator removes it from the mean.
