@@ -350,7 +350,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         config_number(f"train.ppo.{key}", tc["ppo"][key], int, at_least=1)
     cur = tc.get("curriculum") or {}
     if cur.get("enabled", True):
-        config_number("train.curriculum.threshold", cur.get("threshold", 0.8), float, above=0, at_most=1)
+        config_number("train.curriculum.threshold", cur.get("threshold", 0.8), float, at_least=0, at_most=1)
         config_number("train.curriculum.min_episodes", cur.get("min_episodes", 1), int, at_least=1)
         config_number("train.curriculum.window", cur.get("window", 1), int, at_least=1)
         config_number("train.curriculum.replay", cur.get("replay", 0.0), float, at_least=0, at_most=1)

@@ -271,9 +271,17 @@ def test_network_mismatch_is_one_clear_line(tmp_path: Path) -> None:
         load_learned_policy(cfg)
 
 
-def test_nan_loss_stops_training(tmp_path: Path) -> None:
+def test_nan_loss_stops_training(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from formation.policies.rsl_env import RslFormationEnv
+
+    def nan_rewards(self: RslFormationEnv, actions: torch.Tensor) -> tuple:
+        self.reward_scale = float("nan")  # (train.reward_scale=nan is refused before training starts)
+        return step(self, actions)
+
+    step = RslFormationEnv.step
+    monkeypatch.setattr(RslFormationEnv, "step", nan_rewards)
     with pytest.raises(NonFiniteLossError, match="non-finite"):
-        train(_cfg(tmp_path, "train.iterations=3", "train.reward_scale=nan"))
+        train(_cfg(tmp_path, "train.iterations=3"))
     assert not (tmp_path / "last.pt").exists()  # no garbage checkpoint
 
 
@@ -392,6 +400,7 @@ def test_a_mistyped_number_fails_in_one_line_naming_it(tmp_path: Path, override:
     ("train.num_steps=0", "train.num_steps=0: must be >= 1"),  # rsl-rl's message named num_mini_batches
     ("train.iterations=2.5", "train.iterations=2.5: not a whole number"),
     ("train.reward_scale=0", "train.reward_scale=0: must be > 0"),  # every reward would be zero
+    ("train.reward_scale=nan", "train.reward_scale=nan: must be > 0"),
     ("train.curriculum.threshold=2", "train.curriculum.threshold=2: must be <= 1"),  # would never advance
     ("train.curriculum.replay=-0.1", "train.curriculum.replay=-0.1: must be >= 0"),
     ("train.ppo.num_mini_batches=0", "train.ppo.num_mini_batches=0: must be >= 1"),
