@@ -46,6 +46,15 @@ def _cxx_compiler() -> str | None:
                 None)
 
 
+def _step_cause(events: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The cause code of each world's event this step (timeout where none): several in one step are named by
+    priority, success, then the agent, dynamic and static collisions, then out of bounds."""
+    cause = torch.full_like(events["success"], CAUSES.index("timeout"), dtype=torch.int64)
+    for name in ("out_of_bounds", "collision_static", "collision_dynamic", "collision_agent", "success"):
+        cause = torch.where(events[name], CAUSES.index(name), cause)
+    return cause
+
+
 def _shared_count(num_dynamic: torch.Tensor, num_static: torch.Tensor) -> tuple[int, int] | None:
     nd, ns = int(num_dynamic[0]), int(num_static[0])
     return (nd, ns) if bool(((num_dynamic == nd) & (num_static == ns)).all()) else None
@@ -319,26 +328,24 @@ class FormationEnv(VectorEnv):
         terminated, truncated, done = events["terminated"], events["truncated"], events["done"]
 
         info: dict[str, Any] = {"reward_terms": terms, "done": done}
-        # the step's event, by priority (several in one step: the agent collision is named first)
-        cause = torch.full_like(self.step_count, CAUSES.index("timeout"))
-        for name in ("out_of_bounds", "collision_static", "collision_dynamic", "collision_agent", "success"):
-            cause = torch.where(events[name], CAUSES.index(name), cause)
         collision = events["collision_agent"] | events["collision_dynamic"] | events["collision_static"]
         out_of_bounds, timeout = events["out_of_bounds"], truncated
-        if not cfg.terminate_on_collision:
-            # episodes go on after a failure: the outcome is the first one (its step ended nothing), not the
-            # timeout the episode ends with
+        go_on = not cfg.terminate_on_collision
+        if go_on:  # episodes go on after a failure: each world keeps its first one's cause
             failed = collision | out_of_bounds
-            self._first_cause = torch.where(failed & (self._first_cause < 0), cause, self._first_cause)
-            first = self._first_cause
-            cause = torch.where(first >= 0, first, cause)
-            collision = (first == CAUSES.index("collision_agent")) | (first == CAUSES.index("collision_dynamic")) \
-                | (first == CAUSES.index("collision_static"))
-            out_of_bounds = first == CAUSES.index("out_of_bounds")
-            timeout = truncated & (first < 0)
+            self._first_cause = torch.where(failed & (self._first_cause < 0), _step_cause(events),
+                                            self._first_cause)
         if done.any():
             idx = done.nonzero().squeeze(-1)
             steps = self.step_count.to(torch.float32)
+            cause = _step_cause(events)
+            if go_on:  # the outcome is the first failure (its step ended nothing), not the timeout that ends it
+                first = self._first_cause
+                cause = torch.where(first >= 0, first, cause)
+                collision = (first == CAUSES.index("collision_agent")) | (first == CAUSES.index("collision_dynamic")) \
+                    | (first == CAUSES.index("collision_static"))
+                out_of_bounds = first == CAUSES.index("out_of_bounds")
+                timeout = truncated & (first < 0)
             info["episode"] = {
                 "episode_id": self.episode_id.clone(),
                 "success": events["success"],
