@@ -373,6 +373,8 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     if ckpt is not None and "optimizer_state_dict" not in ckpt:
         raise ConfigError(f"train.resume={resume}: this checkpoint has no optimiser state (a distilled or shipped "
                           "policy?); start a new run from its weights with train.init_from instead")
+    if ckpt is not None:
+        refuse_a_branch(Path(resume), int(ckpt["iteration"]), "iteration", "train.resume")
     budget = float(_get(tc, "max_minutes", 0))
     if ckpt is not None and budget > 0 and float(ckpt.get("wall_time_s", 0.0)) >= 60 * budget:
         # the loop checks the clock after an iteration, so it would run one more before stopping
@@ -579,7 +581,11 @@ def train(cfg: DictConfig) -> Path:
 
     from torch.utils.tensorboard import SummaryWriter
 
-    writer = SummaryWriter(log_dir=str(out_dir), flush_secs=30)
+    start = int(ckpt["iteration"]) if ckpt is not None else None
+    if start is not None:
+        trim_metrics(out_dir / "metrics.jsonl", "iteration", start)
+    # on a resume, TensorBoard drops the events past the checkpoint's iteration (a hard kill may have left some)
+    writer = SummaryWriter(log_dir=str(out_dir), flush_secs=30, purge_step=None if start is None else start + 1)
     bc = tc.get("bc") or {}
     if bc.get("enabled") and ckpt is None:
         t_bc = time.time()
@@ -747,6 +753,34 @@ def _warm_start(st: dict[str, Any], bc: dict[str, Any], writer: Any, save: Calla
     )
     (st["out_dir"] / "bc_metrics.json").write_text(json.dumps(metrics, indent=2))
     save(0, "bc.pt")
+
+
+def refuse_a_branch(resume: Path, at: int, unit: str, key: str) -> None:
+    """A resume continues in the checkpoint's folder: from a snapshot older than the folder's last.pt it would
+    overwrite the later checkpoints and interleave metrics.jsonl, so it fails, saying how to branch instead."""
+    last = resume.resolve().parent / "last.pt"
+    if last.is_file() and last != resume.resolve():
+        newer = load_checkpoint(last)
+        reached = int(newer["iteration"] if unit == "iteration" else newer.get("distill", {}).get("round", -1))
+        if reached > at:
+            raise ConfigError(f"{key}={resume}: its folder's last.pt is at {unit} {reached}, past this checkpoint's "
+                              f"{at}, and a resume writes into that folder; to branch from {resume.name}, copy it "
+                              f"into a new folder as last.pt and resume that copy")
+
+
+def trim_metrics(path: Path, key: str, last: int) -> None:
+    """Drop the rows of metrics.jsonl past ``last`` (``key``: iteration or round): a hard kill (SIGKILL, out of
+    memory) can leave rows the checkpoint does not hold, which the resume would otherwise write again."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    kept = [x for x in lines if x.strip() and json.loads(x).get(key, last) <= last]
+    if len(kept) != len(lines):
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+        tmp.write_text("".join(kept))
+        os.replace(tmp, path)
+        print(f"note: dropped {len(lines) - len(kept)} rows of {path} past {key} {last} (written after the "
+              "checkpoint the resume starts from)")
 
 
 @contextlib.contextmanager

@@ -239,6 +239,17 @@ def test_sigterm_ends_the_run_after_its_round(tmp_path: Path, monkeypatch: pytes
     assert _same_actor(load_checkpoint(straight.parent / "round_02.pt"), load_checkpoint(resumed))
 
 
+def test_a_resume_neither_branches_over_later_rounds_nor_repeats_metrics(tmp_path: Path) -> None:
+    distill(_cfg("distill.rounds=3", *RESUME), tmp_path)
+    with pytest.raises(ConfigError, match=r"last.pt is at round 2, past this checkpoint's 0.*copy it"):
+        distill(_cfg("distill.rounds=1", f"distill.resume={tmp_path / 'round_00.pt'}", *RESUME), tmp_path / "x")
+    with (tmp_path / "metrics.jsonl").open("a") as f:  # a hard kill between round 3's row and its checkpoint
+        f.write(json.dumps({"round": 3}) + "\n")
+    distill(_cfg("distill.rounds=1", f"distill.resume={tmp_path / 'last.pt'}", *RESUME), tmp_path / "x")
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [0, 1, 2, 3] and "loss" in rows[-1]
+
+
 def test_the_last_round_inside_a_budget() -> None:
     """Session 23's run: budget 35.30 min, round 31 ended at 34.80, round 32 at 36.56 (the one that stopped it)."""
     clocks = [(30, 33.28), (31, 34.80), (32, 36.56)]

@@ -465,3 +465,17 @@ def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path: Path, mon
     assert signal.getsignal(signal.SIGTERM) is before
     monkeypatch.setattr(DensityCurriculum, "record", record)
     assert load_checkpoint(train(_cfg(tmp_path, "train.iterations=3", f"train.resume={path}")))["iteration"] == 3
+
+
+def test_a_resume_neither_branches_over_later_checkpoints_nor_repeats_metrics(tmp_path: Path) -> None:
+    """From a snapshot older than its folder's last.pt, a resume overwrote the later checkpoints and interleaved
+    metrics.jsonl: refused. After a hard kill, rows past the checkpoint were written twice: dropped."""
+    train(_cfg(tmp_path, "train.iterations=4", "train.keep_every=2", "train.save_interval=100"))
+    with pytest.raises(ConfigError, match=r"last.pt is at iteration 4, past this checkpoint's 2.*copy it"):
+        train(_cfg(tmp_path, "train.iterations=5", f"train.resume={tmp_path / 'it0002.pt'}"))
+    assert load_checkpoint(tmp_path / "last.pt")["iteration"] == 4
+    with (tmp_path / "metrics.jsonl").open("a") as f:  # what a SIGKILL after iteration 5's row leaves
+        f.write(json.dumps({"iteration": 5, "Loss/value": 0.0}) + "\n")
+    train(_cfg(tmp_path, "train.iterations=5", f"train.resume={tmp_path / 'last.pt'}"))
+    rows = _metrics(tmp_path)
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4, 5] and "Train/mean_step_reward" in rows[-1]

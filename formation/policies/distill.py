@@ -39,7 +39,7 @@ from formation.methods import compose_with, env_for_method
 from formation.policies.checkpoint import SIZE_KEYS, WIDTH_KEYS, check_network, load_checkpoint, save_checkpoint
 from formation.policies.learned import REPO_ROOT, LearnedPolicy, agent_rows, load_learned_policy
 from formation.policies.models import EntityActor, build_actor, to_world_actions, widen_actor_state
-from formation.train import stop_on_sigterm, training_episode_seed
+from formation.train import refuse_a_branch, stop_on_sigterm, training_episode_seed, trim_metrics
 
 ROW_KEYS = ("own", "entities", "entity_count", "target", "bind")
 # what a resume does with the row window: re-collect the earlier rounds' rows (as if the run had not stopped), or
@@ -350,6 +350,8 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                           f"distill.max_minutes={max_minutes:g} is spent; raise it (0 = no budget) to continue")
     if resume:
         out_dir = Path(resume).resolve().parent
+        refuse_a_branch(Path(resume), int(resumed["round"]), "round", "distill.resume")
+        trim_metrics(out_dir / "metrics.jsonl", "round", int(resumed["round"]))
     student = LearnedPolicy(student_actor, name=str(method["name"]))
     student.max_entities = teacher.max_entities
     out_dir.mkdir(parents=True, exist_ok=True)
