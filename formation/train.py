@@ -553,6 +553,10 @@ def train(cfg: DictConfig) -> Path:
     frozen = {"until": st["critic_warmup"]}
     if ckpt is not None:
         frozen["until"] = int(ckpt.get("actor_frozen_until", frozen["until"]))
+    world = {k: _plain(cfg[k]) for k in WORLD_GROUPS}
+    if ckpt is not None and "world" in ckpt:
+        for note in world_changes(ckpt["world"], world):
+            print(f"note: train.resume: {note}")
 
     def save(iteration: int, name: str) -> Path:
         return save_checkpoint(
@@ -570,7 +574,11 @@ def train(cfg: DictConfig) -> Path:
                 "world_steps": iteration * vec.num_worlds * int(tc["num_steps"]),
                 "seed": tc["seed"],
                 "stages": [list(x) for x in stages],
-                "command": " ".join(sys.argv),
+                # the command that started the run, and those that resumed it (each resume trains on)
+                "command": ckpt.get("command", "") if ckpt is not None else " ".join(sys.argv),
+                "resume_commands": [*(ckpt.get("resume_commands", []) if ckpt is not None else []),
+                                    *([" ".join(sys.argv)] if ckpt is not None else [])],
+                "world": world,  # the env, scenario, reward and robot settings it was trained in
                 "critic_warmup": st["critic_warmup"],
                 "actor_frozen_until": frozen["until"],
                 **({"anchor_kl": anchor_kl, "anchor_actor_state_dict": anchor_state} if anchor_state else {}),
@@ -753,6 +761,22 @@ def _warm_start(st: dict[str, Any], bc: dict[str, Any], writer: Any, save: Calla
     )
     (st["out_dir"] / "bc_metrics.json").write_text(json.dumps(metrics, indent=2))
     save(0, "bc.pt")
+
+
+WORLD_GROUPS = ("env", "scenario", "reward", "robot")  # the config groups that define what a run trains on
+
+
+def world_changes(saved: dict, now: dict, prefix: str = "") -> list[str]:
+    """``key=now (was saved)`` for every setting of the world groups that differs: a resume may change the reward
+    on purpose (docs/training.md does), but it should say so."""
+    notes = []
+    for key in sorted(set(saved) | set(now)):
+        a, b = saved.get(key), now.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            notes += world_changes(a, b, f"{prefix}{key}.")
+        elif a != b:
+            notes.append(f"{prefix}{key}={b} here, {a} when the run was trained (the resume trains with {b})")
+    return notes
 
 
 def refuse_a_branch(resume: Path, at: int, unit: str, key: str) -> None:

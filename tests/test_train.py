@@ -479,3 +479,16 @@ def test_a_resume_neither_branches_over_later_checkpoints_nor_repeats_metrics(tm
     train(_cfg(tmp_path, "train.iterations=5", f"train.resume={tmp_path / 'last.pt'}"))
     rows = _metrics(tmp_path)
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4, 5] and "Train/mean_step_reward" in rows[-1]
+
+
+def test_a_resume_says_which_world_settings_it_changes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """The checkpoint keeps the env/scenario/reward/robot settings; a resume with others trains on with them (the
+    docs change the reward on purpose) but says so; the first command is kept beside the resumes'."""
+    first = load_checkpoint(train(_cfg(tmp_path, "train.iterations=1", "reward.avoid_weight=25")))
+    assert first["world"]["reward"]["avoid_weight"] == 25 and first["resume_commands"] == []
+    capsys.readouterr()
+    again = load_checkpoint(train(_cfg(tmp_path, "train.iterations=2", f"train.resume={tmp_path / 'last.pt'}")))
+    out = capsys.readouterr().out
+    assert "note: train.resume: reward.avoid_weight=50.0 here, 25 when the run was trained" in out
+    assert out.count("note: train.resume:") == 1  # nothing else changed
+    assert again["command"] == first["command"] and len(again["resume_commands"]) == 1
