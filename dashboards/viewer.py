@@ -684,6 +684,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1)")
     ap.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 = any free port)")
     ap.add_argument("--export", metavar="OUT.html", help="write a self-contained HTML replay and exit")
+    ap.add_argument("--scenario", help="scenario of the episode to show first (meta.scenario), in a multirun folder")
     ap.add_argument("--episode", type=int, help="episode id to show first (meta.episode)")
     ap.add_argument("--seed", type=int, help="seed of the episode to show first (meta.seed)")
     ap.add_argument("--method", help="method to show first (meta.method)")
@@ -693,13 +694,17 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def _pick(
-    groups: OrderedDict[tuple[str, int, int], list[Entry]], episode: int | None, seed: int | None
+    groups: OrderedDict[tuple[str, int, int], list[Entry]], episode: int | None, seed: int | None,
+    scenario: str | None = None,
 ) -> tuple[str, int, int]:
     for key in groups:
-        if (episode is None or key[1] == episode) and (seed is None or key[2] == seed):
+        if ((scenario is None or key[0] == scenario) and (episode is None or key[1] == episode)
+                and (seed is None or key[2] == seed)):
             return key
-    want = ", ".join(f"{k}={v}" for k, v in (("episode", episode), ("seed", seed)) if v is not None)
-    raise ViewerError(f"no recording with {want}")
+    want = ", ".join(f"{k}={v}" for k, v in (("scenario", scenario), ("episode", episode), ("seed", seed))
+                     if v is not None)
+    have = sorted({k[0] for k in groups})
+    raise ViewerError(f"no recording with {want} (scenarios here: {', '.join(have)})")
 
 
 def _method_label(entries: list[Entry], method: str | None) -> str | None:
@@ -724,7 +729,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             groups = index_recordings(paths)
         else:
             groups = index_recordings(paths, warn=warn)
-        key = _pick(groups, args.episode, args.seed)
+        key = _pick(groups, args.episode, args.seed, args.scenario)
         method = _method_label(groups[key], args.method)
         entries = groups[key]
         primary = next((e for e in entries if e.label == method), entries[0])

@@ -251,6 +251,23 @@ def test_cli_errors_exit_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureF
             assert "Traceback" not in err + out
 
 
+def test_cli_picks_the_scenario_of_a_multirun(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A multirun holds episode 3 of several scenarios; --scenario picks one (the first, dense, always won)."""
+    for scenario in ("dense", "medium"):
+        write_synthetic(tmp_path / "runs" / scenario / "ep.npz", num_steps=5, episode=3, scenario=scenario)
+    from dashboards.recording import find_recordings
+    from dashboards.viewer import _pick, index_recordings
+
+    groups = index_recordings(find_recordings(tmp_path / "runs"))
+    assert _pick(groups, 3, None)[0] == "dense" and _pick(groups, 3, None, "medium")[0] == "medium"
+    out = tmp_path / "medium.html"
+    assert main([str(tmp_path / "runs"), "--export", str(out), "--scenario", "medium", "--episode", "3"]) == 0
+    assert out.is_file()
+    capsys.readouterr()
+    assert main([str(tmp_path / "runs"), "--export", str(out), "--scenario", "sparse"]) == 2
+    assert "no recording with scenario=sparse (scenarios here: dense, medium)" in capsys.readouterr().err
+
+
 def test_cli_export_writes_a_standalone_html(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     for method in ("a", "b"):
         write_synthetic(tmp_path / "runs" / f"{method}.npz", num_steps=20, method=method)
