@@ -110,8 +110,13 @@ def _run(cfg: DictConfig) -> None:
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    from formation.train import Interrupted
+
     try:
         _run(cfg)
+    except Interrupted as err:  # checkpointed, but not finished: a failing status stops what was chained after it
+        print(str(err), file=sys.stderr)
+        sys.exit(143)
     except (ConfigError, FileNotFoundError, ValueError) as err:
         # Bad input is the user's to fix: one line, no traceback (Hydra would print one).
         print(f"error: {err}", file=sys.stderr)

@@ -636,6 +636,8 @@ def train(cfg: DictConfig) -> Path:
     if not path.exists() or runner.current_learning_iteration == int(ckpt["iteration"] if ckpt else -1):
         path = save(runner.current_learning_iteration, "last.pt")
     print(f"checkpoint: {path} (iteration {runner.current_learning_iteration})")
+    if stop_flag[0]:
+        raise Interrupted(path, f"train.resume={path}")
     return path
 
 
@@ -761,6 +763,15 @@ def _warm_start(st: dict[str, Any], bc: dict[str, Any], writer: Any, save: Calla
     )
     (st["out_dir"] / "bc_metrics.json").write_text(json.dumps(metrics, indent=2))
     save(0, "bc.pt")
+
+
+class Interrupted(Exception):
+    """A run that SIGTERM stopped after checkpointing its step: not finished, so run.py exits 143 (128 + SIGTERM)
+    and ``train && evaluate`` chains stop; ``path`` holds the step, ``resume`` is the override that continues."""
+
+    def __init__(self, path: Path, resume: str) -> None:
+        super().__init__(f"stopped by SIGTERM; {path} holds the last completed step: continue with {resume}")
+        self.path, self.resume = path, resume
 
 
 WORLD_GROUPS = ("env", "scenario", "reward", "robot")  # the config groups that define what a run trains on

@@ -230,8 +230,13 @@ def test_sigterm_ends_the_run_after_its_round(tmp_path: Path, monkeypatch: pytes
     straight = distill(_cfg("distill.rounds=3", *RESUME), tmp_path / "straight")
     monkeypatch.setattr(distill_module, "collect_round", collect_and_kill)
     before = signal.getsignal(signal.SIGTERM)
-    stopped = distill(_cfg("distill.rounds=5", *RESUME), tmp_path / "stopped")
-    assert f"stopping after round 1: signal received; continue with distill.resume={stopped}" in capsys.readouterr().out
+    from formation.train import Interrupted
+
+    with pytest.raises(Interrupted, match="stopped by SIGTERM") as stop:  # run.py exits 143: not finished
+        distill(_cfg("distill.rounds=5", *RESUME), tmp_path / "stopped")
+    stopped = stop.value.path
+    assert stop.value.resume == f"distill.resume={stopped}" and stopped == tmp_path / "stopped/last.pt"
+    assert "stopping after round 1: signal received" in capsys.readouterr().out
     assert load_checkpoint(stopped)["distill"]["round"] == 1 and not (tmp_path / "stopped/round_02.pt").exists()
     assert signal.getsignal(signal.SIGTERM) is before
     monkeypatch.setattr(distill_module, "collect_round", collect)

@@ -459,7 +459,12 @@ def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path: Path, mon
 
     monkeypatch.setattr(DensityCurriculum, "record", record_and_kill)
     before = signal.getsignal(signal.SIGTERM)
-    path = train(_cfg(tmp_path, "train.iterations=6", "train.save_interval=100"))
+    from formation.train import Interrupted
+
+    with pytest.raises(Interrupted, match="stopped by SIGTERM") as stop:  # run.py exits 143: not finished
+        train(_cfg(tmp_path, "train.iterations=6", "train.save_interval=100"))
+    path = stop.value.path
+    assert stop.value.resume == f"train.resume={path}"
     assert "stopping after iteration 2: signal received" in capsys.readouterr().out
     assert load_checkpoint(path)["iteration"] == 2 and [r["iteration"] for r in _metrics(tmp_path)] == [1, 2]
     assert signal.getsignal(signal.SIGTERM) is before

@@ -39,7 +39,7 @@ from formation.methods import compose_with, env_for_method
 from formation.policies.checkpoint import SIZE_KEYS, WIDTH_KEYS, check_network, load_checkpoint, save_checkpoint
 from formation.policies.learned import REPO_ROOT, LearnedPolicy, agent_rows, load_learned_policy
 from formation.policies.models import EntityActor, build_actor, to_world_actions, widen_actor_state
-from formation.train import refuse_a_branch, stop_on_sigterm, training_episode_seed, trim_metrics
+from formation.train import Interrupted, refuse_a_branch, stop_on_sigterm, training_episode_seed, trim_metrics
 
 ROW_KEYS = ("own", "entities", "entity_count", "target", "bind")
 # what a resume does with the row window: re-collect the earlier rounds' rows (as if the run had not stopped), or
@@ -452,8 +452,10 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                       f"({row['elapsed_minutes']:.1f} min); " + within)
                 break
             if stopping[0]:
-                print(f"stopping after round {r}: signal received; continue with distill.resume={path}")
+                print(f"stopping after round {r}: signal received")
                 break
     print(f"checkpoint: {path} (round {r})")
+    if stopping[0]:
+        raise Interrupted(path, f"distill.resume={path}")
     return path
 
