@@ -140,6 +140,17 @@ def _thaw_actor(alg: Any, frozen: tuple[dict[str, torch.Tensor], dict[torch.nn.P
             alg.optimizer.state.pop(p, None)
 
 
+def window_rates(rows: list[dict[str, float]]) -> dict[str, float]:
+    """Episode-weighted success, collision and timeout rates and mean episode reward over several iterations'
+    metrics rows (NaN where no episode ended), and the episode count."""
+    n = sum(int(r["Episode/count"]) for r in rows)
+    out: dict[str, float] = {"episodes": n}
+    for key, col in (("success", "Episode/success_rate"), ("collision", "Episode/collision_rate"),
+                     ("timeout", "Episode/timeout_rate"), ("reward", "Train/mean_episode_reward")):
+        out[key] = sum(r[col] * r["Episode/count"] for r in rows if r["Episode/count"]) / n if n else math.nan
+    return out
+
+
 class _EpisodeStats:
     """Per-iteration aggregates of finished episodes and per-step reward terms (unscaled)."""
 
@@ -237,6 +248,7 @@ class FormationRunner(OnPolicyRunner):
             mininterval=1.0,
         )
         it = start_it
+        since_log: list[dict[str, float]] = []  # the rows since the last summary line (train.progress=false)
         try:
             for it in range(start_it, total_iterations):
                 t0 = time.time()
@@ -305,14 +317,17 @@ class FormationRunner(OnPolicyRunner):
                 if advanced:
                     tqdm.write(f"[it {it + 1}] curriculum -> stage {curriculum.stage} {curriculum.counts()}")
                     save(it + 1, f"stage_{curriculum.stage:02d}.pt")
+                since_log.append(row)
                 if not progress and (it + 1) % log_every == 0:
+                    # over the episodes of the iterations since the last line (one iteration's may be none)
+                    w = window_rates(since_log)
+                    since_log.clear()
                     print(
                         f"it {it + 1}/{total_iterations} stage {curriculum.stage} {curriculum.counts()} "
-                        f"success {sr:.3f} (stage {curriculum.success_rate:.3f}) "
-                        f"collision {row['Episode/collision_rate']:.3f} "
-                        f"timeout {row['Episode/timeout_rate']:.3f} "
-                        f"reward {row['Train/mean_episode_reward']:.1f} {row['Perf/iteration_s']:.2f} s/it "
-                        f"wall {wall / 60:.1f} min",
+                        f"success {w['success']:.3f} (stage {curriculum.success_rate:.3f}) "
+                        f"collision {w['collision']:.3f} timeout {w['timeout']:.3f} "
+                        f"reward {w['reward']:.1f} over {w['episodes']} episodes, "
+                        f"{row['Perf/iteration_s']:.2f} s/it wall {wall / 60:.1f} min",
                         flush=True,
                     )
                 last = it + 1 == total_iterations

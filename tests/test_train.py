@@ -497,3 +497,21 @@ def test_a_resume_says_which_world_settings_it_changes(tmp_path: Path, capsys: p
     assert "note: train.resume: reward.avoid_weight=50.0 here, 25 when the run was trained" in out
     assert out.count("note: train.resume:") == 1  # nothing else changed
     assert again["command"] == first["command"] and len(again["resume_commands"]) == 1
+
+
+def test_the_summary_line_counts_the_episodes_since_the_last_one() -> None:
+    """train.progress=false: the line every log_every iterations gave the last iteration's rates alone (mostly
+    'success nan' in small runs, where one iteration ends no episode)."""
+    from formation.train import window_rates
+
+    nan = float("nan")
+    rows = [{"Episode/count": 0.0, "Episode/success_rate": nan, "Episode/collision_rate": nan,
+             "Episode/timeout_rate": nan, "Train/mean_episode_reward": nan},
+            {"Episode/count": 3.0, "Episode/success_rate": 1 / 3, "Episode/collision_rate": 2 / 3,
+             "Episode/timeout_rate": 0.0, "Train/mean_episode_reward": 10.0},
+            {"Episode/count": 1.0, "Episode/success_rate": 1.0, "Episode/collision_rate": 0.0,
+             "Episode/timeout_rate": 0.0, "Train/mean_episode_reward": 30.0}]
+    w = window_rates(rows)
+    assert w == {"episodes": 4, "success": pytest.approx(0.5), "collision": pytest.approx(0.5), "timeout": 0.0,
+                 "reward": pytest.approx(15.0)}
+    assert math.isnan(window_rates(rows[:1])["success"])
