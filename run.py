@@ -40,31 +40,20 @@ def _overrides() -> list[str]:
         return []
 
 
-def _overridden(key: str) -> bool:
-    """Whether the command line set ``key`` (env.max_entities=4, +..., ++...)."""
-    return any(o.split("=", 1)[0].lstrip("+~") == key for o in _overrides())
-
-
 def _run(cfg: DictConfig) -> None:
     torch.set_num_threads(config_number("threads", cfg.threads, int, at_least=1))
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
     if cfg.mode == "eval":
         from formation.evaluate import evaluate, write_results
-        from formation.methods import env_for_method, make_method
+        from formation.methods import make_method, sensed_env
 
         label = _label(cfg)  # a bad label fails before the episodes are played
         episodes, seed, num_envs, record = (config_number(f"eval.{k}", cfg.eval[k], int, **bounds) for k, bounds in
                                             (("episodes", {"at_least": 1}), ("seed", {}), ("num_envs", {"at_least": 1}),
                                              ("record", {"at_least": 0})))
         policy = make_method(cfg, env_cfg)
-        trained_k = getattr(policy, "max_entities", None)
-        if trained_k is not None and trained_k != env_cfg.max_entities and _overridden("env.max_entities"):
-            # asked for on the command line: honoured (a sensing ablation), not replaced by the trained K
-            print(f"note: env.max_entities={env_cfg.max_entities}: {cfg.method.name} was trained on the "
-                  f"{trained_k} nearest entities and sees {env_cfg.max_entities} here", file=sys.stderr)
-        else:
-            env_cfg = env_for_method(policy, env_cfg)
+        env_cfg = sensed_env(policy, env_cfg)  # the K it was trained with, unless the command line set one
         live = None
         if cfg.viewer.live:
             from dashboards.live import LiveView

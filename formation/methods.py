@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 from collections.abc import Mapping
 from typing import Any
 
@@ -48,13 +49,39 @@ def compose_with(cfg: DictConfig, group: str, name: str, key: str) -> DictConfig
         return compose("config", overrides=overrides)
 
 
-def env_for_method(policy: Policy, env_cfg: EnvConfig) -> EnvConfig:
+def env_for_method(policy: Policy, env_cfg: EnvConfig, keep_k: bool = False) -> EnvConfig:
     """The world a method is evaluated in: a learned policy sees as many entity slots as it was trained on
-    (K is part of its observation); everything else, the episodes included, is unchanged."""
+    (K is part of its observation); everything else, the episodes included, is unchanged. ``keep_k``: the K of
+    ``env_cfg`` stays (the user asked for it: a sensing ablation)."""
     k = getattr(policy, "max_entities", None)
-    if k is not None and k != env_cfg.max_entities:
+    if k is not None and k != env_cfg.max_entities and not keep_k:
         return dataclasses.replace(env_cfg, max_entities=int(k))
     return env_cfg
+
+
+def command_line_sets(key: str) -> bool:
+    """Whether this run's command line set ``key`` (``key=...``, ``+key=...``, ``++key=...``); False outside Hydra."""
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        overrides = list(HydraConfig.get().overrides.task)
+    except ValueError:  # not under Hydra (tests, notebooks)
+        return False
+    return any(o.split("=", 1)[0].lstrip("+~") == key for o in overrides)
+
+
+_NOTED: set[tuple[str, int, int]] = set()
+
+
+def sensed_env(policy: Policy, env_cfg: EnvConfig) -> EnvConfig:
+    """env_for_method, keeping a K the command line set (``env.max_entities=<k>``), with a note once per run."""
+    keep = command_line_sets("env.max_entities")
+    k = getattr(policy, "max_entities", None)
+    if keep and k is not None and k != env_cfg.max_entities and (policy.name, k, env_cfg.max_entities) not in _NOTED:
+        _NOTED.add((policy.name, k, env_cfg.max_entities))
+        print(f"note: env.max_entities={env_cfg.max_entities}: {policy.name} was trained on the {k} nearest "
+              f"entities and sees {env_cfg.max_entities} here", file=sys.stderr)
+    return env_for_method(policy, env_cfg, keep_k=keep)
 
 
 def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:

@@ -124,18 +124,18 @@ def cell_env_config(cfg: DictConfig, cell: Cell) -> EnvConfig:
 # Running
 # --------------------------------------------------------------------------------------
 def run_cell(cfg: DictConfig, cell: Cell, episodes: int, seed: int, num_envs: int
-             ) -> tuple[pd.DataFrame, float, str]:
-    """Evaluate cfg's method in one cell; per-episode results (as evaluate returns them), wall time and the
-    learned policy's checkpoint ("" for a baseline)."""
+             ) -> tuple[pd.DataFrame, float, str, int]:
+    """Evaluate cfg's method in one cell; per-episode results (as evaluate returns them), wall time, the
+    learned policy's checkpoint ("" for a baseline) and the K nearest entities it sensed."""
     from formation.evaluate import evaluate
-    from formation.methods import env_for_method, make_method
+    from formation.methods import make_method, sensed_env
 
     env_cfg = cell_env_config(cfg, cell)
     policy = make_method(cfg, env_cfg)  # per cell: baselines read radii and dt from the world
-    env_cfg = env_for_method(policy, env_cfg)  # a learned policy keeps the K it was trained with
+    env_cfg = sensed_env(policy, env_cfg)  # a learned policy keeps its trained K, unless the command line set one
     result = evaluate(policy, env_cfg, episodes=episodes, seed=seed, num_envs=num_envs, record=0,
                       device=str(cfg.device), progress=False)
-    return result.episodes, result.wall_time_s, str(getattr(policy, "checkpoint", ""))
+    return result.episodes, result.wall_time_s, str(getattr(policy, "checkpoint", "")), env_cfg.max_entities
 
 
 def cell_row(method: str, cell: Cell, episodes: pd.DataFrame, seed: int, wall: float,
@@ -165,8 +165,8 @@ def robustness(cfg: DictConfig, out_dir: Path) -> pd.DataFrame:
     rows, per_episode = [], []
     t0 = time.perf_counter()
     for i, cell in enumerate(cells):
-        df, wall, checkpoint = run_cell(cfg, cell, episodes, seed, num_envs)
-        row = cell_row(method, cell, df, seed, wall, checkpoint)
+        df, wall, checkpoint, k = run_cell(cfg, cell, episodes, seed, num_envs)
+        row = cell_row(method, cell, df, seed, wall, checkpoint) | {"max_entities": k}
         rows.append(row)
         ep = df.reset_index()
         for key, value in zip(CELL_KEYS, (cell.scenario, cell.dynamics, cell.noise, cell.noise, cell.delay),

@@ -117,3 +117,14 @@ def test_an_explicit_env_max_entities_is_honoured_for_a_learned_method(tmp_path:
     assert seen == {"asked": 4, "default": 8}
     assert "note: env.max_entities=4: ours was trained on the 8 nearest entities and sees 4 here" in said["asked"]
     assert "note:" not in said["default"]
+    # and in the robustness suite alike (it replaced the K silently there), recorded per cell
+    import pandas as pd
+
+    proc = subprocess.run([sys.executable, "run.py", "mode=robustness", "method=ours", "scenario=sparse",
+                           "env.max_entities=4", "robustness.episodes=2", "robustness.scenarios=[sparse]",
+                           "robustness.obs_noise=[0.0]", "robustness.action_delay=[0]", "robustness.dynamics=[ideal]",
+                           "robustness.figure=false", f"hydra.run.dir={tmp_path / 'rb'}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-500:]
+    assert proc.stderr.count("note: env.max_entities=4") == 1
+    assert pd.read_csv(tmp_path / "rb" / "robustness.csv")["max_entities"].tolist() == [4]
