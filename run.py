@@ -99,7 +99,7 @@ def _run(cfg: DictConfig) -> None:
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from formation.train import Interrupted
+    from formation.policies.checkpoint import Interrupted
 
     try:
         _run(cfg)

@@ -411,8 +411,12 @@ def write_recording(
 def shareable_mode() -> int:
     """The mode a plain open() would give a new file (0o666 less the umask): mkstemp makes its files 0o600, which
     kept recordings and exported pages from collaborators on a shared machine."""
-    mask = os.umask(0)
-    os.umask(mask)
+    try:  # Linux states it; setting and restoring the umask would race with other threads' file creation
+        line = next(x for x in Path("/proc/self/status").read_text().splitlines() if x.startswith("Umask:"))
+        mask = int(line.split()[1], 8)
+    except (OSError, StopIteration, ValueError, IndexError):
+        mask = os.umask(0)
+        os.umask(mask)
     return 0o666 & ~mask
 
 

@@ -59,6 +59,17 @@ def env_for_method(policy: Policy, env_cfg: EnvConfig, keep_k: bool = False) -> 
     return env_cfg
 
 
+def _multirun() -> bool:
+    """Whether this is a job of a Hydra sweep (``python run.py -m ...``)."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    try:
+        return HydraConfig.get().mode == RunMode.MULTIRUN
+    except ValueError:  # not under Hydra
+        return False
+
+
 def command_line_sets(key: str) -> bool:
     """Whether this run's command line set ``key`` (``key=...``, ``+key=...``, ``++key=...``); False outside Hydra."""
     from hydra.core.hydra_config import HydraConfig
@@ -89,9 +100,12 @@ def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:
     name = cfg.method.name
     params: dict[str, Any] = OmegaConf.to_container(cfg.method, resolve=True)  # type: ignore[assignment]
     if params.get("kind") != "learned" and OmegaConf.select(cfg, "eval.checkpoint"):
-        # a baseline has no weights: its numbers would pass for the checkpoint's
-        raise ConfigError(f"eval.checkpoint={cfg.eval.checkpoint}: method={name} has no weights to load; evaluate "
-                          "the checkpoint with the learned method it was trained as (e.g. method=ours)")
+        # a baseline has no weights: a single run's numbers would pass for the checkpoint's; in a sweep the
+        # setting is meant for its learned jobs (results.json records no checkpoint for this one)
+        if not _multirun():
+            raise ConfigError(f"eval.checkpoint={cfg.eval.checkpoint}: method={name} has no weights to load; "
+                              "evaluate the checkpoint with the learned method it was trained as (e.g. method=ours)")
+        print(f"note: method={name} has no weights: eval.checkpoint is for the sweep's learned jobs", file=sys.stderr)
     if name == "straight":
         from formation.baselines import check_baseline_settings
         from formation.baselines.straight import StraightPolicy

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from formation.env import ConfigError, FormationEnv, build_env_config, config_number
 from formation.env.masks import TERMINAL_SETTINGS
 from formation.methods import compose_with, scenario_params
-from formation.policies.checkpoint import check_network, load_checkpoint, save_checkpoint
+from formation.policies.checkpoint import Interrupted, check_network, load_checkpoint, save_checkpoint
 from formation.policies.curriculum import DensityCurriculum
 from formation.policies.learned import masks_for_method
 from formation.policies.models import (
@@ -651,7 +651,7 @@ def train(cfg: DictConfig) -> Path:
     if not path.exists() or runner.current_learning_iteration == int(ckpt["iteration"] if ckpt else -1):
         path = save(runner.current_learning_iteration, "last.pt")
     print(f"checkpoint: {path} (iteration {runner.current_learning_iteration})")
-    if stop_flag[0]:
+    if stop_flag[0] and runner.current_learning_iteration < total:  # a signal in the last iteration: finished
         raise Interrupted(path, f"train.resume={path}")
     return path
 
@@ -780,15 +780,6 @@ def _warm_start(st: dict[str, Any], bc: dict[str, Any], writer: Any, save: Calla
     save(0, "bc.pt")
 
 
-class Interrupted(Exception):
-    """A run that SIGTERM stopped after checkpointing its step: not finished, so run.py exits 143 (128 + SIGTERM)
-    and ``train && evaluate`` chains stop; ``path`` holds the step, ``resume`` is the override that continues."""
-
-    def __init__(self, path: Path, resume: str) -> None:
-        super().__init__(f"stopped by SIGTERM; {path} holds the last completed step: continue with {resume}")
-        self.path, self.resume = path, resume
-
-
 WORLD_GROUPS = ("env", "scenario", "reward", "robot")  # the config groups that define what a run trains on
 
 
@@ -823,14 +814,26 @@ def trim_metrics(path: Path, key: str, last: int) -> None:
     memory) can leave rows the checkpoint does not hold, which the resume would otherwise write again."""
     if not path.is_file():
         return
-    lines = path.read_text().splitlines(keepends=True)
-    kept = [x for x in lines if x.strip() and json.loads(x).get(key, last) <= last]
-    if len(kept) != len(lines):
+    kept, past, debris = [], 0, 0
+    for line in path.read_text(errors="replace").splitlines(keepends=True):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            row = None
+        if not isinstance(row, dict):  # a half-written last line (the kill) or garbage: not a row
+            debris += 1
+        elif row.get(key, last) > last:
+            past += 1
+        else:
+            kept.append(line if line.endswith("\n") else line + "\n")
+    if past or debris:
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
         tmp.write_text("".join(kept))
         os.replace(tmp, path)
-        print(f"note: dropped {len(lines) - len(kept)} rows of {path} past {key} {last} (written after the "
-              "checkpoint the resume starts from)")
+        print(f"note: {path}: dropped {past} rows past {key} {last} (written after the checkpoint the resume "
+              f"starts from)" + (f" and {debris} unreadable lines" if debris else ""))
 
 
 @contextlib.contextmanager
@@ -850,5 +853,5 @@ def stop_on_sigterm() -> Iterator[list[bool]]:
     try:
         yield flag
     finally:
-        if main:
-            signal.signal(signal.SIGTERM, old)
+        if main:  # (None: a handler installed from C, which Python cannot put back; the default then)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)

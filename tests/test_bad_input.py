@@ -128,3 +128,20 @@ def test_an_explicit_env_max_entities_is_honoured_for_a_learned_method(tmp_path:
     assert proc.returncode == 0, proc.stderr[-500:]
     assert proc.stderr.count("note: env.max_entities=4") == 1
     assert pd.read_csv(tmp_path / "rb" / "robustness.csv")["max_entities"].tolist() == [4]
+
+
+def test_a_sweep_may_give_its_learned_jobs_a_checkpoint(tmp_path: Path) -> None:
+    """eval.checkpoint across a sweep with baselines (docs/evaluation.md: command-line values win over the sweep's):
+    a single baseline run refuses it, but in a sweep it is meant for the learned jobs, and the baselines run."""
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "run.py", "-m", "method=ours,straight", "scenario=empty",
+                           "eval.episodes=1", "eval.record=0", "eval.figure=false",
+                           "eval.checkpoint=formation/policies/shipped/ours.pt", f"hydra.sweep.dir={tmp_path}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr[-500:]
+    assert "note: method=straight has no weights: eval.checkpoint is for the sweep's learned jobs" in proc.stderr
+    cells = {json.loads(p.read_text())["method"]: json.loads(p.read_text()) for p in tmp_path.rglob("results.json")}
+    assert cells["ours"]["checkpoint"].endswith("ours.pt") and "checkpoint" not in cells["straight"]

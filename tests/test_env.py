@@ -514,6 +514,8 @@ def test_pettingzoo_parallel_api():
 
     parallel_api_test(FormationParallelEnv(load_env_config("sparse")), num_cycles=200)
     env = FormationParallelEnv(load_env_config("sparse"))
+    with pytest.raises(RuntimeError, match=r"call reset\(\) first"):  # a bare KeyError before
+        env.step({})
     env.reset(seed=0)
     agents = list(env.agents)
     for bad, message in (({a: 3 for a in agents[:-1]}, "missing"),  # it moved the forgotten agent by action 0
@@ -593,3 +595,4 @@ def test_bad_actions_and_ids_fail_clearly() -> None:
     a, b = env.step(sample)[0], twin.step(torch.as_tensor(sample, dtype=torch.int64))[0]
     assert all(torch.equal(a[k], b[k]) for k in a)
     env.step(torch.zeros(2, 3, dtype=torch.int8))
+    env.step(np.full((2, 3), 3, dtype=np.uint32))  # aminmax has no uint32 kernel: converted first

@@ -515,3 +515,34 @@ def test_the_summary_line_counts_the_episodes_since_the_last_one() -> None:
     assert w == {"episodes": 4, "success": pytest.approx(0.5), "collision": pytest.approx(0.5), "timeout": 0.0,
                  "reward": pytest.approx(15.0)}
     assert math.isnan(window_rates(rows[:1])["success"])
+
+
+def test_trimming_metrics_drops_a_half_written_line_and_keeps_blank_ones_out(tmp_path: Path,
+                                                                             capsys: pytest.CaptureFixture) -> None:
+    from formation.train import trim_metrics
+
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"iteration": 1}\n\n{"iteration": 2}\n[3]\n{"iteration": 3}\n{"itera')
+    trim_metrics(path, "iteration", 2)
+    assert path.read_text() == '{"iteration": 1}\n{"iteration": 2}\n'
+    assert "dropped 1 rows past iteration 2 (written after the checkpoint" in capsys.readouterr().out
+    trim_metrics(path, "iteration", 2)  # nothing to drop: untouched, no note
+    assert capsys.readouterr().out == ""
+
+
+def test_sigterm_in_the_last_iteration_ends_a_finished_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+    import signal
+
+    from formation.policies.curriculum import DensityCurriculum
+
+    record, calls = DensityCurriculum.record, []
+
+    def record_and_kill(self: DensityCurriculum, *args: object) -> None:
+        calls.append(1)
+        if len(calls) == 40:  # inside iteration 2 of 2
+            os.kill(os.getpid(), signal.SIGTERM)
+        record(self, *args)
+
+    monkeypatch.setattr(DensityCurriculum, "record", record_and_kill)
+    assert load_checkpoint(train(_cfg(tmp_path, "train.iterations=2")))["iteration"] == 2  # returns: not Interrupted

@@ -52,6 +52,8 @@ class FormationParallelEnv(ParallelEnv):
         return dict(self._last), {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        if not self.agents:
+            raise RuntimeError("no episode is running: call reset() first (an episode ends all agents at once)")
         missing = [a for a in self.agents if a not in actions]
         unknown = [a for a in actions if a not in self.possible_agents]
         if missing or unknown:  # a default move for a forgotten agent would pass silently

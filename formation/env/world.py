@@ -292,13 +292,14 @@ class FormationEnv(VectorEnv):
         if actions.dtype == torch.bool:
             raise ValueError("actions must be integer indices [B, N] or float velocities [B, N, 2], got bool")
         if not actions.is_floating_point():
+            actions = actions.long()  # (a no-op for int64; aminmax has no unsigned kernels beyond uint8)
             if actions.shape != (self.num_envs, self.num_agents):
                 raise ValueError(f"discrete actions must have shape {(self.num_envs, self.num_agents)}, "
                                  f"got {tuple(actions.shape)}")
             lo, hi = torch.aminmax(actions)
             if lo < 0 or hi >= self.cfg.num_actions:
                 raise ValueError(f"action indices must lie in 0..{self.cfg.num_actions - 1}")
-            return self.action_table[actions.long()]
+            return self.action_table[actions]
         if actions.shape != (self.num_envs, self.num_agents, 2):
             raise ValueError(f"velocity actions must have shape {(self.num_envs, self.num_agents, 2)}, "
                              f"got {tuple(actions.shape)}")

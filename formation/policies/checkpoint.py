@@ -27,6 +27,15 @@ WIDTH_KEYS = ("encoder_hidden", "hidden_dims")
 SIZE_DEFAULTS = {"approach_features": False}
 
 
+class Interrupted(Exception):
+    """A run that SIGTERM stopped after checkpointing its step: not finished, so run.py exits 143 (128 + SIGTERM)
+    and ``train && evaluate`` chains stop; ``path`` holds the step, ``resume`` is the override that continues."""
+
+    def __init__(self, path: Path, resume: str) -> None:
+        super().__init__(f"stopped by SIGTERM; {path} holds the last completed step: continue with {resume}")
+        self.path, self.resume = path, resume
+
+
 class CheckpointMismatchError(ValueError):
     """A checkpoint's network sizes differ from the configured ones."""
 

@@ -36,10 +36,17 @@ from tqdm import tqdm
 from formation.env import ConfigError, FormationEnv, build_env_config, config_number
 from formation.env.masks import TERMINAL_SETTINGS
 from formation.methods import compose_with, env_for_method
-from formation.policies.checkpoint import SIZE_KEYS, WIDTH_KEYS, check_network, load_checkpoint, save_checkpoint
+from formation.policies.checkpoint import (
+    SIZE_KEYS,
+    WIDTH_KEYS,
+    Interrupted,
+    check_network,
+    load_checkpoint,
+    save_checkpoint,
+)
 from formation.policies.learned import REPO_ROOT, LearnedPolicy, agent_rows, load_learned_policy
 from formation.policies.models import EntityActor, build_actor, to_world_actions, widen_actor_state
-from formation.train import Interrupted, refuse_a_branch, stop_on_sigterm, training_episode_seed, trim_metrics
+from formation.train import refuse_a_branch, stop_on_sigterm, training_episode_seed, trim_metrics
 
 ROW_KEYS = ("own", "entities", "entity_count", "target", "bind")
 # what a resume does with the row window: re-collect the earlier rounds' rows (as if the run had not stopped), or
@@ -455,7 +462,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                 print(f"stopping after round {r}: signal received")
                 break
     print(f"checkpoint: {path} (round {r})")
-    if stopping[0]:
+    if stopping[0] and r < start + rounds - 1 and not out_of_time:  # a signal in the last round: finished
         raise Interrupted(path, f"distill.resume={path}")
     return path
 
