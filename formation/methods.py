@@ -110,7 +110,7 @@ def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:
         from formation.baselines import check_baseline_settings
         from formation.baselines.straight import StraightPolicy
 
-        check_baseline_settings(name, params)
+        check_baseline_settings(params)
         return StraightPolicy(env_cfg.max_speed, params["goal_gain"], params["formation_gain"])
     if params.get("kind") == "learned":  # ours, mappo, ours_edge, or any config of that kind
         from formation.policies.learned import load_learned_policy

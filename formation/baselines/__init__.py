@@ -24,7 +24,7 @@ _BOUNDS = {
 }
 
 
-def check_baseline_settings(name: str, cfg: Mapping[str, Any]) -> None:
+def check_baseline_settings(cfg: Mapping[str, Any]) -> None:
     """One-line ConfigError for the first baseline setting of ``cfg`` out of its range (see _BOUNDS)."""
     for kind, keys in _BOUNDS.items():
         for key in keys:
@@ -36,7 +36,7 @@ def check_baseline_settings(name: str, cfg: Mapping[str, Any]) -> None:
 def make_baseline(name: str, cfg: Mapping[str, Any], env_cfg: Any) -> Policy:
     """The baseline policy `name` with the gains of `cfg` (a conf/method dict) for the world `env_cfg`."""
     cfg = scenario_params(cfg, getattr(env_cfg, "scenario", ""))
-    check_baseline_settings(name, cfg)
+    check_baseline_settings(cfg)
     if name == "orca_f":
         from formation.baselines.orca_f import OrcaFPolicy
 
