@@ -33,20 +33,13 @@ def _label(cfg: DictConfig) -> str:
     return label
 
 
-def _overrides() -> list[str]:
-    try:
-        return list(HydraConfig.get().overrides.task)
-    except ValueError:  # not under Hydra
-        return []
-
-
 def _run(cfg: DictConfig) -> None:
     torch.set_num_threads(config_number("threads", cfg.threads, int, at_least=1))
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
     if cfg.mode == "eval":
         from formation.evaluate import evaluate, write_results
-        from formation.methods import make_method, sensed_env
+        from formation.methods import command_line_overrides, make_method, sensed_env
 
         label = _label(cfg)  # a bad label fails before the episodes are played
         episodes, seed, num_envs, record = (config_number(f"eval.{k}", cfg.eval[k], int, **bounds) for k, bounds in
@@ -67,7 +60,7 @@ def _run(cfg: DictConfig) -> None:
                 live.close()
         s = write_results(result, out_dir, label, cfg.scenario.name, seed, env_cfg,
                           figure=bool(cfg.eval.figure), checkpoint=getattr(policy, "checkpoint", None),
-                          extra={"base_method": str(cfg.method.name), "overrides": _overrides(),
+                          extra={"base_method": str(cfg.method.name), "overrides": command_line_overrides(),
                                  "max_entities": env_cfg.max_entities})  # the K nearest entities it saw
         lo, hi = s["success_ci95"]
         t = "-" if s["mean_time_s"] is None else f"{s['mean_time_s']:.1f} s"

@@ -70,15 +70,19 @@ def _multirun() -> bool:
         return False
 
 
-def command_line_sets(key: str) -> bool:
-    """Whether this run's command line set ``key`` (``key=...``, ``+key=...``, ``++key=...``); False outside Hydra."""
+def command_line_overrides() -> list[str]:
+    """This run's command-line overrides (``key=value``, ``+key=...``, ...); none outside Hydra."""
     from hydra.core.hydra_config import HydraConfig
 
     try:
-        overrides = list(HydraConfig.get().overrides.task)
+        return list(HydraConfig.get().overrides.task)
     except ValueError:  # not under Hydra (tests, notebooks)
-        return False
-    return any(o.split("=", 1)[0].lstrip("+~") == key for o in overrides)
+        return []
+
+
+def command_line_sets(key: str) -> bool:
+    """Whether this run's command line set ``key`` (``key=...``, ``+key=...``, ``++key=...``)."""
+    return any(o.split("=", 1)[0].lstrip("+~") == key for o in command_line_overrides())
 
 
 _NOTED: set[tuple[str, int, int]] = set()

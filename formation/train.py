@@ -317,7 +317,8 @@ class FormationRunner(OnPolicyRunner):
                 if advanced:
                     tqdm.write(f"[it {it + 1}] curriculum -> stage {curriculum.stage} {curriculum.counts()}")
                     save(it + 1, f"stage_{curriculum.stage:02d}.pt")
-                since_log.append(row)
+                if not progress:
+                    since_log.append(row)
                 if not progress and (it + 1) % log_every == 0:
                     # over the episodes of the iterations since the last line (one iteration's may be none)
                     w = window_rates(since_log)
@@ -389,7 +390,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         raise ConfigError(f"train.resume={resume}: this checkpoint has no optimiser state (a distilled or shipped "
                           "policy?); start a new run from its weights with train.init_from instead")
     if ckpt is not None:
-        refuse_a_branch(Path(resume), int(ckpt["iteration"]), "iteration", "train.resume")
+        refuse_a_branch(Path(resume), ckpt, "train.resume")
     budget = float(_get(tc, "max_minutes", 0))
     if ckpt is not None and budget > 0 and float(ckpt.get("wall_time_s", 0.0)) >= 60 * budget:
         # the loop checks the clock after an iteration, so it would run one more before stopping
@@ -572,6 +573,9 @@ def train(cfg: DictConfig) -> Path:
     if ckpt is not None and "world" in ckpt:
         for note in world_changes(ckpt["world"], world):
             print(f"note: train.resume: {note}")
+    command = " ".join(sys.argv)  # the command that started the run, and those that resumed it (each trains on)
+    history = {"command": command, "resume_commands": []} if ckpt is None else {
+        "command": ckpt.get("command", ""), "resume_commands": [*ckpt.get("resume_commands", []), command]}
 
     def save(iteration: int, name: str) -> Path:
         return save_checkpoint(
@@ -589,10 +593,7 @@ def train(cfg: DictConfig) -> Path:
                 "world_steps": iteration * vec.num_worlds * int(tc["num_steps"]),
                 "seed": tc["seed"],
                 "stages": [list(x) for x in stages],
-                # the command that started the run, and those that resumed it (each resume trains on)
-                "command": ckpt.get("command", "") if ckpt is not None else " ".join(sys.argv),
-                "resume_commands": [*(ckpt.get("resume_commands", []) if ckpt is not None else []),
-                                    *([" ".join(sys.argv)] if ckpt is not None else [])],
+                **history,
                 "world": world,  # the env, scenario, reward and robot settings it was trained in
                 "critic_warmup": st["critic_warmup"],
                 "actor_frozen_until": frozen["until"],
@@ -796,13 +797,19 @@ def world_changes(saved: dict, now: dict, prefix: str = "") -> list[str]:
     return notes
 
 
-def refuse_a_branch(resume: Path, at: int, unit: str, key: str) -> None:
-    """A resume continues in the checkpoint's folder: from a snapshot older than the folder's last.pt it would
-    overwrite the later checkpoints and interleave metrics.jsonl, so it fails, saying how to branch instead."""
+def _progress(ckpt: dict) -> tuple[str, int]:
+    """How far a checkpoint's run got: its distillation round, or its training iteration."""
+    return ("round", int(ckpt["distill"]["round"])) if "distill" in ckpt else ("iteration", int(ckpt["iteration"]))
+
+
+def refuse_a_branch(resume: Path, ckpt: dict, key: str) -> None:
+    """A resume continues in the checkpoint's folder: from a snapshot (``ckpt``, loaded from ``resume``) older than
+    the folder's last.pt it would overwrite the later checkpoints and interleave metrics.jsonl, so it fails,
+    saying how to branch instead."""
     last = resume.resolve().parent / "last.pt"
     if last.is_file() and last != resume.resolve():
-        newer = load_checkpoint(last)
-        reached = int(newer["iteration"] if unit == "iteration" else newer.get("distill", {}).get("round", -1))
+        unit, at = _progress(ckpt)
+        reached = _progress(load_checkpoint(last))[1]
         if reached > at:
             raise ConfigError(f"{key}={resume}: its folder's last.pt is at {unit} {reached}, past this checkpoint's "
                               f"{at}, and a resume writes into that folder; to branch from {resume.name}, copy it "

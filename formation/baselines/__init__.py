@@ -14,23 +14,23 @@ __all__ = ["BASELINES", "make_baseline", "scenario_params"]
 
 
 # What each baseline setting may be (a bad one failed deep inside, e.g. time_horizon=0 as a division by zero, or
-# ran on with nonsense, e.g. a negative horizon): "positive" > 0, "non-negative" >= 0, "count" a whole number >= 1.
+# ran on with nonsense, e.g. a negative horizon): its kind and bounds, for config_number.
+_POSITIVE = (float, {"above": 0})
+_NON_NEGATIVE = (float, {"at_least": 0})
 _BOUNDS = {
-    "positive": ("time_horizon", "time_horizon_obst", "time_horizon_wall", "neighbor_dist", "min_gap",
-                 "agent_influence", "dynamic_influence", "static_influence", "wall_influence"),
-    "non-negative": ("goal_gain", "formation_gain", "agent_margin", "obstacle_margin", "wall_margin",
-                     "agent_gain", "dynamic_gain", "static_gain", "wall_gain"),
-    "count": ("max_neighbors",),
+    **dict.fromkeys(("time_horizon", "time_horizon_obst", "time_horizon_wall", "neighbor_dist", "min_gap",
+                     "agent_influence", "dynamic_influence", "static_influence", "wall_influence"), _POSITIVE),
+    **dict.fromkeys(("goal_gain", "formation_gain", "agent_margin", "obstacle_margin", "wall_margin",
+                     "agent_gain", "dynamic_gain", "static_gain", "wall_gain"), _NON_NEGATIVE),
+    "max_neighbors": (int, {"at_least": 1}),
 }
 
 
 def check_baseline_settings(cfg: Mapping[str, Any]) -> None:
     """One-line ConfigError for the first baseline setting of ``cfg`` out of its range (see _BOUNDS)."""
-    for kind, keys in _BOUNDS.items():
-        for key in keys:
-            if key in cfg:
-                bounds = {"positive": {"above": 0}, "non-negative": {"at_least": 0}, "count": {"at_least": 1}}[kind]
-                config_number(f"method.{key}", cfg[key], int if kind == "count" else float, **bounds)
+    for key, (kind, bounds) in _BOUNDS.items():
+        if key in cfg:
+            config_number(f"method.{key}", cfg[key], kind, **bounds)
 
 
 def make_baseline(name: str, cfg: Mapping[str, Any], env_cfg: Any) -> Policy:

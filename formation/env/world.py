@@ -329,16 +329,17 @@ class FormationEnv(VectorEnv):
         terminated, truncated, done = events["terminated"], events["truncated"], events["done"]
 
         info: dict[str, Any] = {"reward_terms": terms, "done": done}
-        collision = events["collision_agent"] | events["collision_dynamic"] | events["collision_static"]
-        out_of_bounds, timeout = events["out_of_bounds"], truncated
         go_on = not cfg.terminate_on_collision
         if go_on:  # episodes go on after a failure: each world keeps its first one's cause
-            failed = collision | out_of_bounds
+            failed = events["collision_agent"] | events["collision_dynamic"] | events["collision_static"] \
+                | events["out_of_bounds"]
             self._first_cause = torch.where(failed & (self._first_cause < 0), _step_cause(events),
                                             self._first_cause)
         if done.any():
             idx = done.nonzero().squeeze(-1)
             steps = self.step_count.to(torch.float32)
+            collision = events["collision_agent"] | events["collision_dynamic"] | events["collision_static"]
+            out_of_bounds, timeout = events["out_of_bounds"], truncated
             cause = _step_cause(events)
             if go_on:  # the outcome is the first failure (its step ended nothing), not the timeout that ends it
                 first = self._first_cause
@@ -379,8 +380,8 @@ class FormationEnv(VectorEnv):
                 if cfg.obs_noise_pos > 0 or cfg.obs_noise_vel > 0:
                     final = dict(final)  # its noise is drawn from self.seed, which a later reset(seed) changes
                 info["final_obs"] = final
+                self._first_cause[idx] = -1  # what _reset_worlds does for the eager path
             self._next_episode += n
-            self._first_cause[idx] = -1  # their next episodes have failed nowhere yet (the fused step reset the rest)
         for name, value in (fresh or {}).items():
             setattr(self, name, value)
         self._obs = obs

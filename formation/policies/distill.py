@@ -357,7 +357,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                           f"distill.max_minutes={max_minutes:g} is spent; raise it (0 = no budget) to continue")
     if resume:
         out_dir = Path(resume).resolve().parent
-        refuse_a_branch(Path(resume), int(resumed["round"]), "round", "distill.resume")
+        refuse_a_branch(Path(resume), {"distill": resumed}, "distill.resume")
         trim_metrics(out_dir / "metrics.jsonl", "round", int(resumed["round"]))
     student = LearnedPolicy(student_actor, name=str(method["name"]))
     student.max_entities = teacher.max_entities
@@ -462,7 +462,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                 print(f"stopping after round {r}: signal received")
                 break
     print(f"checkpoint: {path} (round {r})")
-    if stopping[0] and r < start + rounds - 1 and not out_of_time:  # a signal in the last round: finished
+    if stopping[0] and not last:  # a signal in the last round: finished
         raise Interrupted(path, f"distill.resume={path}")
     return path
 
