@@ -41,6 +41,7 @@ from formation.policies.checkpoint import (
     write_atomically,
 )
 from formation.policies.curriculum import DensityCurriculum
+from formation.policies.encoder import reprobe_bf16_lstm
 from formation.policies.learned import masks_for_method
 from formation.policies.models import (
     ACTOR_GROUPS,
@@ -385,6 +386,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
                               "PPO cannot learn from; train without it (it applies at evaluation and in the runtime)")
     torch.set_num_threads(tc["threads"])
     torch.manual_seed(tc["seed"])
+    reprobe_bf16_lstm()  # the probe draws from the generator just seeded, as in a fresh process
     if any(os.environ.get(k) != v for k, v in ALLOCATOR_ENV.items()):
         print(
             "note: the glibc allocator setting of docs/training.md is not set; updates run 1.2-1.9x slower",

@@ -439,6 +439,45 @@ def test_uniform_at_is_uniform_at_those_positions():
     assert 0 < full.min() and full.max() < 1
 
 
+def test_formation_term_in_the_env_is_the_hand_computed_error_and_invariant():
+    """The env's formation term is -a3 times the Laplacian error of the agents' positions: the right triangle of
+    test_geometry (error 0.08923), scaled up 3 times, then rotated and scaled again (the same error)."""
+    base = torch.tensor([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0]])
+    expected = 4 * (0.5 - 1 / math.sqrt(6)) ** 2 + 2 * (2 / 3 - 0.5) ** 2
+    c, s = math.cos(1.1), math.sin(1.1)
+    turned = 0.8 * base @ torch.tensor([[c, -s], [s, c]]).T
+    for points in (base + torch.tensor([-5.0, -1.0]), turned + torch.tensor([-3.0, -2.0])):
+        env = blank()
+        place(env, points.tolist())
+        _, _, term, _, info = env.step(still(env))
+        assert not bool(term[0])
+        assert info["reward_terms"]["formation"][0].item() == pytest.approx(-30.0 * expected, rel=1e-5)
+        assert info["reward_terms"]["avoid"][0].item() == 0.0  # gaps of 1.4 m and more: no danger term
+
+
+def test_danger_term_uses_its_own_settings():
+    """reward.danger_distance / danger_b / danger_c each enter the danger term where SPEC 6 puts them: a pair at
+    a 0.3 m gap with delta = 0.8, b = 1, c = 0.25 costs b (1/(e^(g/c) - 1) - 1/(e^(delta/c) - 1)) per ordered pair."""
+    env = blank(danger_distance=0.8, danger_b=1.0, danger_c=0.25)
+    place(env, [[-5.0, 0.0], [-5.0, 1.3], [-7.0, -1.0]])  # 0.5 m bodies 1.3 m apart: gap 0.3; the third 2+ m away
+    _, _, _, _, info = env.step(still(env))
+    per_pair = 1.0 * (1 / math.expm1(0.3 / 0.25) - 1 / math.expm1(0.8 / 0.25))
+    assert per_pair == pytest.approx(0.38852, abs=1e-5)
+    assert info["reward_terms"]["avoid"][0].item() == pytest.approx(-50.0 * 2 * per_pair, rel=1e-5)
+
+
+def test_a_collision_on_the_step_that_reaches_the_goal_is_a_collision():
+    """All agents within the goal tolerance while one overlaps a static obstacle: the episode fails by the
+    collision; no success and no goal bonus."""
+    env = make_env("dense", num_envs=1, seed=0)
+    env.reset()
+    goals = [[-5.0, 0.0], [-6.0, 1.0], [-6.0, -1.0]]
+    place(env, [[-5.05, 0.0], [-6.0, 1.05], [-6.0, -1.0]], goals=goals, static=[(-4.6, 0.0)])  # 0.45 m: overlap
+    _, _, term, _, info = env.step(still(env))
+    assert bool(term[0]) and CAUSES[int(info["episode"]["cause"][0])] == "collision_static"
+    assert not bool(info["episode"]["success"][0]) and info["reward_terms"]["goal"][0].item() == 0.0
+
+
 def test_reward_terms_sum_to_reward():
     env = make_env("dense", num_envs=32, seed=0)
     env.reset()
@@ -538,15 +577,21 @@ def test_action_delay_executes_commands_k_steps_late():
 
 
 def test_observation_noise_is_seeded_per_episode_and_off_by_default():
-    a = make_env("dense", num_envs=4, seed=0, obs_noise_pos=0.1, obs_noise_vel=0.1)
+    a = make_env("dense", num_envs=16, seed=0, obs_noise_pos=0.1, obs_noise_vel=0.1)
     b = make_env("dense", num_envs=8, seed=0, obs_noise_pos=0.1, obs_noise_vel=0.1)
-    clean = make_env("dense", num_envs=4, seed=0)
+    clean = make_env("dense", num_envs=16, seed=0)
     oa, ob, oc = a.reset()[0], b.reset()[0], clean.reset()[0]
-    assert torch.equal(oa["entities"], ob["entities"][:4])  # noise does not depend on the batch size
-    diff = (oa["entities"] - oc["entities"])[..., :2]
+    assert torch.equal(oa["entities"][:8], ob["entities"])  # noise does not depend on the batch size
+    diff = oa["entities"] - oc["entities"]
     valid = torch.arange(16) < oc["entity_count"].unsqueeze(-1)
-    assert 0.05 < diff[valid].std().item() < 0.15 and diff[~valid].abs().max() == 0  # padding stays zero
-    assert torch.equal(oc["own"], make_env("dense", num_envs=4, seed=0).reset()[0]["own"])
+    assert diff[~valid].abs().max() == 0  # padding stays zero
+    # the noise's scale, on positions and on velocities (a few thousand draws each: the window is about +-5 sigma)
+    assert 0.09 < diff[valid][:, :2].std().item() < 0.11 and 0.09 < diff[valid][:, 2:].std().item() < 0.11
+    goal_noise = (oa["own"] - oc["own"])[..., :2]  # the own goal vector takes position noise too
+    assert 0.08 < goal_noise.std().item() < 0.12
+    # off by default: the clean observation is the geometry itself
+    assert clean.cfg.obs_noise_pos == 0 and clean.cfg.obs_noise_vel == 0
+    assert torch.equal(oc["own"][..., :2], clean.goal_pos - clean.agent_pos)
 
 
 def test_mecanum_dynamics_tracks_commands():

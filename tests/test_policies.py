@@ -673,3 +673,38 @@ def test_masked_logits_keep_the_logits_before_the_mask_and_copies_drop_them() ->
     assert (actor.raw_logits[:, :5] > -1e8).all() and actor.raw_logits.requires_grad
     clone = copy.deepcopy(actor)
     assert clone.raw_logits is None and actor.raw_logits is not None
+
+
+def test_sampled_actions_follow_the_softmax_unmasked_and_masked() -> None:
+    """eval.greedy=false draws from the actor's categorical distribution: over 20,000 draws of one observation the
+    world-action frequencies match the softmax mapped through the goal frame, and behind a mask they match the
+    softmax renormalised over the available moves (a sampler that ignored the logits only kept availability)."""
+    from formation.env.config import action_table
+    from formation.env.masks import EdgeMask
+    from formation.policies.models import to_world_actions
+
+    torch.manual_seed(3)
+    actor = build_actor({**SPEC, "frame": "goal", "relative_velocity": True})
+    last = [m for m in actor.mlp if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():  # logits far from uniform (at initialisation they are nearly flat), so the test can tell
+        last.weight.mul_(0.1)
+        last.bias.copy_(torch.linspace(-3.0, 3.0, 40)[torch.randperm(40)])
+    table = action_table([0.0, 0.25, 0.5, 0.75, 1.0], 8).float()
+    draws = 20_000
+    own = torch.tensor([[3.0, -1.0, 0.4, 0.2, 0.1, -0.3]]).expand(draws, 1, 6)
+    ent = torch.zeros(draws, 1, 6, 4)
+    ent[:, 0, 0] = torch.tensor([0.05, 0.0, 0.0, 0.0])  # a wall 0.05 m east (masked case)
+    ent[:, 0, 1] = torch.tensor([1.5, 0.8, -0.5, 0.0])
+    obs = {"own": own, "entities": ent, "entity_count": torch.full((draws, 1), 2),
+           "entity_kind": torch.tensor([4, 2, 0, 0, 0, 0]).expand(draws, 1, 6)}
+    for edge in (None, EdgeMask(table, 0.1, margin=0.01)):
+        policy = LearnedPolicy(actor, greedy=False, generator=torch.Generator().manual_seed(5), edge_mask=edge)
+        logits, local_bad, q = policy.decide(obs)
+        logits = logits[0] if local_bad is None else logits[0].masked_fill(local_bad[0], -torch.inf)
+        want = torch.zeros(40).index_add_(0, to_world_actions(torch.arange(40), q[0].expand(40)),
+                                          torch.softmax(logits, -1))
+        got = torch.bincount(policy.act(obs).view(-1), minlength=40).float() / draws
+        assert want.max() > 0.1  # not near uniform, so the comparison can tell
+        assert (got - want).abs().max() < 0.012, (got - want).abs().max()
+        if edge is not None:
+            assert local_bad[0].any() and (got[want == 0] == 0).all()

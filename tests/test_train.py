@@ -89,12 +89,29 @@ def test_resume_continues_iteration_and_state(tmp_path: Path) -> None:
             assert torch.equal(t, again[key][name]), name
     assert again["optimizer_state_dict"]["state"][0]["step"] == before["optimizer_state_dict"]["state"][0]["step"]
     assert again["curriculum"] == before["curriculum"]
+    assert torch.equal(again["rng_state"], before["rng_state"])  # torch's generator is the one the run saved
     # and resuming further continues the count in the same folder
     third = load_checkpoint(train(_cfg(run, "train.iterations=3", f"train.resume={run / 'last.pt'}")))
     assert third["iteration"] == 3
     assert [r["iteration"] for r in _metrics(run)] == [1, 2, 3]
     steps = third["optimizer_state_dict"]["state"][0]["step"]
     assert steps == before["optimizer_state_dict"]["state"][0]["step"] * 3 / 2
+
+
+def test_the_same_seed_trains_the_same_weights(tmp_path: Path) -> None:
+    """Two runs of the same config in one process (the second after the first moved torch's generator on) give
+    the same weights and the same logged rewards: train.seed seeds everything a run draws."""
+    torch.manual_seed(12345)
+    a = load_checkpoint(train(_cfg(tmp_path / "a", "train.iterations=2")))
+    torch.rand(7)
+    b = load_checkpoint(train(_cfg(tmp_path / "b", "train.iterations=2")))
+    for key in ("actor_state_dict", "critic_state_dict"):
+        for name, t in a[key].items():
+            assert torch.equal(t, b[key][name]), name
+    assert [r["Train/mean_step_reward"] for r in _metrics(tmp_path / "a")] == \
+        [r["Train/mean_step_reward"] for r in _metrics(tmp_path / "b")]
+    other = load_checkpoint(train(_cfg(tmp_path / "c", "train.iterations=2", "train.seed=1")))
+    assert not torch.equal(a["actor_state_dict"]["mlp.0.weight"], other["actor_state_dict"]["mlp.0.weight"])
 
 
 def test_init_from_starts_a_new_run_from_the_weights(tmp_path: Path) -> None:

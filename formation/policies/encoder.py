@@ -85,6 +85,16 @@ def bf16_lstm_supported(device_type: str) -> bool:
     return _BF16_LSTM[device_type]
 
 
+def reprobe_bf16_lstm() -> None:
+    """Forget the probe's answer, so that the next bf16 forward probes again.
+
+    The probe's ``nn.LSTM`` initialises its weights from torch's global generator. A training run that is the
+    first in its process draws those numbers at its first forward; clearing the answer when a run seeds torch
+    makes every later run in the same process (a Hydra multirun, a test session) draw them at the same point, so
+    the same seed gives the same run, and the runs that made the shipped policies keep their random stream."""
+    _BF16_LSTM.clear()
+
+
 class LSTMEncoder(nn.Module):
     """LSTM over the far-to-near entity sequence; returns the state after the nearest entity."""
 
