@@ -156,8 +156,11 @@ def summarize(df: pd.DataFrame, method: str, scenario: str, seed: int) -> dict[s
     return {
         "method": method, "scenario": scenario, "episodes": n, "seed": seed,
         "success_rate": k / n, "success_ci95": list(wilson_interval(k, n)),
-        "collision_rate": float(df["collision"].mean()), "timeout_rate": float(df["timeout"].mean()),
-        "out_of_bounds_rate": float(df["out_of_bounds"].mean()),
+        # by outcome, one per episode: an episode that collided and left the field in one step is a collision
+        # (the event priority), so success + collision + timeout + out of bounds = 1
+        "collision_rate": float(df["cause"].str.startswith("collision_").mean()),
+        "timeout_rate": float((df["cause"] == "timeout").mean()),
+        "out_of_bounds_rate": float((df["cause"] == "out_of_bounds").mean()),
         "mean_time_s": float(succ["time_s"].mean()) if len(succ) else None,
         "formation_error": float(df["formation_error"].mean()),
         "distance_error_m": float(df["distance_error_m"].mean()),

@@ -124,6 +124,18 @@ def load_result(path: Path) -> dict[str, Any]:
     for key in OPTIONAL_NUMBERS:
         if key in rec and rec[key] is not None and not _number(rec[key]):
             raise bad(key, "a finite number")
+    causes = rec.get("failure_causes")
+    if causes:  # absent or empty: the rates as written
+        counts = list(causes.values()) if isinstance(causes, dict) else []
+        if not (counts and all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts)
+                and sum(counts) <= rec["episodes"]):
+            raise bad("failure_causes", "episode counts per outcome (integers >= 0, summing to <= episodes)")
+        # The failure rates by outcome, one per episode. results.json files written before session 28 counted
+        # an episode that collided and left the field in the same step in both rates (their sum could pass 1).
+        n = rec["episodes"]
+        rec["collision_rate"] = sum(c for k, c in causes.items() if k.startswith("collision_")) / n
+        rec["timeout_rate"] = causes.get("timeout", 0) / n
+        rec["out_of_bounds_rate"] = causes.get("out_of_bounds", 0) / n
     return rec
 
 

@@ -209,7 +209,7 @@ def test_summary_of_a_hand_made_table():
         "success": [True, True, False, True, False],
         "collision": [False, False, True, False, False],
         "timeout": [False, False, False, False, True],
-        "out_of_bounds": [False] * 5,
+        "out_of_bounds": [False, False, True, False, False],  # the collision's step also left the field
         "time_s": [10.0, 12.0, math.nan, 14.0, math.nan],
         "formation_error": [0.1, 0.2, 0.3, 0.4, 0.5],
         "distance_error_m": [0.0, 0.1, 0.2, 0.3, 0.4],
@@ -219,6 +219,7 @@ def test_summary_of_a_hand_made_table():
     })
     s = summarize(df, "m", "s", 3)
     assert s["success_rate"] == 0.6 and s["collision_rate"] == 0.2 and s["timeout_rate"] == 0.2
+    assert s["out_of_bounds_rate"] == 0.0  # one outcome per episode, by the event priority: the rates add up to 1
     assert s["mean_time_s"] == pytest.approx(12.0)
     assert s["formation_error"] == pytest.approx(0.3) and s["distance_error_m"] == pytest.approx(0.2)
     assert s["min_separation_m"] == pytest.approx(-0.1)

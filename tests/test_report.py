@@ -29,10 +29,24 @@ def put(folder: Path, method: str, scenario: str, k: int, n: int = 100, mean_tim
            "success_ci95": list(wilson_interval(k, n)), "collision_rate": (n - k) / n, "timeout_rate": 0.0,
            "out_of_bounds_rate": 0.0, "mean_time_s": mean_time if k else None, "formation_error": 0.0123,
            "distance_error_m": 0.05, "path_length_m": 12.5, "min_separation_m": 0.2,
-           "failure_causes": {}, "wall_time_s": 1.0} | extra
+           "failure_causes": {"collision_agent": 0, "collision_dynamic": n - k, "collision_static": 0,
+                              "out_of_bounds": 0, "timeout": 0}, "wall_time_s": 1.0} | extra
     path = folder / "results.json"
     path.write_text(json.dumps(rec, indent=2))
     return path
+
+
+def test_failure_rates_are_by_outcome_one_per_episode(tmp_path: Path) -> None:
+    """A results.json written before session 28 counted an episode that collided and left the field in one step
+    in both rates (here 6 + 2 + 1 + 91 = 101 %); the report takes the rates from its outcomes, which add up."""
+    causes = {"collision_agent": 0, "collision_dynamic": 5, "collision_static": 1, "out_of_bounds": 1, "timeout": 2}
+    put(tmp_path / "a", "ours_distill", "medium", 91, collision_rate=0.06, out_of_bounds_rate=0.02,
+        timeout_rate=0.02, failure_causes=causes)
+    row = report(tmp_path).table.iloc[0]
+    assert (row["collision_rate"], row["out_of_bounds_rate"], row["timeout_rate"]) == pytest.approx((0.06, 0.01, 0.02))
+    put(tmp_path / "a", "ours_distill", "medium", 91, failure_causes={"collision_dynamic": 120})
+    with pytest.raises(Exception, match="failure_causes"):
+        report(tmp_path)
 
 
 def test_layout_order_and_numbers(tmp_path: Path):
