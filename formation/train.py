@@ -30,7 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
-from formation.env import ConfigError, FormationEnv, build_env_config, config_number
+from formation.env import CAUSES, ConfigError, FormationEnv, build_env_config, config_number
 from formation.env.masks import TERMINAL_SETTINGS
 from formation.methods import compose_with, scenario_params
 from formation.policies.checkpoint import (
@@ -189,8 +189,12 @@ class _EpisodeStats:
             return torch.zeros(b, dtype=torch.bool), torch.zeros(b, dtype=torch.bool)
         ep = info["episode"]
         self.episodes += int(done.sum())
-        for k in self.KEYS:
-            self.counts[k] += float(ep[k][done].float().sum())
+        cause = ep["cause"][done]  # one outcome per episode, as the evaluation's rates count them
+        collided = (cause >= CAUSES.index("collision_agent")) & (cause <= CAUSES.index("collision_static"))
+        for k, ended in (("success", cause == CAUSES.index("success")), ("collision", collided),
+                         ("timeout", cause == CAUSES.index("timeout")),
+                         ("out_of_bounds", cause == CAUSES.index("out_of_bounds"))):
+            self.counts[k] += float(ended.sum())
         self.time_sum += float(ep["time_s"][done].sum())
         self.success_time_sum += float(ep["time_s"][done & ep["success"]].sum())
         self.return_sum += float(self.ret[done].sum())
