@@ -67,6 +67,24 @@ CSV_COLUMNS = ("scenario", "method", "episodes", "seed", "success_rate", "succes
                "distance_error_m", "path_length_m", "min_separation_m", "source")
 
 
+# env settings that change what the agents sense or how their commands run, not the episodes a seed draws; any
+# other scenario.* or env.* override on the command line makes a run's episodes its own
+SAME_EPISODES = frozenset({"sensing_radius", "max_entities", "sense_walls", "compile", "spawn_pool", "dynamics",
+                           "obs_noise_pos", "obs_noise_vel", "action_delay", "consensus_gain", "speed_levels",
+                           "num_directions", "max_speed", "terminate_on_collision"})
+
+
+def episode_overrides(rec: dict[str, Any]) -> tuple[str, ...]:
+    """The command-line overrides of a results.json that change the episodes its seed draws (sorted)."""
+    out = []
+    for override in rec.get("overrides") or []:
+        key, _, _ = override.lstrip("+~").partition("=")
+        group, _, name = key.partition(".")
+        if name and (group == "scenario" or (group == "env" and name.split(".")[0] not in SAME_EPISODES)):
+            out.append(override.lstrip("+~"))
+    return tuple(sorted(out))
+
+
 class ReportError(Exception):
     """Bad input, reported as one line (the message names the file)."""
 
@@ -124,6 +142,9 @@ def load_result(path: Path) -> dict[str, Any]:
     for key in OPTIONAL_NUMBERS:
         if key in rec and rec[key] is not None and not _number(rec[key]):
             raise bad(key, "a finite number")
+    if "overrides" in rec and not (isinstance(rec["overrides"], list)
+                                   and all(isinstance(o, str) for o in rec["overrides"])):
+        raise bad("overrides", "a list of command-line overrides")
     causes = rec.get("failure_causes")
     if causes:  # absent or empty: the rates as written
         counts = list(causes.values()) if isinstance(causes, dict) else []
@@ -171,6 +192,10 @@ def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
             older = ", ".join(str(p.relative_to(folder)) for _, p, _ in found[:-1])
             notes.append(f"duplicate cell ({method}, {scenario}, seed {seed}): kept the newest "
                          f"{path.relative_to(folder)}, ignored {older}")
+        own = episode_overrides(rec)
+        if own:
+            notes.append(f"{method} ({scenario}, seed {seed}) ran with {' '.join(own)}: not {scenario}'s own "
+                         "episodes")
         lo, hi = rec["success_ci95"]
         rows.append({
             "scenario": scenario, "method": method, "episodes": rec["episodes"], "seed": rec["seed"],
@@ -339,6 +364,12 @@ def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFr
             if ca["episodes"] != cb["episodes"]:
                 notes.append(f"paired {a},{b} in {scenario}: not the same episodes (seed {seed}: {ca['episodes']} "
                              f"against {cb['episodes']}), skipped")
+                continue
+            wa, wb = (episode_overrides(load_result(folder / c["source"])) for c in (ca, cb))
+            if wa != wb:
+                notes.append(f"paired {a},{b} in {scenario}: not the same episodes (seed {seed}: "
+                             f"{' '.join(wa) or 'no world override'} against {' '.join(wb) or 'no world override'})"
+                             ", skipped")
                 continue
             sa, sb = _episodes(folder, ca["source"]), _episodes(folder, cb["source"])
             if not sa.index.equals(sb.index) or len(sa) != int(ca["episodes"]):

@@ -212,6 +212,27 @@ def test_paired_comparison_counts_the_discordant_episodes(tmp_path: Path, capsys
     assert (tmp_path / "paired.csv").read_text() == "mine\n"
 
 
+def test_runs_whose_overrides_change_the_episodes_are_noted_and_not_paired(tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """A run with scenario.* (or spawn-changing env.*) overrides drew other episodes than its seed's: the report
+    says so, and a pair across such runs is skipped; sensing-side overrides (env.sensing_radius) keep the pair."""
+    flags = [True] * 10 + [False] * 10
+    _episodes_csv(put(tmp_path / "a", "straight", "dense", 10, n=20, overrides=["scenario=dense"]), flags)
+    _episodes_csv(put(tmp_path / "b", "straight_b", "dense", 20, n=20,
+                      overrides=["scenario=dense", "scenario.num_dynamic=0", "+scenario.num_static=0"]), [True] * 20)
+    _episodes_csv(put(tmp_path / "c", "straight_c", "dense", 12, n=20,
+                      overrides=["env.sensing_radius=8", "env.obs_noise_pos=0.05"]), [True] * 12 + [False] * 8)
+    with pytest.raises(Exception, match="no scenario where both ran the same episodes"):
+        report(tmp_path, pair=("straight_b", "straight"))
+    rep = report(tmp_path, pair=("straight_c", "straight"))
+    assert rep.paired is not None and int(rep.paired["only_a"].iloc[0]) == 2
+    assert any("straight_b (dense, seed 0) ran with scenario.num_dynamic=0 scenario.num_static=0" in n
+               for n in rep.notes)
+    assert not any("straight_c" in n for n in rep.notes)
+    put(tmp_path / "a", "straight", "dense", 10, n=20, overrides="scenario=dense")
+    assert main([str(tmp_path)]) == 2 and "overrides" in capsys.readouterr().err
+
+
 def test_a_pair_with_only_a_truncated_file_says_why(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """No pairable scenario: the error names the short episodes.csv (it said only 'no scenario where both ran')."""
     _episodes_csv(put(tmp_path / "0_ours_empty", "ours", "empty", 20, n=20), [True] * 20)
