@@ -16,32 +16,15 @@ from omegaconf import DictConfig
 from formation.env import ConfigError, build_env_config, config_number
 
 
-def _label(cfg: DictConfig) -> str:
-    """The name results.json and the report tables give this run: eval.label, or the method's name."""
-    label = cfg.eval.get("label")
-    if label is None:
-        return str(cfg.method.name)
-    if not isinstance(label, str) or not label.strip() or "," in label or "/" in label:
-        raise ConfigError(f"eval.label={label!r}: give a non-empty name without ',' or '/' "
-                          "(report --paired takes two labels separated by a comma)")
-    label = label.strip()
-    from formation.env.config import CONF_DIR
-
-    if label != cfg.method.name and (CONF_DIR / "method" / f"{label}.yaml").is_file():
-        raise ConfigError(f"eval.label={label!r} is another method's name: the tables (and --compare-to-paper) "
-                          f"would take this {cfg.method.name} run for {label}; choose a new name")
-    return label
-
-
 def _run(cfg: DictConfig) -> None:
     torch.set_num_threads(config_number("threads", cfg.threads, int, at_least=1))
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
     if cfg.mode == "eval":
         from formation.evaluate import evaluate, write_results
-        from formation.methods import command_line_overrides, make_method, sensed_env
+        from formation.methods import command_line_overrides, make_method, run_label, sensed_env
 
-        label = _label(cfg)  # a bad label fails before the episodes are played
+        label = run_label(cfg)  # a bad label fails before the episodes are played
         episodes, seed, num_envs, record = (config_number(f"eval.{k}", cfg.eval[k], int, **bounds) for k, bounds in
                                             (("episodes", {"at_least": 1}), ("seed", {}), ("num_envs", {"at_least": 1}),
                                              ("record", {"at_least": 0})))

@@ -80,6 +80,28 @@ def command_line_overrides() -> list[str]:
         return []
 
 
+def run_label(cfg: DictConfig) -> str:
+    """The name results.json, robustness.csv and the report tables give this run: eval.label, or the method's."""
+    label = cfg.eval.get("label")
+    if label is None:
+        return str(cfg.method.name)
+    if not isinstance(label, str) or not label.strip() or "," in label or "/" in label:
+        raise ConfigError(f"eval.label={label!r}: give a non-empty name without ',' or '/' "
+                          "(report --paired takes two labels separated by a comma)")
+    label = label.strip()
+    from formation.env.config import CONF_DIR
+    from formation.report import METHOD_LABELS
+
+    if label != cfg.method.name and (CONF_DIR / "method" / f"{label}.yaml").is_file():
+        raise ConfigError(f"eval.label={label!r} is another method's name: the tables (and --compare-to-paper) "
+                          f"would take this {cfg.method.name} run for {label}; choose a new name")
+    shown = [m for m, name in METHOD_LABELS.items() if name == label and m != cfg.method.name]
+    if shown:
+        raise ConfigError(f"eval.label={label!r} is how the tables name {shown[0]}: its rows and this run's would "
+                          "read the same; choose a new name")
+    return label
+
+
 def command_line_sets(key: str) -> bool:
     """Whether this run's command line set ``key`` (``key=...``, ``+key=...``, ``++key=...``)."""
     return any(o.split("=", 1)[0].lstrip("+~") == key for o in command_line_overrides())

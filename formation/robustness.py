@@ -35,7 +35,7 @@ from typing import Any
 import pandas as pd
 from omegaconf import DictConfig, OmegaConf
 
-from formation.env import ConfigError, EnvConfig, build_env_config
+from formation.env import ConfigError, EnvConfig, build_env_config, config_number
 from formation.env.config import CONF_DIR, validate
 from formation.report import METHOD_ORDER
 
@@ -68,21 +68,23 @@ def suite_config(cfg: DictConfig) -> dict[str, Any]:
         merged = OmegaConf.merge(cfg, {"robustness": node})
         node = merged.robustness
     rc: dict[str, Any] = OmegaConf.to_container(node, resolve=True)  # type: ignore[assignment]
-    if int(rc["episodes"]) < 1:
-        raise ConfigError(f"robustness.episodes={rc['episodes']}: must be >= 1")
+    for key, bounds in (("episodes", {"at_least": 1}), ("seed", {}), ("num_envs", {"at_least": 1})):
+        rc[key] = config_number(f"robustness.{key}", rc.get(key), int, **bounds)
     for key in ("scenarios", "obs_noise", "action_delay", "dynamics"):
         if not isinstance(rc.get(key), list) or not rc[key]:
             raise ConfigError(f"robustness.{key} must be a non-empty list, got {rc.get(key)!r}")
-    if any(float(x) < 0 for x in rc["obs_noise"]):
-        raise ConfigError(f"robustness.obs_noise={rc['obs_noise']}: must be >= 0")
-    if any(int(x) != x or int(x) < 0 for x in rc["action_delay"]):
-        raise ConfigError(f"robustness.action_delay={rc['action_delay']}: must be integers >= 0")
+    rc["obs_noise"] = [config_number(f"robustness.obs_noise[{i}]", x, float, at_least=0)
+                       for i, x in enumerate(rc["obs_noise"])]
+    rc["action_delay"] = [config_number(f"robustness.action_delay[{i}]", x, int, at_least=0)
+                          for i, x in enumerate(rc["action_delay"])]
     bad = [d for d in rc["dynamics"] if d not in ("ideal", "mecanum")]
     if bad:
         raise ConfigError(f"robustness.dynamics: unknown {bad}; expected ideal or mecanum")
     if rc.get("grid", "full") not in ("full", "axes"):
         raise ConfigError(f"robustness.grid={rc.get('grid')!r}: expected full or axes")
     rc["scenarios"] = list(dict.fromkeys(str(s) for s in rc["scenarios"]))  # drop duplicates, keep order
+    for name in rc["scenarios"]:
+        scenario_node(cfg, name)  # an unknown one fails now, not after the cells before it have run
     return rc
 
 
@@ -155,8 +157,10 @@ def cell_row(method: str, cell: Cell, episodes: pd.DataFrame, seed: int, wall: f
 
 def robustness(cfg: DictConfig, out_dir: Path) -> pd.DataFrame:
     """``mode=robustness``: run the grid for cfg.method, write csv/md/png into ``out_dir``; return the table."""
+    from formation.methods import run_label
+
     rc = suite_config(cfg)
-    method = str(cfg.method.name)
+    method = run_label(cfg)  # eval.label names a variant, as in mode=eval
     episodes, seed, num_envs = int(rc["episodes"]), int(rc["seed"]), int(rc["num_envs"])
     cells = grid_cells(rc)
     out_dir = Path(out_dir)
@@ -346,6 +350,17 @@ def _read_cells(path: Path) -> pd.DataFrame:
     if missing:
         raise ConfigError(f"{path}: missing columns {', '.join(missing)} (truncated, or not written by "
                           "mode=robustness?)")
+    if table.empty:
+        raise ConfigError(f"{path}: no cells (a header only)")
+    numbers = [c for c in COMBINED_COLUMNS if c not in ("method", "scenario", "dynamics", "mean_time_s")]
+    for col in numbers:
+        values = pd.to_numeric(table[col], errors="coerce")
+        if values.isna().any():
+            row = int(values.isna().to_numpy().nonzero()[0][0])
+            raise ConfigError(f"{path}: row {row + 1} has {col}={table[col].iloc[row]!r}, not a number "
+                              "(a truncated or edited file?)")
+        table[col] = values
+    table["source"] = str(path)
     return table
 
 
@@ -363,7 +378,11 @@ def combine(folders: Sequence[str | Path], out_dir: str | Path | None = None,
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: a file, not a folder")
     table = pd.concat([_read_cells(p) for p in files], ignore_index=True)
-    table = table.drop_duplicates(subset=["method", *CELL_KEYS], keep="last")
+    replaced = table[table.duplicated(subset=["method", *CELL_KEYS], keep="last")]
+    for (method, source), rows in replaced.groupby(["method", "source"], sort=False):
+        print(f"note: {len(rows)} {method} cell(s) of {source} replaced by a newer robustness.csv's (the newest "
+              "file wins for a method's cell; give a variant its own eval.label to keep both)")
+    table = table.drop_duplicates(subset=["method", *CELL_KEYS], keep="last").drop(columns="source")
     if methods:
         missing = [m for m in methods if m not in set(table["method"])]
         if len(missing) == len(methods):

@@ -70,13 +70,23 @@ def test_combining_bad_robustness_folders_is_one_line(tmp_path: Path, capsys: py
     pd.DataFrame([row]).to_csv(good / "robustness.csv", index=False)
     (tmp_path / "file.txt").write_text("x")
     empty, cut = tmp_path / "empty", tmp_path / "cut"
-    for folder, text in ((empty, ""), (cut, (good / "robustness.csv").read_text().splitlines()[0][:60] + "\n")):
+    header, line = (good / "robustness.csv").read_text().splitlines()
+    head, midrow, word = tmp_path / "head", tmp_path / "midrow", tmp_path / "word"
+    for folder, text in ((empty, ""), (cut, header[:60] + "\n"), (head, header + "\n"),
+                         (midrow, header + "\n" + line[:len(line) // 2] + "\n"),
+                         (word, None)):
         folder.mkdir()
-        (folder / "robustness.csv").write_text(text)
+        if text is None:
+            pd.DataFrame([row | {"success_rate": "high"}]).to_csv(folder / "robustness.csv", index=False)
+        else:
+            (folder / "robustness.csv").write_text(text)
     cases = [([str(tmp_path / "nowhere")], "no such folder"),
              ([str(tmp_path / "file.txt")], "not a folder"),
              ([str(empty)], "robustness.csv: not a robustness table (EmptyDataError"),
              ([str(cut)], "robustness.csv: missing columns"),
+             ([str(head)], "robustness.csv: no cells (a header only)"),
+             ([str(midrow)], "robustness.csv: row 1 has"),
+             ([str(word)], "row 1 has success_rate='high', not a number"),
              ([str(good), "--methods", "foo"], "--methods foo: none of them is in 1 robustness.csv (they hold orca_f)"),
              ([str(good), "--out", str(tmp_path / "file.txt")], "a file, not a folder")]
     for argv, message in cases:

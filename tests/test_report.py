@@ -398,7 +398,7 @@ def test_labelled_run_pairs_with_its_method(multiruns: dict[str, Path], tmp_path
     assert (row["episodes"], row["only_a"], row["only_b"], row["p_value"]) == (5, 0, 0, 1.0)
 
 
-@pytest.mark.parametrize("label", ["a,b", "x/y", "  ", "orca_f"])
+@pytest.mark.parametrize("label", ["a,b", "x/y", "  ", "orca_f", "ORCA-F"])
 def test_bad_eval_label_is_one_line(label: str) -> None:
     proc = subprocess.run([sys.executable, "run.py", "method=straight", "scenario=empty", "eval.episodes=1",
                            f"eval.label='{label}'", "hydra.run.dir=/tmp/formation_bad_label"], cwd=ROOT,

@@ -87,3 +87,37 @@ def test_grid_and_outputs(tmp_path) -> None:  # type: ignore[no-untyped-def]
     md = (tmp_path / "all" / "robustness_combined.md").read_text()
     assert "ours n=0.1" in md and "Sim-to-real summary" in md
     assert (tmp_path / "all" / "robustness_combined.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ("robustness.episodes=null", "robustness.episodes=None: not a number"),
+    ("robustness.episodes=abc", "robustness.episodes='abc': not a number"),
+    ("robustness.episodes=2.7", "robustness.episodes=2.7: not a whole number"),
+    ("robustness.obs_noise=[0.0,abc]", "robustness.obs_noise[1]='abc': not a number"),
+    ("robustness.obs_noise=[null]", "robustness.obs_noise[0]=None: not a number"),
+    ("robustness.action_delay=[0,-1]", "robustness.action_delay[1]=-1: must be >= 0"),
+    ("robustness.scenarios=[dense,arnea]", "unknown scenario 'arnea'"),
+])
+def test_a_bad_suite_setting_fails_before_any_cell_runs(override: str, message: str) -> None:
+    from formation.env import ConfigError
+
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        suite_config(_cfg("method=straight", "scenario=dense", override))
+
+
+def test_a_label_names_the_variant_and_combining_says_what_it_replaced(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """eval.label names a robustness run's rows, as in mode=eval; a rerun of a method's cells replaces the older
+    file's with a note, so a variant kept under its own label is not lost silently."""
+    small = ("scenario=dense", "robustness.episodes=2", "eval.num_envs=2", "robustness.obs_noise=[0.0]",
+             "robustness.action_delay=[0]", "robustness.dynamics=[ideal]", "robustness.scenarios=[dense]",
+             "robustness.figure=false")
+    table = robustness(_cfg("method=straight", "eval.label=straight_v2", *small), tmp_path / "v2")
+    assert set(table["method"]) == {"straight_v2"}
+    robustness(_cfg("method=straight", *small), tmp_path / "a")
+    robustness(_cfg("method=straight", "robustness.episodes=3", *small[:1], *small[2:]), tmp_path / "b")
+    capsys.readouterr()
+    combined = combine([tmp_path], tmp_path / "all", figure=False)
+    assert sorted(combined["method"]) == ["straight", "straight_v2"]
+    assert int(combined.loc[combined["method"] == "straight", "episodes"].iloc[0]) == 3  # the newest file
+    assert "1 straight cell(s) of" in capsys.readouterr().out
+
