@@ -11,6 +11,7 @@ windows of all columns take turns, so every column samples the same spells of ma
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections.abc import Callable
 
@@ -89,6 +90,10 @@ def main() -> None:
     print(f"| B | formation steps/s | formation agent-steps/s | formation steps/s without resets{compiled} "
           "| VMAS navigation steps/s | best / VMAS |")
     print("| --- " * (6 + 3 * args.compile) + "|")
+    try:
+        import vmas  # noqa: F401
+    except ImportError:
+        print('note: vmas is not installed (pip install -e ".[bench]"): its columns stay empty', file=sys.stderr)
     for B in (int(x) for x in args.sizes.split(",")):
         steps = max(20, args.steps if B > 1 else args.steps * 5)
         windows = {"eager": formation_windows(args.scenario, B, steps),

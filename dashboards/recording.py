@@ -429,5 +429,8 @@ def find_recordings(path: str | os.PathLike[str]) -> list[Path]:
         return [p]
     found = sorted(q for q in p.rglob("*.npz") if q.is_file())
     if not found:
-        raise RecordingError(f"{_name(p)}: no recordings (*.npz) found in this folder")
+        why = ""
+        if (p / "run.log").is_file() and not any(p.rglob("results.json")):
+            why = " (and no results.json: a run that failed or was refused; its run.log says why)"
+        raise RecordingError(f"{_name(p)}: no recordings (*.npz) found in this folder{why}")
     return found

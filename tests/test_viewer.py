@@ -236,6 +236,9 @@ def test_cli_errors_exit_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureF
     (tmp_path / "bad.npz").write_bytes(good.read_bytes()[:200])
     empty = tmp_path / "empty"
     empty.mkdir()
+    failed = tmp_path / "failed"  # what Hydra leaves of a refused run: its log only
+    failed.mkdir()
+    (failed / "run.log").write_text("error: ...\n")
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
@@ -244,6 +247,7 @@ def test_cli_errors_exit_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureF
             "missing": ([str(tmp_path / "nope.npz")], "no such file"),
             "truncated": ([str(tmp_path / "bad.npz")], "truncated"),
             "empty folder": ([str(empty)], "no recordings"),
+            "a failed run's folder": ([str(failed)], "a run that failed or was refused; its run.log says why"),
             "port in use": ([str(good), "--port", str(port)], "already in use (choose another with --port)"),
             "unknown method": ([str(good), "--method", "zzz"], "zzz"),
         }

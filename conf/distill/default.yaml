@@ -12,7 +12,7 @@ resume_window: rebuild   # rebuild: re-collect the row window's earlier rounds f
                          # are not stored); empty: go on without them, the generator seeded from the round
                          # (what every resume did before session 24, and does for checkpoints written before it)
 seed: 7                  # episodes: 2^31 + seed + 1000 * round (never the evaluation seeds 0 and 1000+)
-rounds: 18
+rounds: 18               # DAgger rounds of this run; a resume (distill.resume) adds this many to the rounds it has
 max_minutes: 0           # > 0: stop after the round that brings the clock (elapsed_minutes, a resume's included) to this
                          # (that round ends past it; the run prints the last round that ended inside it)
 steps: 300               # steps per world per round (most dense episodes end within 30 s)
