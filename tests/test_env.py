@@ -127,6 +127,23 @@ def test_no_collision_at_exact_contact_distance_plus_epsilon():
     assert info["reward_terms"]["avoid"][0].item() == pytest.approx(-50 * 2 * 2.5, rel=1e-3)
 
 
+def test_contact_uses_each_body_radius_and_touching_is_not_overlap():
+    """The collision distance is agent radius + obstacle radius (0.5 + 0.3 here); bodies that only touch
+    (gap exactly 0) do not collide, they pay the capped danger term."""
+    for centre, collides in ((0.79, True), (0.81, False)):
+        env = make_env("dense", num_envs=1, seed=0, obstacle_radius=0.3)
+        env.reset()
+        place(env, [[-5.0, 0.0], [-6.0, 1.0], [-6.0, -1.0]], static=[(-5.0 + centre, 0.0)])
+        _, _, term, _, info = env.step(still(env))
+        assert bool(term[0]) is collides, centre
+        if collides:
+            assert CAUSES[int(info["episode"]["cause"][0])] == "collision_static"
+    env = blank()
+    place(env, [[-5.0, 0.0], [-5.0, 1.0], [-6.5, -1.0]])  # centres exactly 1.0 m apart: gap 0
+    _, _, term, _, info = env.step(still(env))
+    assert not bool(term[0]) and info["reward_terms"]["avoid"][0].item() == pytest.approx(-50 * 2 * 2.5)
+
+
 def test_out_of_bounds():
     env = blank()
     place(env, [[9.45, 0.0], [8.0, 1.0], [8.0, -1.0]])

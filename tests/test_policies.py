@@ -9,6 +9,7 @@ import torch
 from rsl_rl.storage import RolloutStorage
 from tensordict import TensorDict
 
+from formation.env import CAUSES
 from formation.policies.encoder import LSTMEncoder, NearestEncoder
 from formation.policies.learned import LearnedPolicy
 from formation.policies.models import (
@@ -708,3 +709,32 @@ def test_sampled_actions_follow_the_softmax_unmasked_and_masked() -> None:
         assert (got - want).abs().max() < 0.012, (got - want).abs().max()
         if edge is not None:
             assert local_bad[0].any() and (got[want == 0] == 0).all()
+
+
+def test_the_rsl_adapter_gives_each_agent_row_its_world_reward_done_and_time_out() -> None:
+    """Row b * N + i is agent i of world b: world 0 collides (terminated, no bootstrap), world 1 reaches its
+    time limit (a time-out, bootstrapped); each row gets its own world's scaled team reward and state."""
+    from formation import make_env
+    from formation.env.spawn import FAR
+    from formation.policies.rsl_env import RslFormationEnv
+
+    env = make_env("dense", num_envs=2, seed=0)
+    vec = RslFormationEnv(env, reward_scale=0.5)
+    env.obs_pos[:] = FAR  # no obstacle anywhere
+    env.obs_active[:] = False
+    env.agent_pos[0] = torch.tensor([[-5.0, 0.0], [-5.0, 0.5], [-6.0, -1.0]])  # agents 0 and 1 overlap
+    env.agent_pos[1] = torch.tensor([[3.0, 0.0], [2.0, 1.0], [2.0, -1.0]])
+    env.goal_pos[1] = env.agent_pos[1] + torch.tensor([6.0, 0.0])  # far from its goal: no success
+    env._prev_goal_dist = (env.goal_pos - env.agent_pos).norm(dim=-1)
+    env.step_count[1] = env.cfg.max_steps - 1
+    _, rewards, dones, extras = vec.step(torch.zeros(6, 1))  # action 0: stand still
+    team = vec.last_reward
+    assert team[0] != team[1]  # so a row given the other world's reward would show
+    assert torch.equal(rewards, (team * 0.5).repeat_interleave(3))
+    assert dones.tolist() == [1, 1, 1, 1, 1, 1]
+    assert extras["time_outs"].tolist() == [False, False, False, True, True, True]
+    cause = vec.last_info["episode"]["cause"]
+    assert [CAUSES[int(c)] for c in cause] == ["collision_agent", "timeout"]
+    obs = vec.get_observations()
+    assert torch.equal(obs["agent_id"], torch.eye(3).repeat(2, 1))
+    assert torch.equal(obs["state"][0], obs["state"][2]) and not torch.equal(obs["state"][0], obs["state"][3])

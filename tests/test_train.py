@@ -297,9 +297,26 @@ def test_nan_loss_stops_training(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 
     step = RslFormationEnv.step
     monkeypatch.setattr(RslFormationEnv, "step", nan_rewards)
-    with pytest.raises(NonFiniteLossError, match="non-finite"):
+    with pytest.raises(NonFiniteLossError, match="PPO loss became non-finite"):
         train(_cfg(tmp_path, "train.iterations=3"))
     assert not (tmp_path / "last.pt").exists()  # no garbage checkpoint
+
+
+def test_a_non_finite_weight_after_an_update_stops_training(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Finite losses but an inf weight after the step (an optimiser blow-up): stopped too, naming the weight."""
+    from rsl_rl.algorithms import PPO
+
+    def blow_up(self: PPO) -> dict:
+        losses = update(self)
+        with torch.no_grad():
+            self.critic.mlp[0].weight[0, 0] = float("inf")
+        return losses
+
+    update = PPO.update
+    monkeypatch.setattr(PPO, "update", blow_up)
+    with pytest.raises(NonFiniteLossError, match="parameter 'mlp.0.weight' became non-finite after the update"):
+        train(_cfg(tmp_path, "train.iterations=3"))
+    assert not (tmp_path / "last.pt").exists()
 
 
 def test_mappo_ablation_trains(tmp_path: Path) -> None:
