@@ -6,8 +6,8 @@ composed scenario and the paper's arena, observation noise 0 / 0.05 / 0.1 (m on 
 m/s on velocities), decision delay 0 / 1 / 2 steps, ideal integration vs Mecanum wheels with PID speed
 loops. Each cell's environment is the plain evaluation's (``build_env_config(cfg.env, scenario,
 cfg.reward, cfg.robot)``) with only the four sim-to-real fields replaced, so the cell (noise 0, delay 0,
-ideal) reproduces ``mode=eval`` episode for episode, and every method faces the same episodes and the
-same noise draws (the env's noise is a function of seed, episode and step).
+ideal) reproduces ``mode=eval`` episode for episode, and every method faces the same episodes; the noise draws
+are a function of seed, episode, step and the number of sensed entities, so methods with the same K see the same.
 
 Writes into the run folder: ``robustness.csv`` (one row per cell: the results.json metrics),
 ``robustness_episodes.csv`` (every episode of every cell), ``robustness.md`` (tables) and
