@@ -17,6 +17,9 @@ from formation.env import ConfigError, build_env_config, config_number
 
 
 def _run(cfg: DictConfig) -> None:
+    from formation.methods import new_run
+
+    new_run()  # a -m sweep runs its jobs in one process: each prints its own notes
     torch.set_num_threads(config_number("threads", cfg.threads, int, at_least=1))
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)

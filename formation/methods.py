@@ -107,7 +107,12 @@ def command_line_sets(key: str) -> bool:
     return any(o.split("=", 1)[0].lstrip("+~") == key for o in command_line_overrides())
 
 
-_NOTED: set[tuple[str, int, int]] = set()
+_NOTED: set[tuple[str, int, int]] = set()  # the notes this run printed (a robustness grid asks once per cell)
+
+
+def new_run() -> None:
+    """Forget the notes printed so far: a sweep's next job prints its own (run.py calls this for every job)."""
+    _NOTED.clear()
 
 
 def sensed_env(policy: Policy, env_cfg: EnvConfig) -> EnvConfig:

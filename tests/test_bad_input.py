@@ -127,6 +127,13 @@ def test_an_explicit_env_max_entities_is_honoured_for_a_learned_method(tmp_path:
     assert seen == {"asked": 4, "default": 8}
     assert "note: env.max_entities=4: ours was trained on the 8 nearest entities and sees 4 here" in said["asked"]
     assert "note:" not in said["default"]
+    # every job of a -m sweep says it (one process runs them all; the second job said nothing)
+    proc = subprocess.run([sys.executable, "run.py", "-m", "method=ours", "scenario=dense", "eval.episodes=1",
+                           "eval.record=0", "eval.figure=false", "env.max_entities=4", "eval.seed=1,0",
+                           f"hydra.sweep.dir={tmp_path / 'sweep'}"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr[-500:]
+    assert proc.stderr.count("note: env.max_entities=4: ours was trained on the 8 nearest") == 2
     # and in the robustness suite alike (it replaced the K silently there), recorded per cell
     import pandas as pd
 

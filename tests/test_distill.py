@@ -380,6 +380,60 @@ def test_a_student_can_grow_its_mlp_alone() -> None:
         assert torch.allclose(grown.logits(*rows), teacher.actor.logits(*rows), atol=1e-4)
 
 
+def test_a_wide_student_repeats_and_stages_lighter_than_the_scenario_work(tmp_path: Path) -> None:
+    """The widened student's new units start from distill.seed (they drew from torch's unseeded generator, so a
+    wide run did not repeat); distill.stages lighter than the composed scenario (dense, 15 + 4) are accepted."""
+    runs = [load_checkpoint(distill(_cfg("distill.student_network=wide", "distill.rounds=1"), tmp_path / name))
+            for name in ("a", "b")]
+    assert _same_actor(*runs)
+    path = distill(_cfg("distill.rounds=1", "distill.stages=[[0,0],[5,2]]"), tmp_path / "light")
+    assert load_checkpoint(path)["distill"]["round"] == 0
+
+
+def test_a_resume_scores_the_rounds_a_straight_run_scores_and_notes_world_changes(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """distill.validate.every counts the run's rounds, not the resumed ones; a resume in another world says so."""
+    val = ("distill.validate.episodes=2", "distill.validate.every=2")
+    distill(_cfg("distill.rounds=3", *val), tmp_path / "straight")
+    distill(_cfg("distill.rounds=1", *val), tmp_path / "stopped")
+    capsys.readouterr()
+    distill(_cfg("distill.rounds=2", *val, "env.sensing_radius=5.0",
+                 f"distill.resume={tmp_path / 'stopped' / 'last.pt'}"), tmp_path / "x")
+    assert "note: distill.resume: env.sensing_radius=5.0 here, 6.0 when the run was trained" in capsys.readouterr().out
+    scored = {name: [json.loads(x)["round"] for x in (tmp_path / name / "metrics.jsonl").read_text().splitlines()
+                     if "val_success" in json.loads(x)] for name in ("straight", "stopped")}
+    # each run scores its last round (the stopped one its round 0); the resumed rounds as the straight run's
+    assert scored["straight"] == [1, 2] and scored["stopped"] == [0, 1, 2]
+
+
+def test_the_scoring_counts_in_the_clock_budget(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                capsys: pytest.CaptureFixture) -> None:
+    """A round whose scoring brings the clock past distill.max_minutes is the last one (the budget was checked
+    before the scoring, so the run went on); a resume names the resumed round when it is the last inside."""
+    import time as clock
+
+    import formation.evaluate as ev
+
+    score = ev.validation_score
+
+    def slow(*args, **kwargs):  # type: ignore[no-untyped-def]
+        clock.sleep(1.2)
+        return score(*args, **kwargs)
+
+    monkeypatch.setattr(ev, "validation_score", slow)
+    distill(_cfg("distill.rounds=3", "distill.max_minutes=0.015", "distill.validate.episodes=1",
+                 "distill.validate.every=1"), tmp_path / "run")
+    rows = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 1 and rows[0]["elapsed_minutes"] >= 0.015
+    monkeypatch.setattr(ev, "validation_score", score)
+    stopped = load_checkpoint(distill(_cfg("distill.rounds=1"), tmp_path / "b"))
+    budget = stopped["distill"]["elapsed_minutes"] + 1e-6  # the resumed round ended inside, the next will not
+    capsys.readouterr()
+    distill(_cfg("distill.rounds=2", f"distill.max_minutes={budget}", f"distill.resume={tmp_path / 'b' / 'last.pt'}"),
+            tmp_path / "y")
+    assert "the last round inside it is 0" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize(("override", "message"), [
     ("method=ours_shield", "acts without masks"),
     ("method=orca_f", "learned method"),
@@ -400,6 +454,14 @@ def test_a_student_can_grow_its_mlp_alone() -> None:
     ("distill.epochs=0", "distill.epochs=0"),
     ("distill.student_network=nowhere", "distill.student_network='nowhere': unknown network"),
     (f"distill.resume={Path(CONF).parent / 'formation/policies/shipped/ours.pt'}", "not a distillation checkpoint"),
+    ("distill.seed=null", "distill.seed=None: not a number"),
+    ("distill.lr=null", "distill.lr=None: not a number"),
+    ("distill.lr=0", "distill.lr=0: must be > 0"),
+    ("distill.bind_weight=-1", "distill.bind_weight=-1: must be >= 0"),
+    ("distill.validate.seed=null", "distill.validate.seed=None: not a number"),
+    ("distill.stages=5", "distill.stages=5: a non-empty list"),
+    ("distill.stages=[[5,2.5]]", r"distill.stages\[0\]\[1\]=2.5: not a whole number"),
+    ("device=cuda", "device=cuda: mode=distill runs on the CPU only"),
 ])
 def test_bad_distill_settings_fail_in_one_line(tmp_path: Path, override: str, message: str) -> None:
     cfg = _cfg(override, "distill.validate.episodes=5")

@@ -46,7 +46,15 @@ from formation.policies.checkpoint import (
 )
 from formation.policies.learned import REPO_ROOT, LearnedPolicy, agent_rows, load_learned_policy
 from formation.policies.models import EntityActor, build_actor, to_world_actions, widen_actor_state
-from formation.train import refuse_a_branch, stop_on_sigterm, training_episode_seed, trim_metrics
+from formation.train import (
+    WORLD_GROUPS,
+    _plain,
+    refuse_a_branch,
+    stop_on_sigterm,
+    training_episode_seed,
+    trim_metrics,
+    world_changes,
+)
 
 ROW_KEYS = ("own", "entities", "entity_count", "target", "bind")
 # what a resume does with the row window: re-collect the earlier rounds' rows (as if the run had not stopped), or
@@ -122,6 +130,9 @@ def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: floa
     """
     gen = torch.Generator().manual_seed(seed)
     n = data["bind"].shape[0]
+    if n == 0:
+        raise ConfigError("distill: the row window holds no row to fit (distill.keep=0 keeps bind rows only, and "
+                          "its rounds had none); raise distill.keep")
     opt = torch.optim.Adam(actor.parameters(), lr=lr)
     acts_in = getattr(actor.encoder, "bf16", None)  # None: the nearest-entity encoder of method=mappo, no LSTM
     if bf16 not in BF16_FITS:
@@ -210,6 +221,19 @@ def _checked_counts(dc: dict, method: dict) -> tuple[dict[str, int], float]:
                           "starts a new one from a checkpoint's weights")
     if not 0.0 <= config_number("distill.keep", dc["keep"]) <= 1.0:
         raise ConfigError(f"distill.keep={dc['keep']}: a fraction in [0, 1]")
+    # the numbers a round reads after its collection: a bad one fails here, not after a round of work
+    config_number("distill.seed", dc.get("seed"), int)
+    config_number("distill.lr", dc.get("lr"), float, above=0)
+    config_number("distill.bind_weight", dc.get("bind_weight"), float, at_least=0)
+    val = dc.get("validate") or {}
+    if config_number("distill.validate.episodes", val.get("episodes") or 0, int, at_least=0):
+        config_number("distill.validate.seed", val.get("seed"), int)
+    stages = dc.get("stages")
+    if not (isinstance(stages, list) and stages and all(isinstance(st, list) and len(st) == 2 for st in stages)):
+        raise ConfigError(f"distill.stages={stages!r}: a non-empty list of [num_dynamic, num_static] pairs")
+    for i, pair in enumerate(stages):
+        for j, count in enumerate(pair):
+            config_number(f"distill.stages[{i}][{j}]", count, int, at_least=0)
     if dc.get("resume_window", "rebuild") not in RESUME_WINDOWS:
         raise ConfigError(f"distill.resume_window={dc['resume_window']}: one of {', '.join(RESUME_WINDOWS)}")
     return counts, float(max_minutes)
@@ -281,7 +305,9 @@ def _load_student(cfg: DictConfig, dc: dict, teacher: LearnedPolicy, base: dict)
             raise ConfigError(f"distill.resume={resume} was distilled with distill.teacher_method={was}, the config "
                               f"gives {now}")
     spec, grow = _student_spec(dc, cfg, init, base["network"], source or teacher.checkpoint)
-    actor = build_actor(spec)
+    with torch.random.fork_rng():  # a widened student's new units start from distill.seed, not the process's
+        torch.manual_seed(int(dc["seed"]))  # unseeded generator (a wide student's run did not repeat before)
+        actor = build_actor(spec)
     state = init["actor_state_dict"]
     actor.load_state_dict(widen_actor_state(state, actor) if grow else state)
     return actor, spec, init["distill"] if resume else {}
@@ -341,12 +367,18 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     """Run the rounds of ``cfg.distill`` for the student ``cfg.method``; returns the last checkpoint's path."""
     dc = OmegaConf.to_container(cfg.distill, resolve=True)
     method = OmegaConf.to_container(cfg.method, resolve=True)
+    if str(OmegaConf.select(cfg, "device", default="cpu")) != "cpu":
+        raise ConfigError(f"device={cfg.device}: mode=distill runs on the CPU only (its collection and fit were "
+                          "never run on a GPU here); leave device=cpu")
     counts, max_minutes = _checked_counts(dc, method)
     bf16 = bf16_fit(dc.get("bf16", False))
     rounds, steps, num_envs, window = (counts[k] for k in ("rounds", "steps", "num_envs", "window"))
     stages = [(int(a), int(b)) for a, b in dc["stages"]]
-    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot,
-                               max_dynamic=max(a for a, _ in stages), max_static=max(b for _, b in stages))
+    # the stages set every world's counts; the scenario's own are capped to them, so stages lighter than it work
+    top_dynamic, top_static = max(a for a, _ in stages), max(b for _, b in stages)
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot, max_dynamic=top_dynamic,
+                               max_static=top_static, num_dynamic=min(int(cfg.scenario.num_dynamic), top_dynamic),
+                               num_static=min(int(cfg.scenario.num_static), top_static))
     teacher, env_cfg, base = _load_teacher(cfg, dc, method, env_cfg)
     student_actor, student_spec, resumed = _load_student(cfg, dc, teacher, base)
     resume = dc.get("resume")
@@ -355,9 +387,12 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     if resumed and 0 < max_minutes <= minutes_before:  # the clock is read after a round: it would run one more
         raise ConfigError(f"distill.resume={resume}: the run has distilled {minutes_before:.1f} min, so "
                           f"distill.max_minutes={max_minutes:g} is spent; raise it (0 = no budget) to continue")
+    world = {k: _plain(cfg[k]) for k in WORLD_GROUPS}  # the env, scenario, reward and robot it collects in
     if resume:
         out_dir = Path(resume).resolve().parent
         refuse_a_branch(Path(resume), {"distill": resumed}, "distill.resume")
+        for note in world_changes(resumed["world"], world) if "world" in resumed else []:
+            print(f"note: distill.resume: {note}")  # the rebuilt window is collected in the new world
         trim_metrics(out_dir / "metrics.jsonl", "round", int(resumed["round"]))
     student = LearnedPolicy(student_actor, name=str(method["name"]))
     student.max_entities = teacher.max_entities
@@ -416,7 +451,8 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         log_path = out_dir / "metrics.jsonl"
         bar = tqdm(range(start, start + rounds), desc=f"distil {teacher.name} -> {method['name']}", unit="round")
         path = out_dir / "last.pt"
-        clocks: list[tuple[int, float]] = []  # (round, elapsed_minutes) of this run's rounds
+        # (round, elapsed_minutes) of the run's rounds, the resumed one included: it may be the last inside a budget
+        clocks: list[tuple[int, float]] = [(start - 1, minutes_before)] if resumed else []
         for r in bar:
             t0 = time.time()
             generator_start = gen.get_state()
@@ -430,13 +466,15 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
             # a clock budget ends the run after the round that reaches it (scored, like the last round)
             out_of_time = max_minutes > 0 and clock() >= max_minutes
             last = r == start + rounds - 1 or out_of_time
-            if val_cfg is not None and ((r - start + 1) % int(val.get("every", 1)) == 0 or last):
+            if val_cfg is not None and ((r + 1) % int(val.get("every", 1)) == 0 or last):  # the run's own rounds
                 from formation.evaluate import validation_score
 
                 score = validation_score(student, val_cfg, int(val["episodes"]), int(val["seed"]))
                 row |= {f"val_{k}": v for k, v in score.items()}
                 bar.set_postfix(val=f"{100 * score['success']:.1f}%", safe=f"{row['bind_safe']:.2f}")
             row["elapsed_minutes"] = clock()
+            # the scoring counts too: a round it brings to the budget is the last (scored on schedule only)
+            out_of_time = max_minutes > 0 and row["elapsed_minutes"] >= max_minutes
             clocks.append((r, row["elapsed_minutes"]))
             with log_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
@@ -446,7 +484,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                                              "earlier_minutes": earlier,
                                              # what a resume needs to re-collect this round and to go on after it
                                              "generator_start": generator_start, "generator_next": gen.get_state(),
-                                             "window_first": window_first,
+                                             "window_first": window_first, "world": world,
                                              "command": " ".join(sys.argv), "resumed_from": str(resume or ""),
                                              "settings": dc}}  # the full distill config: defaults change
             path = save_checkpoint(out_dir / "last.pt", payload)

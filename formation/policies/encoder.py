@@ -79,9 +79,11 @@ def bf16_lstm_supported(device_type: str) -> bool:
                 _BF16_LSTM[device_type] = True
             except RuntimeError:
                 _BF16_LSTM[device_type] = False
-                warnings.warn(f"bf16 autocast of the LSTM is not supported on this {device_type} (oneDNN needs "
-                              "AVX-512 for it): network.bf16 is ignored, the LSTM runs in fp32 (slower, as accurate)",
-                              stacklevel=3)
+                with warnings.catch_warnings():  # every run that probes says so, a sweep's later jobs too
+                    warnings.simplefilter("always")
+                    warnings.warn(f"bf16 autocast of the LSTM is not supported on this {device_type} (oneDNN needs "
+                                  "AVX-512 for it): network.bf16 is ignored, the LSTM runs in fp32 (slower, as "
+                                  "accurate)", stacklevel=3)
     return _BF16_LSTM[device_type]
 
 
