@@ -126,8 +126,9 @@ def random_actor(spec: dict[str, Any], seed: int = 0) -> EntityActor:
     policy), so comparing two implementations on it would hardly test anything: here the normaliser
     gets random statistics and the last layer gain 1.
     """
-    torch.manual_seed(seed)
-    actor = build_actor(spec).eval()
+    with torch.random.fork_rng():  # the same draws as seeding torch itself, without moving the caller's generator
+        torch.manual_seed(seed)
+        actor = build_actor(spec).eval()
     gen = torch.Generator().manual_seed(seed)
     norm = actor.obs_normalizer
     if hasattr(norm, "_mean"):
