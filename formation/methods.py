@@ -22,7 +22,13 @@ def scenario_params(cfg: Mapping[str, Any], scenario: str) -> dict[str, Any]:
     unknown = set(per.get(scenario) or {}) - set(params)
     if unknown:
         raise ValueError(f"per_scenario.{scenario}: unknown key(s) {sorted(unknown)}")
-    params.update(per.get(scenario) or {})
+    for key, value in (per.get(scenario) or {}).items():
+        if command_line_sets(f"method.{key}"):  # the command line's value wins over the tuned one
+            if value != params[key]:
+                print(f"note: method.{key}={params[key]} (command line) replaces per_scenario.{scenario}'s {value}",
+                      file=sys.stderr)
+            continue
+        params[key] = value
     return params
 
 

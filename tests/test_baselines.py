@@ -144,6 +144,30 @@ def test_per_scenario_values_apply_only_to_their_scenario() -> None:
         scenario_params({"agent_gain": 1.0, "per_scenario": {"arena": {"agent_gian": 2.0}}}, "arena")
 
 
+def test_a_setting_given_for_the_arena_wins_over_its_tuned_value() -> None:
+    """method.agent_influence=0.25 with scenario=arena was replaced by per_scenario.arena's 0.35 without a word
+    (run.py and tune.py alike); the given value now wins (with a note in run.py), and tune.py refuses a misspelt key."""
+    import subprocess
+    import sys
+
+    from formation.baselines.tune import method_config
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "run.py", "method=apf_f", "scenario=arena", "method.agent_influence=0.25",
+                           "eval.episodes=1", "eval.record=0", "eval.figure=false",
+                           "hydra.run.dir=/tmp/formation_test_arena_override"], cwd=root, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-500:]
+    assert "note: method.agent_influence=0.25 (command line) replaces per_scenario.arena's 0.35" in proc.stderr
+    cfg = method_config("apf_f", {"agent_influence": 0.25})
+    from formation.baselines import scenario_params
+
+    assert scenario_params(cfg, "arena")["agent_influence"] == 0.25
+    assert scenario_params(cfg, "arena")["agent_gain"] == cfg["per_scenario"]["arena"]["agent_gain"]  # the rest stays
+    with pytest.raises(ValueError, match="apf_f has no setting formation_gian"):
+        method_config("apf_f", {"formation_gian": 1.0})
+
+
 def test_apf_f_reaches_the_goal_in_the_arena() -> None:
     """With the dense-field gains the arena formation sits inside its own repulsion and never arrives."""
     from formation.evaluate import evaluate

@@ -11,15 +11,15 @@ goal_gain: 1.0          # 1/s, attraction gain * (slot - p) saturated at max_spe
                         # 2.0 changed nothing beyond noise
 formation_gain: 0.25    # weight of the consensus velocity v_f; of {0.25, 0.5, 1.0}, 0.25 scored best
                         # (1.0: -7 points in dense, from deadlocks of the formation term), 0 would drop the "F"
-dynamic_gain: 0.05      # m^3/s, repulsion gain for dynamic obstacles; grid 0.05-2.0: larger gains freeze the
+dynamic_gain: 0.05      # m^4/s, repulsion gain for dynamic obstacles; grid 0.05-2.0: larger gains freeze the
                         # formation in front of obstacles (timeouts 35-68 % in dense at >= 0.5)
 dynamic_influence: 1.5  # m of body gap; grid 0.5-2.0, flat between 0.75 and 1.5 at this gain
-static_gain: 0.05       # m^3/s, the same field for static obstacles (tuned together with the dynamic one)
+static_gain: 0.05       # m^4/s, the same field for static obstacles (tuned together with the dynamic one)
 static_influence: 1.5   # m of body gap
-agent_gain: 0.2         # m^3/s between agents; 0.05 and 0.5 within noise
+agent_gain: 0.2         # m^4/s between agents; 0.05 and 0.5 within noise
 agent_influence: 0.5    # m of body gap: below the formation's 1 m gap, so a formation in shape feels none;
                         # 0.3 let agents touch more often in dense
-wall_gain: 1.0          # m^3/s for wall points (rho = centre distance to the bound); 0.2 within noise
+wall_gain: 1.0          # m^4/s for wall points (rho = centre distance to the bound); 0.2 within noise
 wall_influence: 1.0     # m; 0.5 within noise (nobody left the field in tuning)
 min_gap: 0.05           # m: rho is clamped here so the field stays finite at contact; 0.01/0.1 within noise
 per_scenario:           # the paper's arena (scenario=arena) is 0.3x the size at the same speeds; the values above

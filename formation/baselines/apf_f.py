@@ -14,7 +14,8 @@ Known failure modes (the paper reports APF-F as the weakest baseline): local min
 and repulsion cancel (an obstacle straight between an agent and its slot, or the formation term
 holding an agent behind an obstacle), and oscillation in narrow passages or next to an obstacle that
 moves across the agent's path. Nothing here tries to escape them: that is the method.
-Only the observation is used, so the controller senses what the learned policy senses.
+Only the observation is used: the learned policy's sensing radius, and the env's K entities (16; the shipped
+learned policies see their trained 8, docs/baselines.md).
 """
 
 from __future__ import annotations

@@ -6,8 +6,8 @@ preferred velocity = clip(goal-seeking velocity toward the slot (slowing down ne
 
 Agents share responsibility (half each); dynamic and static obstacle discs get the full responsibility
 from the agent, with their own time horizon; the nearest wall points keep the agent centre inside
-the bound. Everything comes from the observation (docs/CONTRACTS.md), so the controller senses exactly
-what the learned policy senses (same sensing radius, same K entities).
+the bound. Everything comes from the observation (docs/CONTRACTS.md): the learned policy's sensing radius, and
+the env's K entities (16; the shipped learned policies see their trained 8, docs/baselines.md).
 """
 
 from __future__ import annotations

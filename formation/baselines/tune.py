@@ -30,7 +30,15 @@ CONF_METHOD = Path(__file__).resolve().parents[2] / "conf" / "method"
 def method_config(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """conf/method/<name>.yaml as a dict, with overrides applied."""
     cfg: dict[str, Any] = OmegaConf.to_container(OmegaConf.load(CONF_METHOD / f"{name}.yaml"))  # type: ignore
-    cfg.update(overrides or {})
+    overrides = dict(overrides or {})
+    unknown = sorted(set(overrides) - set(cfg))
+    if unknown:  # a misspelt key would run the yaml's value under the row's label
+        raise ValueError(f"--cfg: {name} has no setting {', '.join(unknown)}; options: "
+                         f"{', '.join(k for k in cfg if k != 'per_scenario')}")
+    cfg.update(overrides)
+    for per in (cfg.get("per_scenario") or {}).values():  # an override wins over a scenario's tuned value too
+        for key in overrides:
+            per.pop(key, None)
     return cfg
 
 
@@ -80,8 +88,13 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     if any(s < 1000 for s in seeds) and not args.allow_eval_seed:
         ap.error("seeds below 1000 are evaluation seeds; tune on training seeds (>= 1000)")
-    overrides = json.loads(args.cfg)
-    cfg = method_config(args.name, overrides)
+    try:
+        overrides = json.loads(args.cfg)
+        if not isinstance(overrides, dict):
+            raise ValueError(f"--cfg {args.cfg}: a JSON object of settings, e.g. '{{\"formation_gain\": 1.0}}'")
+        cfg = method_config(args.name, overrides)
+    except (ValueError, json.JSONDecodeError) as err:  # JSONDecodeError is a ValueError; one line either way
+        ap.error(str(err))
     for seed in seeds:
         for scenario in args.scenarios.split(","):
             row = {"method": args.name, "overrides": overrides, "seed": seed, "scenario": scenario}
