@@ -375,10 +375,11 @@ def _run_time_settings(cfg: DictConfig, env_cfg: EnvConfig) -> dict[str, Any]:
     """What FormationRuntime applies around the network, for env_cfg's scenario (``per_scenario`` applied, as
     the evaluated policy has it): the masks' settings and the terminal approach, checked (also for
     ``export.random_init=true``, which loads no policy)."""
-    from formation.methods import scenario_params
+    from formation.methods import method_keys_given, scenario_params
     from formation.policies.learned import masks_for_method, terminal_for_method
 
-    method = scenario_params(OmegaConf.to_container(cfg.method, resolve=True), env_cfg.scenario)  # type: ignore[arg-type]
+    method = scenario_params(OmegaConf.to_container(cfg.method, resolve=True), env_cfg.scenario,  # type: ignore[arg-type]
+                             method_keys_given())
     edge, shield = masks_for_method(method, env_cfg)  # the masks the policy gets, so the same checks
     rule = terminal_for_method(method, env_cfg)
     return {"edge_mask": edge is not None,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
@@ -12,24 +12,35 @@ from omegaconf import DictConfig, OmegaConf
 from formation.env import ConfigError, EnvConfig
 from formation.policies.base import Policy
 
+_NOTED: set[tuple[str, Any, Any]] = set()  # the notes this run printed (a robustness grid asks once per cell)
 
-def scenario_params(cfg: Mapping[str, Any], scenario: str) -> dict[str, Any]:
+
+def scenario_params(cfg: Mapping[str, Any], scenario: str, given: Collection[str] = ()) -> dict[str, Any]:
     """A method's parameters (a conf/method dict) with its `per_scenario[scenario]` entries applied: values
     tuned for one world do not carry over to another (APF-F's gains, a learned policy's checkpoint in the
-    0.3-scale arena), so a method config may name some per scenario. Unknown keys fail."""
+    0.3-scale arena), so a method config may name some per scenario. Unknown keys fail. The keys in ``given``
+    were set by the user for this very config (:func:`method_keys_given`): their values win over the tuned ones."""
     per = dict(cfg.get("per_scenario") or {})
     params = {k: v for k, v in cfg.items() if k != "per_scenario"}
     unknown = set(per.get(scenario) or {}) - set(params)
     if unknown:
         raise ValueError(f"per_scenario.{scenario}: unknown key(s) {sorted(unknown)}")
     for key, value in (per.get(scenario) or {}).items():
-        if command_line_sets(f"method.{key}"):  # the command line's value wins over the tuned one
-            if value != params[key]:
+        if key in given:
+            if value != params[key] and ("per_scenario", key, scenario) not in _NOTED:
+                _NOTED.add(("per_scenario", key, scenario))
                 print(f"note: method.{key}={params[key]} (command line) replaces per_scenario.{scenario}'s {value}",
                       file=sys.stderr)
             continue
         params[key] = value
     return params
+
+
+def method_keys_given() -> set[str]:
+    """The ``method.<key>`` settings this run's command line gave: they belong to the run's own method config,
+    not to another one composed for it (a distillation's teacher, a shield loss's masks)."""
+    keys = (o.split("=", 1)[0].lstrip("+~") for o in command_line_overrides())
+    return {k.split(".", 1)[1] for k in keys if k.startswith("method.")}
 
 
 def compose_with(cfg: DictConfig, group: str, name: str, key: str) -> DictConfig:
@@ -111,9 +122,6 @@ def run_label(cfg: DictConfig) -> str:
 def command_line_sets(key: str) -> bool:
     """Whether this run's command line set ``key`` (``key=...``, ``+key=...``, ``++key=...``)."""
     return any(o.split("=", 1)[0].lstrip("+~") == key for o in command_line_overrides())
-
-
-_NOTED: set[tuple[str, int, int]] = set()  # the notes this run printed (a robustness grid asks once per cell)
 
 
 def new_run() -> None:

@@ -71,7 +71,7 @@ CSV_COLUMNS = ("scenario", "method", "episodes", "seed", "success_rate", "succes
 # other scenario.* or env.* override on the command line makes a run's episodes its own
 SAME_EPISODES = frozenset({"sensing_radius", "max_entities", "sense_walls", "compile", "spawn_pool", "dynamics",
                            "obs_noise_pos", "obs_noise_vel", "action_delay", "consensus_gain", "speed_levels",
-                           "num_directions", "max_speed", "terminate_on_collision"})
+                           "num_directions", "terminate_on_collision"})  # not max_speed: spawn times obstacles by it
 
 
 def episode_overrides(rec: dict[str, Any]) -> tuple[str, ...]:

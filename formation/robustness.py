@@ -360,6 +360,18 @@ def _read_cells(path: Path) -> pd.DataFrame:
             raise ConfigError(f"{path}: row {row + 1} has {col}={table[col].iloc[row]!r}, not a number "
                               "(a truncated or edited file?)")
         table[col] = values
+    counts = [f"n_{c}" for c in ("collision_agent", "collision_dynamic", "collision_static", "out_of_bounds",
+                                 "timeout")]
+    if all(c in table.columns for c in counts):
+        # the failure rates by outcome, one per episode (files written before session 28 counted an episode that
+        # collided and left the field in one step in both rates)
+        n = pd.to_numeric(table["episodes"])
+        number = {c: pd.to_numeric(table[c], errors="coerce") for c in counts}
+        if not any(v.isna().any() for v in number.values()):
+            table["collision_rate"] = (number["n_collision_agent"] + number["n_collision_dynamic"]
+                                       + number["n_collision_static"]) / n
+            table["out_of_bounds_rate"] = number["n_out_of_bounds"] / n
+            table["timeout_rate"] = number["n_timeout"] / n
     table["source"] = str(path)
     return table
 

@@ -84,7 +84,8 @@ def test_outputs_equal_live_policy(exported, rows: int, k_factor: int) -> None: 
     assert torch.allclose(torch.from_numpy(ox_logits), want_logits, atol=1e-4, rtol=1e-5)
     assert torch.allclose(ts_logits, want_logits, atol=1e-6, rtol=1e-6)
     assert torch.equal(torch.from_numpy(ox_action), want) and torch.equal(ts_action, want)
-    assert torch.equal(want_logits.argmax(-1) if actor.frame == "world" else want, want)
+    # the exported logits are in world action order, so their argmax is the exported action itself
+    assert torch.equal(torch.from_numpy(ox_logits).argmax(-1), want) and torch.equal(ts_logits.argmax(-1), want)
 
 
 def test_equal_on_env_observations(exported) -> None:  # type: ignore[no-untyped-def]
@@ -205,3 +206,19 @@ def test_policy_json_takes_the_scenario_s_mask_settings() -> None:
     got = _run_time_settings(off, build_env_config(off.env, off.scenario, off.reward, off.robot))
     assert (got["edge_mask"], got["shield"], got["shield_moving_horizon"], got["terminal_radius"]) == (False, False,
                                                                                                       None, None)
+
+
+def test_a_random_actor_leaves_the_callers_generator_alone() -> None:
+    """export.random_init seeds a forked generator: the actor is the same for a seed, and torch's own generator
+    is where the caller left it (a later draw in the same process is unchanged)."""
+    from formation.export import random_actor
+    from formation.policies.checkpoint import load_checkpoint
+
+    spec = load_checkpoint(REPO_ROOT / "formation/policies/shipped/ours.pt")["network"]
+    torch.manual_seed(3)
+    before = torch.get_rng_state()
+    a = random_actor(spec, seed=1)
+    assert torch.equal(torch.get_rng_state(), before)
+    b = random_actor(spec, seed=1)
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
+

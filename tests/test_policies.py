@@ -738,3 +738,25 @@ def test_the_rsl_adapter_gives_each_agent_row_its_world_reward_done_and_time_out
     obs = vec.get_observations()
     assert torch.equal(obs["agent_id"], torch.eye(3).repeat(2, 1))
     assert torch.equal(obs["state"][0], obs["state"][2]) and not torch.equal(obs["state"][0], obs["state"][3])
+
+
+def test_the_bf16_fallback_warning_shows_in_every_run_that_probes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a CPU whose oneDNN has no bf16 LSTM, each run (a sweep's later jobs too) says the LSTM runs in fp32;
+    Python's once-per-place warning filter kept it to the first run of the process."""
+    import warnings
+
+    from formation.policies import encoder
+
+    class NoBf16(torch.nn.LSTM):
+        def forward(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+            raise RuntimeError("could not create a primitive descriptor")
+
+    monkeypatch.setattr(encoder, "_BF16_LSTM", {})
+    monkeypatch.setattr(encoder.nn, "LSTM", NoBf16)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default")  # Python's own rule: once per place
+        for _ in range(2):  # two runs of one process
+            encoder.reprobe_bf16_lstm()
+            assert encoder.bf16_lstm_supported("cpu") is False
+    assert sum("runs in fp32" in str(w.message) for w in caught) == 2
+

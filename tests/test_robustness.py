@@ -121,3 +121,20 @@ def test_a_label_names_the_variant_and_combining_says_what_it_replaced(tmp_path,
     assert int(combined.loc[combined["method"] == "straight", "episodes"].iloc[0]) == 3  # the newest file
     assert "1 straight cell(s) of" in capsys.readouterr().out
 
+
+
+def test_combining_reads_the_failure_rates_from_the_outcome_counts(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A robustness.csv written before session 28 counted an episode that collided and left the field in one step
+    in both rates; combining takes them from the cell's outcome counts, which add up."""
+    from formation.robustness import COMBINED_COLUMNS
+
+    row = {c: 0.0 for c in COMBINED_COLUMNS} | {"method": "orca_f", "scenario": "dense", "dynamics": "ideal",
+                                               "episodes": 100, "success_rate": 0.56, "collision_rate": 0.34,
+                                               "timeout_rate": 0.06, "out_of_bounds_rate": 0.05,
+                                               "n_collision_agent": 0, "n_collision_dynamic": 30,
+                                               "n_collision_static": 4, "n_out_of_bounds": 4, "n_timeout": 6}
+    (tmp_path / "old").mkdir()
+    pd.DataFrame([row]).to_csv(tmp_path / "old" / "robustness.csv", index=False)
+    cell = combine([tmp_path / "old"], tmp_path / "all", figure=False).iloc[0]
+    assert (cell["collision_rate"], cell["timeout_rate"], cell["out_of_bounds_rate"]) == pytest.approx((0.34, 0.06,
+                                                                                                          0.04))

@@ -98,12 +98,14 @@ def test_resume_continues_iteration_and_state(tmp_path: Path) -> None:
     assert steps == before["optimizer_state_dict"]["state"][0]["step"] * 3 / 2
 
 
-def test_the_same_seed_trains_the_same_weights(tmp_path: Path) -> None:
-    """Two runs of the same config in one process (the second after the first moved torch's generator on) give
-    the same weights and the same logged rewards: train.seed seeds everything a run draws."""
-    torch.manual_seed(12345)
+def test_the_same_seed_trains_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two runs of the same config in one process give the same weights and the same logged rewards: the second
+    drew other numbers when the bf16 probe had run in the first (it builds an nn.LSTM from torch's generator)."""
+    from formation.policies import encoder
+
+    monkeypatch.setattr(encoder, "_BF16_LSTM", {})  # as in a fresh process, whatever ran before this test
     a = load_checkpoint(train(_cfg(tmp_path / "a", "train.iterations=2")))
-    torch.rand(7)
+    assert encoder._BF16_LSTM  # the first run probed
     b = load_checkpoint(train(_cfg(tmp_path / "b", "train.iterations=2")))
     for key in ("actor_state_dict", "critic_state_dict"):
         for name, t in a[key].items():
@@ -112,6 +114,25 @@ def test_the_same_seed_trains_the_same_weights(tmp_path: Path) -> None:
         [r["Train/mean_step_reward"] for r in _metrics(tmp_path / "b")]
     other = load_checkpoint(train(_cfg(tmp_path / "c", "train.iterations=2", "train.seed=1")))
     assert not torch.equal(a["actor_state_dict"]["mlp.0.weight"], other["actor_state_dict"]["mlp.0.weight"])
+
+
+def test_the_training_log_counts_each_episode_by_its_outcome() -> None:
+    """An episode that collided and left the field in one step is a collision in the log's rates, as in the
+    evaluation's (it counted in both), so success + collision + timeout + out of bounds = 1."""
+    from formation.env import CAUSES
+    from formation.train import _EpisodeStats
+
+    stats = _EpisodeStats(3)
+    code = {c: i for i, c in enumerate(CAUSES)}
+    done = torch.tensor([True, True, True])
+    episode = {"cause": torch.tensor([code["collision_dynamic"], code["success"], code["timeout"]]),
+               "success": torch.tensor([False, True, False]), "collision": torch.tensor([True, False, False]),
+               "out_of_bounds": torch.tensor([True, False, False]), "timeout": torch.tensor([False, False, True]),
+               "time_s": torch.tensor([3.0, 5.0, 60.0])}
+    stats.add(torch.zeros(3), {"done": done, "episode": episode})
+    row = stats.summary()
+    rates = [row[f"Episode/{k}_rate"] for k in ("success", "collision", "timeout", "out_of_bounds")]
+    assert rates == pytest.approx([1 / 3, 1 / 3, 1 / 3, 0.0])
 
 
 def test_init_from_starts_a_new_run_from_the_weights(tmp_path: Path) -> None:

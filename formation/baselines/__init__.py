@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from typing import Any
 
 from formation.env import config_number
@@ -33,7 +33,7 @@ def check_baseline_settings(cfg: Mapping[str, Any]) -> None:
             config_number(f"method.{key}", cfg[key], kind, **bounds)
 
 
-def make_baseline(name: str, cfg: Mapping[str, Any], env_cfg: Any) -> Policy:
+def make_baseline(name: str, cfg: Mapping[str, Any], env_cfg: Any, given: Collection[str] | None = None) -> Policy:
     """The baseline policy `name` with the gains of `cfg` (a conf/method dict) for the world `env_cfg`; a setting
     `cfg` leaves out is conf/method/<name>.yaml's (the tuned one, as run.py has it), not the classes' RVO2-like
     starting values, which scored 27 % dense where the tuned ORCA-F scores 73 % (docs/baselines.md)."""
@@ -44,7 +44,11 @@ def make_baseline(name: str, cfg: Mapping[str, Any], env_cfg: Any) -> Policy:
     from formation.env.config import CONF_DIR
 
     tuned = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "method" / f"{name}.yaml"), resolve=True)
-    cfg = scenario_params({**tuned, **cfg}, getattr(env_cfg, "scenario", ""))  # type: ignore[dict-item]
+    from formation.methods import method_keys_given
+
+    # what the user set (None: the run's command line) wins over the tuned per-scenario values
+    cfg = scenario_params({**tuned, **cfg}, getattr(env_cfg, "scenario", ""),  # type: ignore[dict-item]
+                          method_keys_given() if given is None else given)
     check_baseline_settings(cfg)
     if name == "orca_f":
         from formation.baselines.orca_f import OrcaFPolicy

@@ -34,11 +34,11 @@ def method_config(name: str, overrides: dict[str, Any] | None = None) -> dict[st
     unknown = sorted(set(overrides) - set(cfg))
     if unknown:  # a misspelt key would run the yaml's value under the row's label
         raise ValueError(f"--cfg: {name} has no setting {', '.join(unknown)}; options: "
-                         f"{', '.join(k for k in cfg if k != 'per_scenario')}")
+                         f"{', '.join(k for k in cfg if k not in ('per_scenario', 'name', 'kind'))}")
     cfg.update(overrides)
     for per in (cfg.get("per_scenario") or {}).values():  # an override wins over a scenario's tuned value too
         for key in overrides:
-            per.pop(key, None)
+            (per or {}).pop(key, None)
     return cfg
 
 
@@ -89,11 +89,14 @@ def main() -> None:
     if any(s < 1000 for s in seeds) and not args.allow_eval_seed:
         ap.error("seeds below 1000 are evaluation seeds; tune on training seeds (>= 1000)")
     try:
-        overrides = json.loads(args.cfg)
+        try:
+            overrides = json.loads(args.cfg)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"--cfg {args.cfg!r}: not JSON ({err})") from None
         if not isinstance(overrides, dict):
             raise ValueError(f"--cfg {args.cfg}: a JSON object of settings, e.g. '{{\"formation_gain\": 1.0}}'")
         cfg = method_config(args.name, overrides)
-    except (ValueError, json.JSONDecodeError) as err:  # JSONDecodeError is a ValueError; one line either way
+    except ValueError as err:  # one line
         ap.error(str(err))
     for seed in seeds:
         for scenario in args.scenarios.split(","):

@@ -131,8 +131,8 @@ def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: floa
     gen = torch.Generator().manual_seed(seed)
     n = data["bind"].shape[0]
     if n == 0:
-        raise ConfigError("distill: the row window holds no row to fit (distill.keep=0 keeps bind rows only, and "
-                          "its rounds had none); raise distill.keep")
+        raise ConfigError("distill: the row window holds no row to fit (its rounds had no bind row, and "
+                          "distill.keep kept none of the others); raise distill.keep")
     opt = torch.optim.Adam(actor.parameters(), lr=lr)
     acts_in = getattr(actor.encoder, "bf16", None)  # None: the nearest-entity encoder of method=mappo, no LSTM
     if bf16 not in BF16_FITS:
@@ -270,7 +270,7 @@ def _load_teacher(cfg: DictConfig, dc: dict, method: dict, env_cfg: Any) -> tupl
     if dc.get("teacher_checkpoint"):  # e.g. a policy trained with the masks (mode=train method=ours_shield)
         teacher_cfg.eval.checkpoint = str(dc["teacher_checkpoint"])
     try:
-        teacher = load_learned_policy(teacher_cfg, env_cfg)
+        teacher = load_learned_policy(teacher_cfg, env_cfg, given=set(changes))  # the command line's are the student's
     except (TypeError, ValueError) as err:
         if not changes:
             raise
@@ -377,8 +377,11 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     # the stages set every world's counts; the scenario's own are capped to them, so stages lighter than it work
     top_dynamic, top_static = max(a for a, _ in stages), max(b for _, b in stages)
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot, max_dynamic=top_dynamic,
-                               max_static=top_static, num_dynamic=min(int(cfg.scenario.num_dynamic), top_dynamic),
-                               num_static=min(int(cfg.scenario.num_static), top_static))
+                               max_static=top_static,
+                               num_dynamic=min(config_number("scenario.num_dynamic", cfg.scenario.num_dynamic, int,
+                                                             at_least=0), top_dynamic),
+                               num_static=min(config_number("scenario.num_static", cfg.scenario.num_static, int,
+                                                            at_least=0), top_static))
     teacher, env_cfg, base = _load_teacher(cfg, dc, method, env_cfg)
     student_actor, student_spec, resumed = _load_student(cfg, dc, teacher, base)
     resume = dc.get("resume")

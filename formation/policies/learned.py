@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import warnings
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -163,22 +163,25 @@ def load_learned_policy(
     env_cfg: Any = None,
     greedy: bool | None = None,
     device: str = "cpu",
+    given: Collection[str] | None = None,
 ) -> LearnedPolicy:
     """Load a trained actor from a checkpoint path, or from the Hydra config of a learned method.
 
     With a config: ``eval.checkpoint`` if set, else the method's checkpoint for env_cfg's scenario
     (``method.per_scenario.<scenario>.checkpoint``, e.g. a policy fine-tuned for the arena), else its shipped
     ``method.checkpoint`` (relative paths are taken from the repository root); ``eval.greedy`` picks argmax or sampling;
-    the checkpoint's encoder must match ``method.encoder``.
+    the checkpoint's encoder must match ``method.encoder``. ``given``: the method keys the user set for this
+    config, which win over its per-scenario values (None: the run's command line, for the run's own method).
     """
     expect: dict[str, Any] = {}
     name = None
     edge_mask = shield = terminal = None
     if isinstance(source, DictConfig):
         cfg = source
-        from formation.methods import scenario_params
+        from formation.methods import method_keys_given, scenario_params
 
-        method = scenario_params(OmegaConf.to_container(cfg.method, resolve=True), getattr(env_cfg, "scenario", ""))
+        method = scenario_params(OmegaConf.to_container(cfg.method, resolve=True), getattr(env_cfg, "scenario", ""),
+                                 method_keys_given() if given is None else given)
         path = OmegaConf.select(cfg, "eval.checkpoint") or method.get("checkpoint")
         if not path:
             raise FileNotFoundError(
