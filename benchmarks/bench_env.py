@@ -84,6 +84,14 @@ def main() -> None:
     ap.add_argument("--sizes", default="1,32,300,1024")
     ap.add_argument("--compile", action="store_true", help="also time env.compile=true (after its compile)")
     args = ap.parse_args()
+    if args.steps < 1 or args.threads < 1:
+        ap.error(f"--steps {args.steps} --threads {args.threads}: both must be >= 1")
+    try:
+        sizes = [int(x) for x in args.sizes.split(",")]
+    except ValueError:
+        ap.error(f"--sizes {args.sizes}: comma-separated world counts, e.g. 1,32,300")
+    if min(sizes) < 1:
+        ap.error(f"--sizes {args.sizes}: every world count must be >= 1")
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} thread(s), scenario {args.scenario}, {args.steps} steps")
     compiled = " | compiled steps/s | compiled agent-steps/s | compiled without resets" if args.compile else ""
@@ -94,7 +102,7 @@ def main() -> None:
         import vmas  # noqa: F401
     except ImportError:
         print('note: vmas is not installed (pip install -e ".[bench]"): its columns stay empty', file=sys.stderr)
-    for B in (int(x) for x in args.sizes.split(",")):
+    for B in sizes:
         steps = max(20, args.steps if B > 1 else args.steps * 5)
         windows = {"eager": formation_windows(args.scenario, B, steps),
                    "eager_bare": formation_windows(args.scenario, B, steps, resets=False)}

@@ -89,8 +89,10 @@ def run(spec: dict, repeat: int, threads: int) -> dict:
     rows = vec.num_envs * steps
     mb = int(spec.get("mb", rows // int(tc["ppo"]["num_mini_batches"])))
     epochs, nmb_recipe = int(tc["ppo"]["num_learning_epochs"]), int(tc["ppo"]["num_mini_batches"])
-    if "mb" in spec:
-        nmb_recipe = max(1, round(rows / mb))
+    if mb < 1:
+        raise SystemExit(f"bench_train: mb={mb}: rows per minibatch must be >= 1")
+    if "mb" in spec:  # rsl-rl splits the rows into this many minibatches of rows // count rows each
+        nmb_recipe = max(1, rows // mb)
     obs = vec.get_observations()
     # warm up: fill the env with running episodes (entity counts of a running dense world)
     with torch.inference_mode():
@@ -135,7 +137,7 @@ def run(spec: dict, repeat: int, threads: int) -> dict:
         "worlds": vec.num_worlds,
         "steps": steps,
         "rows_per_iter": rows,
-        "minibatch_rows": mb,
+        "minibatch_rows": rows // max(1, rows // mb),  # the size the timing used (mb when it divides the rows)
         "epochs": epochs,
         "minibatches": nmb_recipe,
         "env_step_s": round(med(env_t), 3),
@@ -157,6 +159,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=str, default=None, help="append JSON lines here too")
     args = ap.parse_args()
+    if args.repeat < 1 or args.threads < 1:
+        ap.error(f"--repeat {args.repeat} --threads {args.threads}: both must be >= 1")
     for spec in args.config or ["fast"]:
         res = run(parse(spec), args.repeat, args.threads)
         line = json.dumps(res)

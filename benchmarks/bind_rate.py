@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_dir
+from hydra.errors import HydraException
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from formation import build_env_config  # noqa: E402
@@ -81,7 +82,10 @@ def main() -> None:
     ap.add_argument("--scenario", default="dense")
     ap.add_argument("overrides", nargs="*", default=["method=ours_shield"])
     args = ap.parse_args()
-    r = bind_rate(args.overrides, args.seed, args.episodes, args.scenario)
+    try:
+        r = bind_rate(args.overrides, args.seed, args.episodes, args.scenario)
+    except (ValueError, HydraException) as err:  # ConfigError is a ValueError; Hydra's first line names the key
+        raise SystemExit(f"error: {str(err).splitlines()[0]}") from None
     n = max(r["decisions"], 1)
     print(f"{r['method']} ({r['checkpoint']}) {args.scenario} seed {args.seed}: {r['success']} of {r['episodes']} "
           f"succeed behind the masks; of {r['decisions']} decisions the masks removed something on "

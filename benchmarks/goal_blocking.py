@@ -85,6 +85,11 @@ def main() -> None:
         ap.error(f"--episodes {args.episodes}: must be >= 1")
     if not args.tail > 0 or not args.earliest >= 0:
         ap.error(f"--tail {args.tail:g} must be > 0 and --earliest {args.earliest:g} >= 0 (seconds)")
+    from formation import load_env_config
+
+    limit = load_env_config("dense").max_steps * load_env_config("dense").dt  # every scenario's 60 s
+    if args.tail > limit or args.earliest >= limit:  # an empty window would read as covered the whole time
+        ap.error(f"--tail {args.tail:g} and --earliest {args.earliest:g} must lie inside the {limit:g} s episode")
     try:
         seeds = [int(s) for s in args.seeds.split(",")]
     except ValueError:

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_dir
+from hydra.errors import HydraException
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from formation import CAUSES, build_env_config  # noqa: E402
@@ -79,7 +80,12 @@ def main() -> None:
     ap.add_argument("overrides", nargs="*", default=["method=ours_shield",
                                                       "eval.checkpoint=formation/policies/shipped/ours_distill.pt"])
     args = ap.parse_args()
-    r = cornered_before_collisions(args.overrides, args.seed, args.episodes, args.window)
+    if args.seed == 0:
+        raise SystemExit("error: seed 0 is the evaluation seed; look at validation seeds")
+    try:
+        r = cornered_before_collisions(args.overrides, args.seed, args.episodes, args.window)
+    except (ValueError, HydraException) as err:  # ConfigError is a ValueError; Hydra's first line names the key
+        raise SystemExit(f"error: {str(err).splitlines()[0]}") from None
     print(f"{r['method']} dense seed {args.seed}: {r['success']} of {r['episodes']} succeed, {r['collisions']} "
           f"collide; {r['cornered_before']} of the {r['collisions']} collisions had a cornered agent within the last "
           f"{args.window} decisions (of all decisions, {100 * r['base_rate']:.1f} % had one that close)")

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_dir
+from hydra.errors import HydraException
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from formation import CAUSES, build_env_config  # noqa: E402
@@ -61,11 +62,14 @@ def timeout_states(overrides: list[str], seed: int = 9000, episodes: int = 300,
             goal, active = env.goal_pos.clone(), env.obs_active.clone()
             ids = env.episode_id.clone()
             obs, _, _, _, info = env.step(policy.act(obs))
-            dist = torch.cat([dist[:, 1:], (goal - env.agent_pos).norm(dim=-1).unsqueeze(1)], 1)
-            speed = torch.cat([speed[:, 1:], env.agent_vel.norm(dim=-1).unsqueeze(1)], 1)
+            pos, vel = env.agent_pos.clone(), env.agent_vel.clone()
+            if info["done"].any():  # a finished world has already started its next episode: take its last state
+                final = info["final_state"]
+                pos[final["index"]], vel[final["index"]] = final["agent_pos"], final["agent_vel"]
+            dist = torch.cat([dist[:, 1:], (goal - pos).norm(dim=-1).unsqueeze(1)], 1)
+            speed = torch.cat([speed[:, 1:], vel.norm(dim=-1).unsqueeze(1)], 1)
             if not info["done"].any():
                 continue
-            final = info["final_state"]
             for j, r in enumerate(final["index"].tolist()):
                 if done[r] or int(ids[r]) >= episodes:
                     continue
@@ -97,8 +101,8 @@ def main() -> None:
     args = ap.parse_args()
     try:
         outcomes, rows = timeout_states(args.overrides, args.seed, args.episodes, args.scenario)
-    except ValueError as err:
-        raise SystemExit(str(err)) from None
+    except (ValueError, HydraException) as err:  # ConfigError is a ValueError; Hydra's first line names the key
+        raise SystemExit(f"error: {str(err).splitlines()[0]}") from None
     for row in rows:
         print(row)
     kinds = {k: sum(row["kind"] == k for row in rows) for k in ("held", "near", "several")}

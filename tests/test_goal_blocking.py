@@ -86,6 +86,8 @@ def test_results_rebuild_the_runs_own_world(tmp_path: Path, capsys: pytest.Captu
     (["--episodes", "-3"], "--episodes -3: must be >= 1"),
     (["--seeds", "a,b"], "--seeds a,b: comma-separated whole numbers"),
     (["--results", "nowhere"], "error: --results nowhere: no results.json there"),
+    (["--earliest", "100"], "must lie inside the 60 s episode"),  # an empty window read as covered throughout
+    (["--tail", "100"], "must lie inside the 60 s episode"),
 ])
 def test_bad_arguments_are_one_line(argv: list[str], message: str, monkeypatch: pytest.MonkeyPatch,
                                     capsys: pytest.CaptureFixture) -> None:
