@@ -1,6 +1,6 @@
 """Overhead of the live view (dashboards.live.LiveView) on a training loop.
 
-    python benchmarks/bench_live.py [--steps 3000] [--work-ms 1.0] [--agents 4] [--obstacles 25]
+    python benchmarks/bench_live.py [--steps 1500] [--work-ms 1.0] [--agents 4] [--obstacles 25]
 
 Measures
   1. the cost of one push_frame / push_metrics call with no browser connected;

@@ -16,9 +16,23 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
 
+NEEDED = ("iteration", "Train/mean_episode_reward", "Episode/success_rate", "Curriculum/num_dynamic",
+          "Curriculum/num_static")
+
 
 def load(paths: list[Path]) -> pd.DataFrame:
-    rows = [json.loads(line) for p in paths for line in p.read_text().splitlines() if line.strip()]
+    """The iterations of mode=train metrics.jsonl files, or SystemExit with one line naming the bad file."""
+    rows = []
+    for p in paths:
+        try:
+            lines = [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+        except (OSError, json.JSONDecodeError) as err:
+            raise SystemExit(f"error: {p}: not a readable metrics.jsonl ({err})") from None
+        missing = [k for k in NEEDED if lines and k not in lines[0]]
+        if not lines or missing:
+            raise SystemExit(f"error: {p}: not a mode=train metrics.jsonl (missing {', '.join(missing) or 'rows'}; "
+                             "a distillation's has rounds, not iterations)")
+        rows += lines
     df = pd.DataFrame(rows).drop_duplicates("iteration", keep="last").sort_values("iteration")
     return df.set_index("iteration")
 
