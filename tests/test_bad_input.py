@@ -192,3 +192,43 @@ def test_a_checkpoint_relative_to_another_folder_is_kept_absolute(tmp_path: Path
     assert policy.checkpoint == str((tmp_path / "last.pt").resolve())
     inside = load_learned_policy(REPO_ROOT / "formation/policies/shipped/ours_fast.pt")
     assert inside.checkpoint == "formation/policies/shipped/ours_fast.pt"  # inside the repository: relative
+
+
+def test_a_failed_checkpoint_write_keeps_the_old_file_and_no_temporary(tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """save_checkpoint writes a temporary file and replaces the old one only when the write is complete: a write
+    that dies half-way (a kill, a full disk) leaves the previous checkpoint loadable, and no temporary file."""
+    import torch
+
+    from formation.policies import checkpoint
+
+    path = checkpoint.save_checkpoint(tmp_path / "last.pt", {"iteration": 1})
+    save = torch.save
+
+    def half_then_fail(obj: object, f: object) -> None:
+        save(obj, f)
+        Path(str(f)).write_bytes(Path(str(f)).read_bytes()[:20])
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(torch, "save", half_then_fail)
+    with pytest.raises(OSError, match="No space left"):
+        checkpoint.save_checkpoint(path, {"iteration": 2})
+    assert checkpoint.load_checkpoint(path)["iteration"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]
+
+
+def test_every_size_key_of_another_network_is_refused_naming_it() -> None:
+    """frame, max_entities or relative_velocity leave every weight's shape as it is, so check_network is all that
+    stops a checkpoint of another network from loading silently: each size key is checked and named."""
+    from formation.policies.checkpoint import SIZE_KEYS, CheckpointMismatchError, check_network
+
+    spec = {"encoder": "lstm", "encoder_hidden": 64, "hidden_dims": [128, 128, 128], "critic_hidden_dims": [128, 128],
+            "num_agents": 3, "max_entities": 8, "frame": "goal", "relative_velocity": True, "approach_features": False}
+    assert set(spec) == set(SIZE_KEYS)
+    check_network({"network": spec}, spec)
+    other = {"encoder": "nearest", "encoder_hidden": 32, "hidden_dims": [64], "critic_hidden_dims": [64],
+             "num_agents": 5, "max_entities": 16, "frame": "world", "relative_velocity": False,
+             "approach_features": True}
+    for key in SIZE_KEYS:
+        with pytest.raises(CheckpointMismatchError, match=f"has a different network: {key}="):
+            check_network({"network": {**spec, key: other[key]}}, spec)

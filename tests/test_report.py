@@ -40,10 +40,13 @@ def test_failure_rates_are_by_outcome_one_per_episode(tmp_path: Path) -> None:
     """A results.json written before session 28 counted an episode that collided and left the field in one step
     in both rates (here 6 + 2 + 1 + 91 = 101 %); the report takes the rates from its outcomes, which add up."""
     causes = {"collision_agent": 0, "collision_dynamic": 5, "collision_static": 1, "out_of_bounds": 1, "timeout": 2}
-    put(tmp_path / "a", "ours_distill", "medium", 91, collision_rate=0.06, out_of_bounds_rate=0.02,
-        timeout_rate=0.02, failure_causes=causes)
+    put(tmp_path / "a", "ours_distill", "medium", 91, collision_rate=0.07, out_of_bounds_rate=0.02,
+        timeout_rate=0.0, failure_causes=causes)  # every rate as written differs from the outcomes'
     row = report(tmp_path).table.iloc[0]
     assert (row["collision_rate"], row["out_of_bounds_rate"], row["timeout_rate"]) == pytest.approx((0.06, 0.01, 0.02))
+    # and results.md puts each in its own column: collision, timeout, out of bounds
+    line = next(x for x in (tmp_path / "results.md").read_text().splitlines() if "shield distilled" in x)
+    assert [c.strip() for c in line.strip("|").split("|")][-3:] == ["6.0 %", "2.0 %", "1.0 %"]
     put(tmp_path / "a", "ours_distill", "medium", 91, failure_causes={"collision_dynamic": 120})
     with pytest.raises(Exception, match="failure_causes"):
         report(tmp_path)

@@ -174,6 +174,20 @@ def test_step_returns_mean_velocity_over_period() -> None:
     torch.testing.assert_close(mean, ticks.mean(0))
 
 
+def test_one_tick_from_rest_is_the_motors_exact_mean_speed() -> None:
+    """From rest, a tick holds duty u: the motor ends at G u (1 - e^(-Ts/tau)) and averages G u (1 - tau/Ts
+    (1 - e^(-Ts/tau))) over the period, the closed form of tau dv/dt = G u - v (not the end speed, not a midpoint)."""
+    import math
+
+    dyn = MecanumDynamics({"quantize_encoder": False}, dtype=torch.float64)
+    target = torch.full((1, 1, 4), 0.5, dtype=torch.float64)
+    mean = dyn.wheel_tick(target)
+    a = math.exp(-dyn.Ts / dyn.tau)
+    drive = dyn.wheel_vel / (1 - a)  # G u, from the end speed
+    torch.testing.assert_close(mean, drive * (1 - dyn.tau / dyn.Ts * (1 - a)))
+    assert float(mean[0, 0, 0]) < float(dyn.wheel_vel[0, 0, 0])  # rising: the mean lags the end speed
+
+
 def test_batched_shapes_and_reset_mask() -> None:
     B, N = 6, 3
     cmd = torch.zeros(B, N, 2)

@@ -149,6 +149,22 @@ def test_wheel_speeds_follow_heading(exported: tuple[Path, LearnedPolicy]) -> No
     assert sum(cmd.wheel_speeds) / 4 == pytest.approx(cmd.body_velocity[0], abs=1e-6)
 
 
+def test_heading_hold_and_chassis_size_reach_the_wheels(exported: tuple[Path, LearnedPolicy]) -> None:
+    """yaw_gain turns the chassis back to yaw_ref along the shorter way round (omega = -gain * wrapped error), and
+    the wheel speeds are SPEC 11's for this chassis' H and W."""
+    from formation.robot import wheel_speeds
+
+    offsets = [[1.0, 0.0], [-0.5, 0.87], [-0.5, -0.87]]
+    rt = FormationRuntime(exported[0], offsets, index=0, yaw_gain=2.0, yaw_ref=0.0, half_length=0.3, half_width=0.1)
+    obs = rt.observe([0.0, 0.0], [0.0, 0.0], [5.0, 0.0], [[-1.5, 0.87], [-1.5, -0.87]], [[0, 0], [0, 0]])
+    for heading, omega in ((0.1, -0.2), (2 * math.pi - 0.1, 0.2), (-0.1, 0.2)):
+        cmd = rt.decide(obs, heading)[0]
+        assert cmd.body_velocity[2] == pytest.approx(omega, abs=1e-9), heading
+        assert cmd.wheel_speeds == pytest.approx(wheel_speeds(*cmd.body_velocity, 0.3, 0.1), abs=1e-12)
+    assert rt.decide(obs, 0.1)[0].wheel_speeds != pytest.approx(  # W matters (0.1 m here, not the default)
+        wheel_speeds(*rt.decide(obs, 0.1)[0].body_velocity, 0.3, 0.3), abs=1e-6)
+
+
 def test_edge_mask_runtime_equals_masked_policy(exported: tuple[Path, LearnedPolicy]) -> None:
     """An ours_edge export (policy.json says edge_mask) decides as LearnedPolicy with the mask, robot by robot,
     and never steps across the field edge; the same export without the mask sometimes would."""

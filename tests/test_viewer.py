@@ -158,7 +158,7 @@ def _bad_cases() -> dict[str, tuple[Callable[[Path, dict[str, Any], dict[str, An
         "truncated": (trunc, "truncated"),
         "not an npz": (not_npz, "not an .npz"),
         "single npy": (npy, ".npy"),
-        "corrupt member": (corrupt, "npz"),
+        "corrupt member": (corrupt, "unreadable or truncated .npz"),
         "missing array": (missing_key, "goals"),
         "wrong dtype": (bad_dtype, "obstacle_static"),
         "shape mismatch": (bad_shape, "agent_vel"),
@@ -829,3 +829,23 @@ def test_the_live_view_draws_the_runs_world() -> None:
         assert "episodes finished **3**" in live.status_md.content and "reward" not in live.status_md.content
     finally:
         live.close()
+
+
+def test_keyframes_include_the_first_and_the_last_state() -> None:
+    """A recording of T steps has T + 1 states; the static export's keyframes end at the last one."""
+    from dashboards.scene import keyframe_steps
+
+    assert keyframe_steps(80, 5) == [0, 20, 40, 60, 80]
+    assert keyframe_steps(7, 1) == [0] and keyframe_steps(0, 4) == [0] and keyframe_steps(10, 0) == []
+
+
+def test_the_status_panel_reads_the_step_shown(viewer: ReplayViewer) -> None:
+    """Formation error and clearance are the recording's at the slider's step, not its first one."""
+    viewer.select(KEY0, "beta", "single")
+    rec = viewer.scenes[0].rec
+    for t in (0, 37, 60):
+        viewer.set_step(t)
+        assert viewer.ferr_txt.value == f"{float(rec.formation_error[t]):.3f}"
+        assert viewer.clear_txt.value == f"{float(rec.min_clearance[t]):.3f} m"
+    assert rec.formation_error[37] != rec.formation_error[0]  # the recording can tell them apart
+
