@@ -535,6 +535,7 @@ def test_custom_offsets_must_match_agents():
     ({"sensing_radius": 0.0}, "sensing_radius"),
     ({"nonsense": 3}, "unknown override 'nonsense'"),
     ({"num_dynamic": 20, "max_dynamic": 15}, "exceed capacity"),
+    ({"formation": {"shape": "regular_polygon", "side": 4.0}}, "a start or goal slot can lie outside env.bound"),
 ])
 def test_bad_config_fails_with_one_line(kw, msg):
     with pytest.raises(ConfigError, match=msg) as err:

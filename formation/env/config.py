@@ -273,6 +273,11 @@ def validate(cfg: EnvConfig) -> None:
         if d.min() < 2 * cfg.agent_radius:
             raise ConfigError(f"env.formation: agents' desired slots overlap (closest pair {d.min():.3f} m apart "
                               f"< 2 * agent_radius = {2 * cfg.agent_radius})")
+    reach = float(off.norm(dim=-1).max())  # a slot's distance from the formation's centre
+    if cfg.start_box + reach > cfg.bound:  # S and G are centres in the box: a slot could start or end outside
+        raise ConfigError(f"env.formation: slots reach {reach:.3g} m from the centre, so with env.start_box="
+                          f"{cfg.start_box} a start or goal slot can lie outside env.bound={cfg.bound}; shrink the "
+                          "formation or the start box")
     if not isinstance(cfg.compile, bool):
         raise ConfigError(f"env.compile={cfg.compile!r}: must be true or false")
     if cfg.dynamics not in ("ideal", "mecanum"):

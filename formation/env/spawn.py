@@ -2,7 +2,8 @@
 
 Everything is batched over the R worlds being reset; the only Python loops run over obstacle slots and
 rejection rounds. Draws come from `rng.uniform(seed, episode, stream, ...)`, so an episode is a pure
-function of (seed, episode id, obstacle counts).
+function of (seed, episode id, obstacle counts, obstacle capacity): the streams and offsets are laid out by
+``max_dynamic`` / ``max_static``, so more slots than the counts give other obstacles (the same starts and goals).
 """
 
 from __future__ import annotations
