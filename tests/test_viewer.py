@@ -849,3 +849,14 @@ def test_the_status_panel_reads_the_step_shown(viewer: ReplayViewer) -> None:
         assert viewer.clear_txt.value == f"{float(rec.min_clearance[t]):.3f} m"
     assert rec.formation_error[37] != rec.formation_error[0]  # the recording can tell them apart
 
+
+
+def test_the_formation_polygon_follows_the_step_shown(viewer: ReplayViewer) -> None:
+    """The drawn formation polygon joins the agents where they are at the slider's step."""
+    viewer.select(KEY0, "beta", "single")
+    scene = viewer.scenes[0]
+    for t in (0, 50):
+        viewer.set_step(t)
+        points = np.asarray(scene.formation.points)  # [segments, 2 ends, xyz]
+        np.testing.assert_allclose(points[:, 0, :2], scene.rec.agent_pos[t][scene._order], atol=1e-5)
+    assert not np.allclose(scene.rec.agent_pos[0], scene.rec.agent_pos[50])
