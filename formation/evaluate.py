@@ -22,6 +22,7 @@ from tqdm import tqdm
 from formation.env import CAUSES, EnvConfig, FormationEnv
 from formation.env.geometry import formation_error, normalized_laplacian
 from formation.policies.base import Policy
+from formation.report import outcome_rates
 
 METRIC_KEYS = ("success", "collision", "timeout", "out_of_bounds", "time_s", "formation_error",
                "distance_error_m", "path_length_m", "min_separation_m")
@@ -151,22 +152,19 @@ def summarize(df: pd.DataFrame, method: str, scenario: str, seed: int) -> dict[s
     """The results.json record of one evaluation."""
     n = len(df)
     k = int(df["success"].sum())
-    causes = df["cause"].value_counts()
+    counts = df["cause"].value_counts()
+    causes = {c: int(counts.get(c, 0)) for c in CAUSES[1:]}
     succ = df[df["success"]]
     return {
         "method": method, "scenario": scenario, "episodes": n, "seed": seed,
         "success_rate": k / n, "success_ci95": list(wilson_interval(k, n)),
-        # by outcome, one per episode: an episode that collided and left the field in one step is a collision
-        # (the event priority), so success + collision + timeout + out of bounds = 1
-        "collision_rate": float(df["cause"].str.startswith("collision_").mean()),
-        "timeout_rate": float((df["cause"] == "timeout").mean()),
-        "out_of_bounds_rate": float((df["cause"] == "out_of_bounds").mean()),
+        **outcome_rates(causes, n),  # by outcome, one per episode
         "mean_time_s": float(succ["time_s"].mean()) if len(succ) else None,
         "formation_error": float(df["formation_error"].mean()),
         "distance_error_m": float(df["distance_error_m"].mean()),
         "path_length_m": float(df["path_length_m"].mean()),
         "min_separation_m": float(df["min_separation_m"].min()),
-        "failure_causes": {c: int(causes.get(c, 0)) for c in CAUSES[1:]},
+        "failure_causes": causes,
     }
 
 

@@ -36,11 +36,15 @@ def scenario_params(cfg: Mapping[str, Any], scenario: str, given: Collection[str
     return params
 
 
+def command_line_keys() -> set[str]:
+    """The keys this run's command line set (``key=...``, ``+key=...``, ``++key=...``, ``~key``)."""
+    return {o.split("=", 1)[0].lstrip("+~") for o in command_line_overrides()}
+
+
 def method_keys_given() -> set[str]:
     """The ``method.<key>`` settings this run's command line gave: they belong to the run's own method config,
     not to another one composed for it (a distillation's teacher, a shield loss's masks)."""
-    keys = (o.split("=", 1)[0].lstrip("+~") for o in command_line_overrides())
-    return {k.split(".", 1)[1] for k in keys if k.startswith("method.")}
+    return {k.removeprefix("method.") for k in command_line_keys() if k.startswith("method.")}
 
 
 def compose_with(cfg: DictConfig, group: str, name: str, key: str) -> DictConfig:
@@ -120,8 +124,8 @@ def run_label(cfg: DictConfig) -> str:
 
 
 def command_line_sets(key: str) -> bool:
-    """Whether this run's command line set ``key`` (``key=...``, ``+key=...``, ``++key=...``)."""
-    return any(o.split("=", 1)[0].lstrip("+~") == key for o in command_line_overrides())
+    """Whether this run's command line set ``key`` (:func:`command_line_keys`)."""
+    return key in command_line_keys()
 
 
 def new_run() -> None:

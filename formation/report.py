@@ -28,7 +28,7 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -83,6 +83,15 @@ def episode_overrides(rec: dict[str, Any]) -> tuple[str, ...]:
         if name and (group == "scenario" or (group == "env" and name.split(".")[0] not in SAME_EPISODES)):
             out.append(override.lstrip("+~"))
     return tuple(sorted(out))
+
+
+def outcome_rates(causes: Mapping[str, Any], episodes: Any) -> dict[str, Any]:
+    """The failure rates of ``episodes`` by outcome, one per episode, from the counts per failure cause
+    (results.json's ``failure_causes``; numbers, or a table's columns): an episode that collided and left the field
+    in one step is a collision (the event priority), so success + collision + timeout + out of bounds = 1."""
+    return {"collision_rate": sum(c for k, c in causes.items() if k.startswith("collision_")) / episodes,
+            "timeout_rate": causes.get("timeout", 0) / episodes,
+            "out_of_bounds_rate": causes.get("out_of_bounds", 0) / episodes}
 
 
 class ReportError(Exception):
@@ -151,12 +160,9 @@ def load_result(path: Path) -> dict[str, Any]:
         if not (counts and all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts)
                 and sum(counts) <= rec["episodes"]):
             raise bad("failure_causes", "episode counts per outcome (integers >= 0, summing to <= episodes)")
-        # The failure rates by outcome, one per episode. results.json files written before session 28 counted
-        # an episode that collided and left the field in the same step in both rates (their sum could pass 1).
-        n = rec["episodes"]
-        rec["collision_rate"] = sum(c for k, c in causes.items() if k.startswith("collision_")) / n
-        rec["timeout_rate"] = causes.get("timeout", 0) / n
-        rec["out_of_bounds_rate"] = causes.get("out_of_bounds", 0) / n
+        # results.json files written before session 28 counted an episode that collided and left the field in the
+        # same step in both rates (their sum could pass 1)
+        rec.update(outcome_rates(causes, rec["episodes"]))
     return rec
 
 

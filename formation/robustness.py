@@ -37,7 +37,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from formation.env import ConfigError, EnvConfig, build_env_config, config_number
 from formation.env.config import CONF_DIR, validate
-from formation.report import METHOD_ORDER
+from formation.report import METHOD_ORDER, outcome_rates
 
 CELL_KEYS = ("scenario", "dynamics", "obs_noise_pos", "obs_noise_vel", "action_delay")
 
@@ -365,13 +365,10 @@ def _read_cells(path: Path) -> pd.DataFrame:
     if all(c in table.columns for c in counts):
         # the failure rates by outcome, one per episode (files written before session 28 counted an episode that
         # collided and left the field in one step in both rates)
-        n = pd.to_numeric(table["episodes"])
-        number = {c: pd.to_numeric(table[c], errors="coerce") for c in counts}
+        number = {c[2:]: pd.to_numeric(table[c], errors="coerce") for c in counts}
         if not any(v.isna().any() for v in number.values()):
-            table["collision_rate"] = (number["n_collision_agent"] + number["n_collision_dynamic"]
-                                       + number["n_collision_static"]) / n
-            table["out_of_bounds_rate"] = number["n_out_of_bounds"] / n
-            table["timeout_rate"] = number["n_timeout"] / n
+            for key, rate in outcome_rates(number, table["episodes"]).items():  # column-wise, the same formula
+                table[key] = rate
     table["source"] = str(path)
     return table
 
