@@ -759,4 +759,14 @@ def test_the_bf16_fallback_warning_shows_in_every_run_that_probes(monkeypatch: p
             encoder.reprobe_bf16_lstm()
             assert encoder.bf16_lstm_supported("cpu") is False
     assert sum("runs in fp32" in str(w.message) for w in caught) == 2
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("ignore")  # a user's own filter wins over the rule that repeats it
+        encoder.reprobe_bf16_lstm()
+        assert encoder.bf16_lstm_supported("cpu") is False
+    assert not caught
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        encoder.reprobe_bf16_lstm()
+        with pytest.raises(UserWarning, match="runs in fp32"):
+            encoder.bf16_lstm_supported("cpu")
 

@@ -860,3 +860,45 @@ def test_the_formation_polygon_follows_the_step_shown(viewer: ReplayViewer) -> N
         points = np.asarray(scene.formation.points)  # [segments, 2 ends, xyz]
         np.testing.assert_allclose(points[:, 0, :2], scene.rec.agent_pos[t][scene._order], atol=1e-5)
     assert not np.allclose(scene.rec.agent_pos[0], scene.rec.agent_pos[50])
+
+
+def test_playback_follows_the_clock_at_the_chosen_speed_and_loops(
+    viewer: ReplayViewer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Playback shows the step the recording reached after (wall time x speed): at 2x, 1 s of wall time is 20
+    steps of a 0.1 s recording; past the end it starts again with Loop on and stops on the last step with it
+    off. The viewer's clock is replaced (only its own), so the playback thread sees the same time as the test."""
+    import types
+
+    import dashboards.viewer as viewer_module
+
+    now = [1000.0]
+    monkeypatch.setattr(viewer_module, "time", types.SimpleNamespace(monotonic=lambda: now[0], sleep=time.sleep))
+    viewer.select(KEY0, "beta", "single")
+    dt, end = viewer.scenes[0].rec.dt, viewer.num_steps
+    assert dt == pytest.approx(0.1) and end > 40
+    viewer.speed_dd.value = "2x"
+    viewer.loop_cb.value = True
+    try:
+        viewer.set_step(0)
+        viewer.play()
+        now[0] += 1.0
+        viewer._tick()
+        assert viewer.step == 20
+        viewer.speed_dd.value = "0.5x"  # a new speed keeps the step shown and goes on from there
+        now[0] += 2.0
+        viewer._tick()
+        assert viewer.step == 30
+        now[0] += (end - 30 + 1) * dt / 0.5  # past the end: looped to the start
+        viewer._tick()
+        assert viewer.step == 0 and viewer.playing
+        viewer.loop_cb.value = False
+        now[0] += (end + 5) * dt / 0.5
+        viewer._tick()
+        assert viewer.step == end and not viewer.playing  # no loop: held on the last state, paused
+        viewer.play()  # Play on the last state starts again from the first
+        assert viewer.step == 0 and viewer.playing
+    finally:
+        viewer.pause()
+        viewer.speed_dd.value = "1x"
+        viewer.loop_cb.value = True

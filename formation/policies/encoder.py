@@ -62,6 +62,7 @@ class _EntityFeatures(nn.Module):
 
 
 _BF16_LSTM: dict[str, bool] = {}
+_BF16_FALLBACK = "bf16 autocast of the LSTM is not supported"
 
 
 def bf16_lstm_supported(device_type: str) -> bool:
@@ -79,11 +80,11 @@ def bf16_lstm_supported(device_type: str) -> bool:
                 _BF16_LSTM[device_type] = True
             except RuntimeError:
                 _BF16_LSTM[device_type] = False
-                with warnings.catch_warnings():  # every run that probes says so, a sweep's later jobs too
-                    warnings.simplefilter("always")
-                    warnings.warn(f"bf16 autocast of the LSTM is not supported on this {device_type} (oneDNN needs "
-                                  "AVX-512 for it): network.bf16 is ignored, the LSTM runs in fp32 (slower, as "
-                                  "accurate)", stacklevel=3)
+                # Every run that probes says so, a sweep's later jobs too: an "always" rule for this one
+                # message, appended so that the user's own filters (ignore, error) still come first.
+                warnings.filterwarnings("always", message=_BF16_FALLBACK, category=UserWarning, append=True)
+                warnings.warn(f"{_BF16_FALLBACK} on this {device_type} (oneDNN needs AVX-512 for it): network.bf16 "
+                              "is ignored, the LSTM runs in fp32 (slower, as accurate)", stacklevel=3)
     return _BF16_LSTM[device_type]
 
 
