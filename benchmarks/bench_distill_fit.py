@@ -28,6 +28,7 @@ from hydra import compose, initialize_config_dir
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from formation import load_env_config  # noqa: E402
+from formation.env.config import ConfigError  # noqa: E402
 from formation.env.observation import ENTITY_DIM, OWN_DIM  # noqa: E402
 from formation.methods import make_method  # noqa: E402
 from formation.policies.checkpoint import load_checkpoint  # noqa: E402
@@ -57,6 +58,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
     parser.add_argument("--student-network", default=None, help="grow the student into this conf/network's widths")
     parser.add_argument("--profile", action="store_true", help="print torch.profiler's top operators of each pass")
     args = parser.parse_args(argv)
+    for name, values in (("--rows", [args.rows]), ("--batch-sizes", args.batch_sizes), ("--threads", [args.threads])):
+        if min(values) < 1:
+            parser.error(f"{name} {' '.join(map(str, values))}: must be >= 1")
     torch.set_num_threads(args.threads)
     env_cfg = load_env_config("dense")
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
@@ -89,4 +93,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except ConfigError as err:  # e.g. --student-network with no conf/network file of that name
+        raise SystemExit(f"bench_distill_fit: {err}") from None

@@ -115,6 +115,17 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=2000)
     ap.add_argument("--warmup", type=int, default=200)
     args = ap.parse_args()
+    if args.iters < 1 or args.warmup < 0:
+        ap.error(f"--iters {args.iters} --warmup {args.warmup}: at least one timed call, no negative warm-up")
+    known = sorted(p.stem for p in (CONF_DIR / "network").glob("*.yaml"))
+    unknown = [n for n in args.network if n not in known]
+    if unknown and not args.checkpoint:
+        ap.error(f"--network: unknown {', '.join(unknown)}; options: {', '.join(known)}")
+    if args.checkpoint:
+        try:
+            load_checkpoint(args.checkpoint)
+        except (FileNotFoundError, ValueError) as err:
+            ap.error(f"--checkpoint: {err}")
     torch.set_num_threads(1)
     torch.set_num_interop_threads(1)
     import onnxruntime

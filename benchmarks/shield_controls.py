@@ -24,6 +24,7 @@ from hydra import compose, initialize_config_dir
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from formation import load_env_config  # noqa: E402
+from formation.env.config import ConfigError  # noqa: E402
 from formation.env.masks import CollisionShield, EdgeMask, unavailable_moves  # noqa: E402
 from formation.evaluate import validation_score  # noqa: E402
 from formation.methods import make_method  # noqa: E402
@@ -67,12 +68,27 @@ def main() -> None:
     args = ap.parse_args()
     if args.seed == 0:
         ap.error("--seed 0 is the evaluation seed: measure on validation seeds (>= 1000)")
+    if args.episodes < 1:
+        ap.error(f"--episodes {args.episodes}: must be >= 1")
+    try:
+        horizons = [float(h) for h in args.horizons.split(",")] if args.horizons else []
+        margins = [float(m) for m in args.margins.split(",")] if args.margins else []
+    except ValueError:
+        ap.error(f"--horizons {args.horizons} / --margins {args.margins}: comma-separated numbers")
+    methods = args.methods.split(",")
+    unknown = [m for m in methods if not (Path(CONF) / "method" / f"{m}.yaml").is_file()]
+    if unknown:
+        known = sorted(p.stem for p in (Path(CONF) / "method").glob("*.yaml"))
+        ap.error(f"--methods: unknown {', '.join(unknown)}; options: {', '.join(known)}")
     torch.set_num_threads(args.threads)
-    env_cfg = load_env_config(args.scenario)
+    try:
+        env_cfg = load_env_config(args.scenario)
+    except ConfigError as err:
+        ap.error(f"--scenario: {err}")
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         base = compose("config", overrides=["method=ours_shield", f"scenario={args.scenario}"]).method
         policies = {m: make_method(compose("config", overrides=[f"method={m}", f"scenario={args.scenario}"]), env_cfg)
-                    for m in args.methods.split(",")}
+                    for m in methods}
     horizon, margin = float(base.shield_horizon), float(base.shield_margin)
     edge = EdgeMask.for_env(env_cfg, float(base.edge_margin))
 
@@ -98,8 +114,8 @@ def main() -> None:
         run("shielded", name, masked, horizon, margin)
     if "ours" in policies:
         ours = policies["ours"]
-        sweep = [(float(h), margin) for h in args.horizons.split(",") if args.horizons and float(h) != horizon]
-        sweep += [(horizon, float(m)) for m in args.margins.split(",") if args.margins and float(m) != margin]
+        sweep = [(h, margin) for h in horizons if h != horizon]
+        sweep += [(horizon, m) for m in margins if m != margin]
         for h, m in sweep:
             masked = LearnedPolicy(ours.actor, name="ours+shield", edge_mask=edge,
                                    shield=CollisionShield.for_env(env_cfg, h, m))

@@ -50,7 +50,12 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--out", default=None, help="CSV of the table")
     args = ap.parse_args()
-    seeds = [int(s) for s in args.seeds.split(",")]
+    try:
+        seeds = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        raise SystemExit(f"--seeds {args.seeds}: comma-separated integers, e.g. 1000,2000") from None
+    if args.episodes < 1:
+        raise SystemExit(f"--episodes {args.episodes}: must be >= 1")
     if 0 in seeds:
         raise SystemExit("--seeds: 0 is the evaluation seed; probe on validation seeds")
     try:

@@ -31,6 +31,7 @@ from hydra import compose, initialize_config_dir  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
 from formation import load_env_config  # noqa: E402
+from formation.env.config import ConfigError  # noqa: E402
 from formation.evaluate import validation_score  # noqa: E402
 from formation.methods import make_method  # noqa: E402
 from formation.policies.checkpoint import load_checkpoint  # noqa: E402
@@ -82,8 +83,20 @@ def main() -> None:
         missing = {"minutes", "mask", "success", "ci_low", "ci_high", "method"} - set(compare.columns)
         if missing:
             ap.error(f"--compare {args.compare}: not a CSV of this script (no column {', '.join(sorted(missing))})")
+    if args.episodes < 1:
+        ap.error(f"--episodes {args.episodes}: must be >= 1")
+    if args.reference and not (Path(CONF) / "method" / f"{args.reference}.yaml").is_file():
+        ap.error(f"--reference {args.reference}: no conf/method/{args.reference}.yaml")
+    for path in args.checkpoints:  # every checkpoint readable before the first one is evaluated
+        try:
+            load_checkpoint(path)
+        except (FileNotFoundError, ValueError) as err:
+            ap.error(str(err))
     torch.set_num_threads(args.threads)
-    env_cfg = load_env_config(args.scenario)
+    try:
+        env_cfg = load_env_config(args.scenario)
+    except ConfigError as err:
+        ap.error(f"--scenario: {err}")
 
     variants = {"plain": {}}
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):

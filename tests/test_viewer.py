@@ -287,6 +287,28 @@ def test_cli_export_writes_a_standalone_html(tmp_path: Path, capsys: pytest.Capt
     assert "<script src=" not in html and '<link rel="stylesheet"' not in html  # nothing to fetch
 
 
+@pytest.mark.parametrize(("args", "shown"), [([], ["a"]), (["--method", "b"], ["b"]),
+                                             (["--method", "b", "--compare", "side"], ["b", "a"])])
+def test_cli_export_shows_the_method_asked_for_first(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, args: list[str], shown: list[str]
+) -> None:
+    """--method picks the exported recording (single) or the first panel (side), from the recordings' own data."""
+    import dashboards.viewer as viewer_module
+
+    for method in ("a", "b"):
+        write_synthetic(tmp_path / "runs" / f"{method}.npz", num_steps=20, method=method)
+    got: dict[str, Any] = {}
+
+    def capture(recs: list[Any], out: str, labels: list[str], mode: str, keyframes: int) -> Path:
+        got.update(labels=labels, methods=[r.method for r in recs], mode=mode)
+        return Path(out)
+
+    monkeypatch.setattr(viewer_module, "export_html", capture)
+    (tmp_path / "x.html").write_text("")
+    assert main([str(tmp_path / "runs"), "--export", str(tmp_path / "x.html"), *args]) == 0
+    assert got["labels"] == shown and got["methods"] == shown
+
+
 def test_cli_subprocess_malformed_file_no_traceback(tmp_path: Path) -> None:
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"PK\x03\x04" + os.urandom(300))
