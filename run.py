@@ -41,7 +41,7 @@ def _run(cfg: DictConfig) -> None:
                                      reward_label=None)
         try:
             result = evaluate(policy, env_cfg, episodes=episodes, seed=seed, num_envs=num_envs, record=record,
-                              device=cfg.device, live=live)
+                              device=cfg.device, live=live, label=label)
         finally:
             if live is not None:
                 live.close()

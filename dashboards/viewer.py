@@ -712,7 +712,14 @@ def _pick(
     want = ", ".join(f"{k}={v}" for k, v in (("scenario", scenario), ("episode", episode), ("seed", seed))
                      if v is not None)
     have = sorted({k[0] for k in groups})
-    raise ViewerError(f"no recording with {want} (scenarios here: {', '.join(have)})")
+    here = [k for k in groups if scenario is None or k[0] == scenario]
+    episodes = sorted({k[1] for k in here})
+    seeds = sorted({k[2] for k in here})
+    if not here:
+        raise ViewerError(f"no recording with {want} (scenarios here: {', '.join(have)})")
+    listed = ", ".join(map(str, episodes[:20])) + (", ..." if len(episodes) > 20 else "")
+    raise ViewerError(f"no recording with {want} (scenarios here: {', '.join(have)}; episodes: {listed}; seeds: "
+                      f"{', '.join(map(str, seeds[:10]))}{', ...' if len(seeds) > 10 else ''})")
 
 
 def _method_label(entries: list[Entry], method: str | None) -> str | None:

@@ -45,8 +45,9 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
 
 def evaluate(policy: Policy, env_cfg: EnvConfig, episodes: int = 100, seed: int = 0, num_envs: int = 100,
              record: int = 0, device: str = "cpu", progress: bool = True, env: FormationEnv | None = None,
-             live: Any = None) -> EvalResult:
+             live: Any = None, label: str | None = None) -> EvalResult:
     """Run `policy` on episodes 0..episodes-1 of `seed`; each episode is counted once, whatever the batch.
+    `label` names the run in the progress bar (default: the policy's name).
 
     `live`, a dashboards.live.LiveView, gets world 0 every step and the running success rate (never blocks)."""
     if episodes < 1:
@@ -72,7 +73,8 @@ def evaluate(policy: Policy, env_cfg: EnvConfig, episodes: int = 100, seed: int 
                            env.obs_active[r].numpy().copy())
                   for r, k in enumerate(env.episode_id.tolist()) if k < record}
     t0 = time.perf_counter()
-    bar = tqdm(total=episodes, desc=f"eval {policy.name} {env_cfg.scenario}", disable=not progress, leave=False)
+    bar = tqdm(total=episodes, desc=f"eval {label or policy.name} {env_cfg.scenario}", disable=not progress,
+               leave=False)
     with torch.inference_mode():
         while len(rows) < episodes:
             ids_before = env.episode_id.clone()

@@ -101,6 +101,16 @@ def command_line_overrides() -> list[str]:
         return []
 
 
+def _method_choice() -> str | None:
+    """The conf/method file this run composed (``method=<file>``); None outside Hydra."""
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        return HydraConfig.get().runtime.choices.get("method")
+    except ValueError:  # not under Hydra
+        return None
+
+
 def run_label(cfg: DictConfig) -> str:
     """The name results.json, robustness.csv and the report tables give this run: eval.label, or the method's."""
     label = cfg.eval.get("label")
@@ -113,7 +123,7 @@ def run_label(cfg: DictConfig) -> str:
     from formation.env.config import CONF_DIR
     from formation.report import METHOD_LABELS
 
-    if label != cfg.method.name and (CONF_DIR / "method" / f"{label}.yaml").is_file():
+    if label not in (cfg.method.name, _method_choice()) and (CONF_DIR / "method" / f"{label}.yaml").is_file():
         raise ConfigError(f"eval.label={label!r} is another method's name: the tables (and --compare-to-paper) "
                           f"would take this {cfg.method.name} run for {label}; choose a new name")
     shown = [m for m, name in METHOD_LABELS.items() if name == label and m != cfg.method.name]
@@ -145,9 +155,13 @@ def sensed_env(policy: Policy, env_cfg: EnvConfig) -> EnvConfig:
 
 
 def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:
-    """The Policy named by cfg.method.name, built from its config (learned ones load a checkpoint)."""
+    """The Policy of cfg.method, by its ``kind``: ``learned`` loads a checkpoint, ``baseline`` builds the
+    built-in ``controller`` (orca_f, apf_f, straight; default: the config's name), ``python`` instantiates the
+    user's ``_target_`` class. The policy carries the config's ``name``, so a variant (a new conf/method file
+    with its own name) is told apart in results, recordings and tables."""
     name = cfg.method.name
     params: dict[str, Any] = OmegaConf.to_container(cfg.method, resolve=True)  # type: ignore[assignment]
+    kind = params.get("kind")
     if params.get("kind") != "learned" and OmegaConf.select(cfg, "eval.checkpoint"):
         # a baseline has no weights: a single run's numbers would pass for the checkpoint's; in a sweep the
         # setting is meant for its learned jobs (results.json records no checkpoint for this one)
@@ -155,18 +169,48 @@ def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:
             raise ConfigError(f"eval.checkpoint={cfg.eval.checkpoint}: method={name} has no weights to load; "
                               "evaluate the checkpoint with the learned method it was trained as (e.g. method=ours)")
         print(f"note: method={name} has no weights: eval.checkpoint is for the sweep's learned jobs", file=sys.stderr)
-    if name == "straight":
-        from formation.baselines import check_baseline_settings
-        from formation.baselines.straight import StraightPolicy
-
-        check_baseline_settings(params)
-        return StraightPolicy(env_cfg.max_speed, params["goal_gain"], params["formation_gain"])
-    if params.get("kind") == "learned":  # ours, mappo, ours_edge, or any config of that kind
+    if kind == "learned":  # ours, mappo, ours_edge, or any config of that kind
         from formation.policies.learned import load_learned_policy
 
         return load_learned_policy(cfg, env_cfg)
-    if params.get("kind") == "baseline":
-        from formation.baselines import make_baseline
+    if kind == "baseline":
+        from formation.baselines import BASELINES, make_baseline
 
-        return make_baseline(name, params, env_cfg)
-    raise ConfigError(f"unknown method {name!r}")
+        controller = params.get("controller", name)
+        if controller not in BASELINES:
+            why = "method.controller" if "controller" in params else "method.name (no method.controller given)"
+            raise ConfigError(f"{why}={controller!r}: not a built-in baseline; options: {', '.join(BASELINES)} "
+                              "(a controller of your own: kind: python with _target_, docs/CONTRACTS.md)")
+        policy = make_baseline(controller, params, env_cfg)
+    elif kind == "python":
+        policy = _python_method(params, env_cfg)
+    else:
+        raise ConfigError(f"method={name}: method.kind={kind!r}; options: learned, baseline, python")
+    policy.name = str(name)
+    return policy
+
+
+def _python_method(params: dict[str, Any], env_cfg: EnvConfig) -> Policy:
+    """``_target_(env_cfg=env_cfg, **settings)``: the user's Policy class with the config's other keys (after
+    its ``per_scenario`` entries for this scenario) as keyword arguments."""
+    from hydra.utils import get_class
+
+    target = params.get("_target_")
+    if not isinstance(target, str) or not target.strip():
+        raise ConfigError(f"method={params.get('name')}: kind: python needs _target_: <module>.<Class> (a "
+                          "formation.policies.Policy subclass)")
+    try:
+        cls = get_class(target)
+    except Exception as err:  # noqa: BLE001 - an import error of the user's module, a missing name
+        cause = err.__cause__ or err
+        said = str(cause).splitlines()[0] if str(cause) else ""
+        raise ConfigError(f"method._target_={target!r}: cannot import it ({type(cause).__name__}: {said}); is its "
+                          "folder on PYTHONPATH?") from None
+    if not (isinstance(cls, type) and issubclass(cls, Policy)):
+        raise ConfigError(f"method._target_={target!r}: not a subclass of formation.policies.Policy")
+    settings = {k: v for k, v in scenario_params(params, str(env_cfg.scenario), method_keys_given()).items()
+                if k not in ("name", "kind", "_target_")}
+    try:
+        return cls(env_cfg=env_cfg, **settings)
+    except TypeError as err:  # a setting the class does not take, or one it needs and the config lacks
+        raise ConfigError(f"method._target_={target}: {err}") from None

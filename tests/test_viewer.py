@@ -273,6 +273,9 @@ def test_cli_picks_the_scenario_of_a_multirun(tmp_path: Path, capsys: pytest.Cap
     capsys.readouterr()
     assert main([str(tmp_path / "runs"), "--export", str(out), "--scenario", "sparse"]) == 2
     assert "no recording with scenario=sparse (scenarios here: dense, medium)" in capsys.readouterr().err
+    assert main([str(tmp_path / "runs"), "--export", str(out), "--scenario", "medium", "--episode", "7"]) == 2
+    assert "no recording with scenario=medium, episode=7 (scenarios here: dense, medium; episodes: 3; seeds: 0)" \
+        in capsys.readouterr().err  # what there is to ask for instead
 
 
 def test_cli_export_writes_a_standalone_html(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -7,6 +7,7 @@
 # Tuned on training seeds 1000-1002 (never the evaluation seed 0): docs/baselines.md has the grid and table.
 name: apf_f
 kind: baseline
+controller: apf_f   # the built-in controller; a variant (defaults: [apf_f, _self_], its own name) keeps it
 goal_gain: 1.0          # 1/s, attraction gain * (slot - p) saturated at max_speed: full speed beyond 1 m;
                         # 2.0 changed nothing beyond noise
 formation_gain: 0.25    # weight of the consensus velocity v_f; of {0.25, 0.5, 1.0}, 0.25 scored best

@@ -3,6 +3,7 @@
 # Tuned on training seeds 1000-1002 (never the evaluation seed 0): docs/baselines.md has the table.
 name: orca_f
 kind: baseline
+controller: orca_f   # the built-in controller; a variant (defaults: [orca_f, _self_], its own name) keeps it
 goal_gain: 1.0          # 1/s: full speed beyond 1 m from the slot, linear slow-down inside (as `straight`);
                         # 2.0 scored the same within noise (docs/baselines.md)
 formation_gain: 0.5     # weight of the consensus velocity v_f in the preferred velocity. 1.0 (the plain sum)

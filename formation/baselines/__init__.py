@@ -9,7 +9,7 @@ from formation.env import config_number
 from formation.methods import scenario_params
 from formation.policies.base import Policy
 
-BASELINES = ("orca_f", "apf_f")
+BASELINES = ("orca_f", "apf_f", "straight")  # built-in controllers (method.controller)
 __all__ = ["BASELINES", "make_baseline", "scenario_params"]
 
 
@@ -58,4 +58,8 @@ def make_baseline(name: str, cfg: Mapping[str, Any], env_cfg: Any, given: Collec
         from formation.baselines.apf_f import ApfFPolicy
 
         return ApfFPolicy(cfg, env_cfg)
+    if name == "straight":
+        from formation.baselines.straight import StraightPolicy
+
+        return StraightPolicy(env_cfg.max_speed, cfg["goal_gain"], cfg["formation_gain"])
     raise ValueError(f"unknown baseline {name!r}; options: {', '.join(BASELINES)}")
