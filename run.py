@@ -48,7 +48,8 @@ def _run(cfg: DictConfig) -> None:
         s = write_results(result, out_dir, label, cfg.scenario.name, seed, env_cfg,
                           figure=bool(cfg.eval.figure), checkpoint=getattr(policy, "checkpoint", None),
                           extra={"base_method": str(cfg.method.name), "overrides": command_line_overrides(),
-                                 "max_entities": env_cfg.max_entities})  # the K nearest entities it saw
+                                 "max_entities": env_cfg.max_entities,  # the K nearest entities it saw
+                                 "num_agents": env_cfg.num_agents})
         lo, hi = s["success_ci95"]
         t = "-" if s["mean_time_s"] is None else f"{s['mean_time_s']:.1f} s"
         print(f"{s['method']} on {s['scenario']} ({s['episodes']} episodes, seed {s['seed']}): "

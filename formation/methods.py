@@ -143,8 +143,20 @@ def new_run() -> None:
     _NOTED.clear()
 
 
+def note_team_size(policy: Policy, env_cfg: EnvConfig) -> None:
+    """A note, once per run, when a learned policy plays another team size than it was trained with: its actor
+    is per agent, so it runs, but the result is a generalisation test, not the trained setting."""
+    n = getattr(policy, "trained_agents", None)
+    if n is not None and n != env_cfg.num_agents and ("agents", policy.name, n, env_cfg.num_agents) not in _NOTED:
+        _NOTED.add(("agents", policy.name, n, env_cfg.num_agents))
+        print(f"note: env.num_agents={env_cfg.num_agents}: {policy.name} was trained with {n} agents (its actor acts "
+              "per agent, so it runs; this measures how it generalises to another team size)", file=sys.stderr)
+
+
 def sensed_env(policy: Policy, env_cfg: EnvConfig) -> EnvConfig:
-    """env_for_method, keeping a K the command line set (``env.max_entities=<k>``), with a note once per run."""
+    """env_for_method, keeping a K the command line set (``env.max_entities=<k>``), with a note once per run
+    (and :func:`note_team_size`'s)."""
+    note_team_size(policy, env_cfg)
     keep = command_line_sets("env.max_entities")
     k = getattr(policy, "max_entities", None)
     if keep and k is not None and k != env_cfg.max_entities and (policy.name, k, env_cfg.max_entities) not in _NOTED:

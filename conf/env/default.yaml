@@ -1,6 +1,7 @@
 # The world of SPEC sections 1-5. Every value here is the spec's, or marked [fixed here] where the paper
 # leaves it open (override on the command line, e.g. env.sensing_radius=8).
-num_agents: 3                # N; any N >= 2 works with a matching formation
+num_agents: 3                # N; any N >= 2 works with a matching formation (N = 2: the Laplacian formation
+                             # error is 0 for every placement, a warning says so; distance_error_m still counts)
 formation:
   shape: regular_polygon     # or `offsets` with an explicit list, one [x, y] per agent
   side: 2.0                  # [fixed here] equilateral triangle, 2 m sides (1 m between body edges)

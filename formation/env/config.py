@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -148,19 +148,42 @@ def _as_dict(node: Any) -> dict:
     return dict(node)
 
 
-def _offsets_from(formation: Mapping, num_agents: int) -> tuple[tuple[float, float], ...]:
+def _finite(name: str, value: Any) -> float:
+    number = config_number(name, value)
+    if not math.isfinite(number):
+        raise ConfigError(f"{name}={value!r}: must be a finite number")
+    return number
+
+
+def _offsets_from(formation: Any, num_agents: int) -> tuple[tuple[float, float], ...]:
+    if not isinstance(formation, Mapping):
+        raise ConfigError(f"env.formation={formation!r}: a mapping with shape (regular_polygon or offsets) and its "
+                          "side or offsets")
+    unknown = set(formation) - {"shape", "side", "offsets"}
+    if unknown:
+        raise ConfigError(f"env.formation: unknown key(s) {sorted(unknown)}; options: shape, side, offsets")
     shape = formation.get("shape", "regular_polygon")
     if shape == "regular_polygon":
-        side = float(formation["side"])
+        if formation.get("offsets") is not None:  # they would be ignored, and a wrong count with them
+            raise ConfigError("env.formation.offsets is given but env.formation.shape=regular_polygon ignores it; "
+                              "set env.formation.shape=offsets")
+        side = _finite("env.formation.side", formation.get("side"))
         if side <= 0:
             raise ConfigError(f"env.formation.side={side}: must be > 0")
         off = regular_polygon_offsets(num_agents, side)
     elif shape == "offsets":
         raw = formation.get("offsets")
+        if raw is not None and (isinstance(raw, (str, bytes, Mapping)) or not hasattr(raw, "__len__")):
+            raise ConfigError(f"env.formation.offsets={raw!r}: a list of [x, y] per agent")
         if raw is None or len(raw) != num_agents:
             got = None if raw is None else len(raw)
             raise ConfigError(f"env.formation.offsets has {got} entries but env.num_agents={num_agents}")
-        off = torch.tensor([[float(x), float(y)] for x, y in raw], dtype=torch.float64)
+        pairs = []
+        for i, xy in enumerate(raw):
+            if isinstance(xy, (str, bytes, Mapping)) or not hasattr(xy, "__len__") or len(xy) != 2:
+                raise ConfigError(f"env.formation.offsets[{i}]={xy!r}: an [x, y] pair in m")
+            pairs.append([_finite(f"env.formation.offsets[{i}][{j}]", v) for j, v in enumerate(xy)])
+        off = torch.tensor(pairs, dtype=torch.float64)
         off = off - off.mean(0)  # offsets are relative to the centroid by definition
         if off[0].norm() < 1e-9:
             raise ConfigError("env.formation.offsets: agent 0 sits on the centroid, so it cannot point at the goal")
@@ -172,11 +195,21 @@ def _offsets_from(formation: Mapping, num_agents: int) -> tuple[tuple[float, flo
     return tuple((float(x), float(y)) for x, y in off.tolist())
 
 
-def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, **overrides: Any) -> EnvConfig:
-    """Merge the config groups (scenario may override env keys under `env:`) and validate."""
+def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, given: Collection[str] | None = None,
+                     **overrides: Any) -> EnvConfig:
+    """Merge the config groups and validate. A scenario may set env keys under `env:` (the arena's lengths);
+    the keys in ``given`` (``formation.side``, ``agent_radius``, ...: default, the ``env.`` keys of this run's
+    command line) keep env's value, since the user set them for this run."""
     env_d = _as_dict(env)
     scen_d = _as_dict(scenario)
-    env_d.update(_as_dict(scen_d.get("env")))
+    if given is None:
+        given = _env_keys_given()
+    for key, value in _as_dict(scen_d.get("env")).items():
+        if key == "formation" and isinstance(value, Mapping) and isinstance(env_d.get(key), Mapping):
+            if key not in given:  # merged key by key: env.formation.side=... on the command line wins
+                env_d[key] = {**env_d[key], **{k: v for k, v in value.items() if f"formation.{k}" not in given}}
+        elif key not in given:
+            env_d[key] = value
     rew_d = _as_dict(reward)
     counts = {"num_dynamic": scen_d.get("num_dynamic"), "num_static": scen_d.get("num_static")}
     rew_fields = {f.name for f in dataclasses.fields(RewardConfig)}
@@ -198,6 +231,12 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, **
     n = env_d.get("num_agents")
     if not isinstance(n, int) or n < 2:
         raise ConfigError(f"env.num_agents={n!r}: must be an integer >= 2")
+    if n == 2:
+        import warnings
+
+        warnings.warn("env.num_agents=2: the normalised Laplacian of two agents is the same for every placement "
+                      "(it is scale invariant), so the formation error and the reward's formation term are 0; "
+                      "distance_error_m still measures the slots", stacklevel=2)
     formation = env_d.pop("formation")
     fields = {f.name for f in dataclasses.fields(EnvConfig)}
     known = fields - {"scenario", "offsets", "num_dynamic", "num_static", "reward", "max_dynamic", "max_static",
@@ -235,8 +274,26 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, **
     return cfg
 
 
+def _env_keys_given() -> set[str]:
+    """The ``env.<key>`` settings of this run's command line (without the prefix); none outside Hydra."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        overrides = list(HydraConfig.get().overrides.task)
+    except (ImportError, ValueError):  # not under Hydra
+        return set()
+    keys = {o.split("=", 1)[0].lstrip("+~") for o in overrides}
+    return {k.removeprefix("env.") for k in keys if k.startswith("env.")}
+
+
 def validate(cfg: EnvConfig) -> None:
     """Reject values that cannot describe a working world, each with a one-line message."""
+    for field in dataclasses.fields(cfg):  # inf passed every bound below and made a world of nan later
+        value = getattr(cfg, field.name)
+        values = value if isinstance(value, tuple) and field.name != "offsets" else (value,)
+        for v in values:
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ConfigError(f"env.{field.name}={value!r}: must be finite")
     positive = ["field_half", "bound", "dt", "agent_radius", "obstacle_radius", "max_speed", "goal_distance",
                 "start_box", "goal_tolerance", "sensing_radius"]
     for name in positive:

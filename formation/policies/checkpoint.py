@@ -91,10 +91,12 @@ def check_network(
     """Raise :class:`CheckpointMismatchError` with one line naming every differing size."""
     saved = {**SIZE_DEFAULTS, **ckpt.get("network", {})}
     spec = {**SIZE_DEFAULTS, **spec}
-    diff = [f"{k}={saved.get(k)!r} (config {spec.get(k)!r})" for k in keys if saved.get(k) != spec.get(k)]
+    differ = [k for k in keys if saved.get(k) != spec.get(k)]
+    diff = [f"{k}={saved.get(k)!r} (config {spec.get(k)!r})" for k in differ]
     if diff:
+        # the sizes come from network= (K too, network.max_entities), the team size from env.num_agents
+        fix = [f"env.num_agents={saved.get('num_agents')!r}"] if "num_agents" in differ else []
+        fix += ["the matching network= config"] if set(differ) - {"num_agents"} else []
         raise CheckpointMismatchError(
-            f"checkpoint {path} has a different network: "
-            + ", ".join(diff)
-            + "; use the matching network= config"
+            f"checkpoint {path} has a different network: " + ", ".join(diff) + "; use " + " and ".join(fix)
         )

@@ -213,6 +213,7 @@ def load_learned_policy(
         edge_mask=edge_mask, shield=shield, terminal=terminal,
     )
     policy.max_entities = int(spec["max_entities"])  # evaluation gives the policy the K it was trained with
+    policy.trained_agents = int(spec.get("num_agents", 3))  # the N of its training worlds (its critic's)
     try:  # provenance for results.json and the robustness tables
         policy.checkpoint = str(Path(path).resolve().relative_to(REPO_ROOT))
     except ValueError:  # outside the repository: absolute, since a relative path would be read from its root

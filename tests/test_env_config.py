@@ -1,0 +1,124 @@
+"""How the env config is built from its groups: what the command line sets wins over a scenario's env block,
+and every formation or number that cannot describe a world is refused in one line naming it."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from formation import group_file, load_env_config
+from formation.env import ConfigError
+from formation.env.config import build_env_config
+from formation.methods import new_run, note_team_size
+from formation.policies.base import Policy
+
+
+def _build(scenario: str = "arena", given: tuple[str, ...] = (), **env: object):
+    """build_env_config of conf/env/default.yaml with ``env`` set (dotted keys) for ``scenario``."""
+    base = OmegaConf.load(group_file("env", "default"))
+    for key, value in env.items():
+        OmegaConf.update(base, key.replace("__", "."), value, force_add=True)
+    return build_env_config(base, OmegaConf.load(group_file("scenario", scenario)),
+                            OmegaConf.load(group_file("reward", "paper")), given=given)
+
+
+def _side(cfg) -> float:
+    off = torch.tensor(cfg.offsets)
+    return float((off[0] - off[1]).norm())
+
+
+def test_the_command_lines_env_keys_win_over_the_scenarios() -> None:
+    """scenario=arena sets env.formation.side=0.6 and env.agent_radius=0.15; env.formation.side=0.9 or
+    env.agent_radius=0.2 on the command line used to be replaced by them without a word."""
+    assert _side(_build()) == pytest.approx(0.6)
+    assert _side(_build(formation__side=0.9)) == pytest.approx(0.6)  # not given: the arena's, as before
+    assert _side(_build(formation__side=0.9, given=("formation.side",))) == pytest.approx(0.9)
+    cfg = _build(agent_radius=0.2, given=("agent_radius",))
+    assert cfg.agent_radius == 0.2 and cfg.obstacle_radius == 0.15  # the other arena keys stay
+    square = [[0.5, 0.0], [0.0, 0.5], [-0.5, 0.0], [0.0, -0.5]]
+    cfg = _build(num_agents=4, formation__shape="offsets", formation__offsets=square,
+                 given=("num_agents", "formation.shape", "formation.offsets"))
+    assert len(cfg.offsets) == 4 and cfg.field_half == 3.0
+    assert _side(_build("dense", formation__side=2.5)) == pytest.approx(2.5)  # no env block: as always
+
+
+@pytest.mark.parametrize(("env", "message"), [
+    ({"formation__offsets": [[1, 0], [-1, 0], [0, 1]]},
+     "env.formation.offsets is given but env.formation.shape=regular_polygon ignores it"),
+    ({"formation__sidee": 3}, "env.formation: unknown key(s) ['sidee']"),
+    ({"formation__shape": "offsets", "formation__offsets": 5}, "env.formation.offsets=5: a list of [x, y] per agent"),
+    ({"formation": None}, "env.formation=None: a mapping"),
+    ({"formation__shape": "offsets", "formation__offsets": [[1, 0], [-1], [0, 1]]},
+     "env.formation.offsets[1]=[-1]: an [x, y] pair in m"),
+    ({"formation__shape": "offsets", "formation__offsets": [[1, 0], [-1, math.nan], [0, 1]]},
+     "env.formation.offsets[1][1]=nan: must be a finite number"),
+    ({"formation__side": "abc"}, "env.formation.side='abc': not a number"),
+    ({"formation__side": math.inf}, "env.formation.side=inf: must be a finite number"),
+    ({"dt": math.inf}, "env.dt=inf: must be finite"),
+    ({"max_speed": math.nan}, "env.max_speed=nan: must be finite"),
+    ({"speed_levels": [0.0, math.inf]}, "env.speed_levels=(0.0, inf): must be finite"),
+])
+def test_a_formation_or_number_that_is_no_world_is_one_line(env: dict[str, object], message: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        _build("dense", **env)
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_two_agents_warn_that_the_formation_error_says_nothing() -> None:
+    with pytest.warns(UserWarning, match="env.num_agents=2: the normalised Laplacian of two agents"):
+        cfg = load_env_config("sparse", num_agents=2)
+    assert cfg.num_agents == 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_env_config("sparse")  # three: nothing to say
+
+
+def test_a_learned_policy_on_another_team_size_is_noted_once(capsys: pytest.CaptureFixture[str]) -> None:
+    class Trained(Policy):
+        name, trained_agents = "ours", 3
+
+        def act(self, obs):  # pragma: no cover - never stepped
+            raise AssertionError
+
+    new_run()
+    four = load_env_config("sparse", num_agents=4)
+    for _ in range(2):
+        note_team_size(Trained(), four)
+    err = capsys.readouterr().err
+    assert err.count("note: env.num_agents=4: ours was trained with 3 agents") == 1
+    note_team_size(Trained(), load_env_config("sparse"))
+    assert capsys.readouterr().err == ""
+
+
+def test_a_checkpoint_of_another_team_size_names_the_env_setting() -> None:
+    from formation.policies.checkpoint import CheckpointMismatchError, check_network
+
+    ckpt = {"network": {"num_agents": 3, "encoder_hidden": 64}}
+    with pytest.raises(CheckpointMismatchError, match=r"num_agents=3 \(config 4\); use env.num_agents=3$"):
+        check_network(ckpt, {"num_agents": 4, "encoder_hidden": 64}, "ours.pt", keys=("num_agents", "encoder_hidden"))
+    with pytest.raises(CheckpointMismatchError, match="use env.num_agents=3 and the matching network= config$"):
+        check_network(ckpt, {"num_agents": 4, "encoder_hidden": 128}, "ours.pt",
+                      keys=("num_agents", "encoder_hidden"))
+
+
+def test_run_py_passes_the_command_lines_env_keys(tmp_path) -> None:
+    """End to end: scenario=arena env.formation.side=0.9 records slots 0.9 m apart."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    root = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, str(root / "run.py"), "method=straight", "scenario=arena",
+                          "env.formation.side=0.9", "eval.episodes=1", "eval.record=1", "eval.figure=false",
+                          f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, timeout=120, cwd=root)
+    assert run.returncode == 0, run.stderr[-1500:]
+    meta = json.loads(str(np.load(next(tmp_path.glob("episodes/*.npz")))["meta"]))
+    off = np.asarray(meta["offsets"])
+    assert np.linalg.norm(off[0] - off[1]) == pytest.approx(0.9, abs=1e-5)
