@@ -31,14 +31,15 @@ def load_env_config(scenario: str = "dense", reward: str = "paper", env: str = "
     """EnvConfig from conf/ by group option names, with keyword overrides of env/scenario/reward keys."""
     return build_env_config(OmegaConf.load(group_file("env", env)), OmegaConf.load(group_file("scenario", scenario)),
                             OmegaConf.load(group_file("reward", reward)), OmegaConf.load(group_file("robot", robot)),
-                            **overrides)
+                            given=(), **overrides)  # the files' values: a command line's env.* is not theirs
 
 
 def make_env(scenario: str = "dense", num_envs: int = 300, seed: int = 0, device: str | torch.device = "cpu",
              **overrides: Any) -> FormationEnv:
-    """Batched environment of `num_envs` worlds of `scenario` (empty, sparse, medium, dense, extreme).
+    """Batched environment of `num_envs` worlds of `scenario` (empty, sparse, medium, dense, extreme, arena).
 
-    Overrides name keys of conf/env, conf/scenario or conf/reward, e.g. `make_env("sparse", num_dynamic=3,
-    max_dynamic=15, terminate_on_collision=False)`. Call `reset()` before stepping.
+    `seed` is a whole number in [0, 2**32) (ValueError otherwise). Overrides name keys of conf/env,
+    conf/scenario or conf/reward, e.g. `make_env("sparse", num_dynamic=3, max_dynamic=15,
+    terminate_on_collision=False)`. Call `reset()` before stepping.
     """
     return FormationEnv(load_env_config(scenario, **overrides), num_envs=num_envs, seed=seed, device=device)

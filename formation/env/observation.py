@@ -33,16 +33,18 @@ class Sensing:
 
 
 @functools.lru_cache(maxsize=64)
-def _constants(n: int, e: int, k: int, bound: float, device: torch.device) -> tuple[torch.Tensor, ...]:
-    """Per-shape constants, built once: the self mask [N, E], slot numbers [k], the wall points' parts."""
+def _constants(n: int, e: int, k: int, bound: float, device: torch.device,
+               dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
+    """Per-shape constants, built once: the self mask [N, E], slot numbers [k], the wall points' parts (in
+    `dtype`, the positions' own: not torch's default dtype, which would turn float32 observations float64)."""
     # Built without in-place writes: under torch.compile this is traced, and inductor 2.13 miscompiles the
     # slice assignment fused with the distance mask.
     self_mask = torch.cat([torch.eye(n, dtype=torch.bool, device=device),
                            torch.zeros(n, e - n, dtype=torch.bool, device=device)], 1)
     slots = torch.arange(k, device=device)
     # Nearest point of the wall x = +-bound is (+-bound, y): relative (+-bound - x, 0); likewise for y.
-    wall_at = torch.tensor([[bound, 0.0], [-bound, 0.0], [0.0, bound], [0.0, -bound]], device=device)
-    wall_axis = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 1.0]], device=device)
+    wall_at = torch.tensor([[bound, 0.0], [-bound, 0.0], [0.0, bound], [0.0, -bound]], dtype=dtype, device=device)
+    wall_axis = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 1.0]], dtype=dtype, device=device)
     return self_mask, slots, wall_at, wall_axis
 
 
@@ -110,7 +112,8 @@ def observe(agent_pos: torch.Tensor, agent_vel: torch.Tensor, goal_pos: torch.Te
     K = sensing.max_entities
     E = kinds.shape[0]
     k = min(K, E)
-    self_mask, slots, wall_at, wall_axis = _constants(N, E, k, float(sensing.bound), agent_pos.device)
+    self_mask, slots, wall_at, wall_axis = _constants(N, E, k, float(sensing.bound), agent_pos.device,
+                                                      agent_pos.dtype)
 
     av, gp = agent_vel, goal_pos
     if own_noise is not None:

@@ -1,7 +1,10 @@
 """PettingZoo ParallelEnv view of one world, so the environment can be taken to other MARL libraries.
 
 Each agent observes a flat float32 vector [own (6), entities (4K, far to near, zero padded), count (1)] and
-acts with Discrete(40). The batched torch env underneath runs a single world without auto-reset.
+acts with Discrete(40). The batched torch env underneath runs a single world, and it does auto-reset
+(SAME_STEP): on the step that ends an episode it has already started the next one, so this view reports that
+step's info["final_obs"] as the agents' last observation and ends all agents; the next reset() starts that
+next episode (k + 1 of the seed) afresh through options["episode_ids"], or episode 0 of a new seed.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import torch
 from pettingzoo import ParallelEnv
 
 from formation.env.config import EnvConfig
+from formation.env.rng import check_seed
 from formation.env.world import CAUSES, ENTITY_DIM, OWN_DIM, FormationEnv
 
 
@@ -43,7 +47,7 @@ class FormationParallelEnv(ParallelEnv):
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         if seed is not None:
-            self._env.seed = int(seed)
+            self._env.seed = check_seed(seed)  # a whole number in [0, 2**32), as FormationEnv.reset takes
             self._episode = 0
         obs, _ = self._env.reset(options={"episode_ids": torch.tensor([self._episode])})
         self._episode += 1

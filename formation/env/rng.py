@@ -7,9 +7,19 @@ instead gives every world its own reproducible stream with batched tensor ops on
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 _M32 = 0xFFFFFFFF
+SEED_LIMIT = 1 << 32  # seeds enter the hash modulo 2**32: larger ones would replay smaller ones' episodes
+
+
+def check_seed(seed: object) -> int:
+    """`seed` as a Python int, or a one-line ValueError unless it is a whole number (an int or a numpy integer,
+    not a bool) in [0, 2**32): the range in which distinct seeds give distinct episodes."""
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < SEED_LIMIT:
+        raise ValueError(f"seed={seed!r}: must be a whole number in [0, 2**32)")
+    return int(seed)
 
 
 def _mix32(x: torch.Tensor) -> torch.Tensor:

@@ -31,6 +31,7 @@ from formation.env.geometry import (
     pairwise_distances,
 )
 from formation.env.observation import ENTITY_DIM, OWN_DIM, Sensing, observe
+from formation.env.rng import check_seed
 from formation.env.spawn import FAR, Episode, spawn
 
 # Episode outcome codes, in the order used by info["episode"]["cause"].
@@ -98,7 +99,7 @@ class FormationEnv(VectorEnv):
         self.num_agents = cfg.num_agents
         self.max_entities = cfg.max_entities
         self.device = torch.device(device)
-        self.seed = int(seed)
+        self.seed = check_seed(seed)
         B, N, M, dev = num_envs, cfg.num_agents, cfg.max_obstacles, self.device
         f32 = torch.float32
 
@@ -207,9 +208,12 @@ class FormationEnv(VectorEnv):
         """Start episodes 0..B-1 of `seed` (or `options["episode_ids"]`, a [B] tensor) in every world.
 
         Without a seed the current one is kept, so reset() replays the same episodes 0..B-1 (the evaluation
-        protocol); auto-resets go on to new ids, and `seed=` or `episode_ids` start others."""
+        protocol); auto-resets go on to new ids, and `seed=` or `episode_ids` start others. A seed must be a
+        whole number in [0, 2**32) (ValueError otherwise); it also seeds gymnasium's `env.np_random`, which
+        the episodes themselves never draw from (they are a pure function of seed and episode id)."""
         if seed is not None:
-            self.seed = int(seed)
+            self.seed = check_seed(seed)
+            super().reset(seed=self.seed)  # env.np_random, env.np_random_seed: gymnasium's seeding contract
         ids = (options or {}).get("episode_ids")
         if ids is None:
             ids = torch.arange(self.num_envs, device=self.device)
