@@ -14,6 +14,7 @@ import numpy as np
 import viser
 
 from dashboards.recording import Recording
+from formation.figures import formation_order  # the trajectory PNG draws the same polygon
 
 RGB = tuple[int, int, int]
 
@@ -52,13 +53,6 @@ AGENT_H, OBST_H = 0.14, 0.1
 
 def agent_color(i: int) -> RGB:
     return AGENT_COLORS[i % len(AGENT_COLORS)]
-
-
-def formation_order(offsets: np.ndarray) -> np.ndarray:
-    """Agent order around the formation (by angle of the offsets about their centroid)."""
-    off = np.asarray(offsets, dtype=np.float64).reshape(-1, 2)
-    c = off - off.mean(axis=0, keepdims=True)
-    return np.argsort(np.arctan2(c[:, 1], c[:, 0]), kind="stable")
 
 
 def polygon_segments(points: np.ndarray, order: np.ndarray, z: float) -> np.ndarray:

@@ -15,6 +15,14 @@ from matplotlib.patches import Circle, Polygon  # noqa: E402
 AGENT_COLORS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
 
 
+def formation_order(offsets: np.ndarray) -> np.ndarray:
+    """Agent order around the formation (by angle of the offsets about their centroid), so that the polygon
+    through them does not cross itself whatever the agents' indices (the viewer's polygon too)."""
+    off = np.asarray(offsets, dtype=np.float64).reshape(-1, 2)
+    c = off - off.mean(axis=0, keepdims=True)
+    return np.argsort(np.arctan2(c[:, 1], c[:, 0]), kind="stable")
+
+
 def trajectory_figure(rec: dict[str, Any], cfg: Any, path: Path, title: str = "", keyframes: int = 5) -> Path:
     """Agent paths, formation keyframes (polygons labelled with time), obstacle tracks and goal slots."""
     ap, op, static = rec["agent_pos"], rec["obstacle_pos"], rec["obstacle_static"]
@@ -36,8 +44,9 @@ def trajectory_figure(rec: dict[str, Any], cfg: Any, path: Path, title: str = ""
                             fill=False, color=c, lw=1.2))
         ax.plot(*rec["goals"][i], marker="x", color=c)
     dt = cfg.dt
+    order = formation_order(rec.get("offsets", rec["goals"]))  # goal slots: the same shape about the goal
     for t in np.linspace(0, T - 1, keyframes).round().astype(int):
-        ax.add_patch(Polygon(ap[t], closed=True, fill=False, color="k", lw=0.8, alpha=0.7))
+        ax.add_patch(Polygon(ap[t, order], closed=True, fill=False, color="k", lw=0.8, alpha=0.7))
         for i in range(N):
             ax.add_patch(Circle(ap[t, i], cfg.agent_radius, color=AGENT_COLORS[i % len(AGENT_COLORS)], alpha=0.25))
         ax.annotate(f"{t * dt:.1f} s", ap[t].mean(0), fontsize=7, ha="center", va="center")

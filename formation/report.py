@@ -15,8 +15,12 @@ subfolder per run), but any folder works: results.json files are found recursive
 sees the same episode k of a seed): the episodes only A solved, only B solved, and the exact McNemar test
 on them (a two-sided binomial test of the discordant pairs), which is far more sensitive than comparing two
 intervals; a section of results.md and ``paired.csv``.
-A cell is one (scenario, method, evaluation seed); where a folder holds several seeds, the tables get a seed
-column and ``--paired`` adds a pooled row per scenario (the discordant episodes of every seed together).
+A cell is one (scenario, method, evaluation seed, episode-changing overrides); where a folder holds several seeds,
+the tables get a seed column and ``--paired`` adds a pooled row per scenario (the discordant episodes of every seed
+together, per set of overrides). Runs whose command-line overrides change the episodes (:func:`episode_overrides`,
+e.g. a sweep over ``env.num_agents=3,4,5``) are cells of their own, their rows named by those overrides
+("ORCA-F (env.num_agents=4)"; results.csv: the ``episode_overrides`` column), and only cells without them are
+compared to the paper.
 Two results for the same cell: the newest results.json (modification time) is kept and
 the others are named in a note. Bad input (no results.json, an unreadable or incomplete one) is one line
 on stderr naming the file, and exit code 2.
@@ -62,9 +66,9 @@ REQUIRED = ("method", "scenario", "episodes", "seed", *RATE_KEYS, "success_ci95"
 OPTIONAL_NUMBERS = ("out_of_bounds_rate", "distance_error_m", "path_length_m", "min_separation_m",
                     "wall_time_s")
 
-CSV_COLUMNS = ("scenario", "method", "episodes", "seed", "success_rate", "success_ci_low", "success_ci_high",
-               "mean_time_s", "formation_error", "collision_rate", "timeout_rate", "out_of_bounds_rate",
-               "distance_error_m", "path_length_m", "min_separation_m", "source")
+CSV_COLUMNS = ("scenario", "method", "episode_overrides", "episodes", "seed", "success_rate", "success_ci_low",
+               "success_ci_high", "mean_time_s", "formation_error", "collision_rate", "timeout_rate",
+               "out_of_bounds_rate", "distance_error_m", "path_length_m", "min_separation_m", "source")
 
 
 # env settings that change what the agents sense or how their commands run, not the episodes a seed draws; any
@@ -100,10 +104,11 @@ class ReportError(Exception):
 
 @dataclass
 class Report:
-    table: pd.DataFrame  # one row per (scenario, method, seed), in paper order; columns CSV_COLUMNS (+ paper_*)
+    table: pd.DataFrame  # one row per cell (scenario, method, seed, episode overrides), in paper order; columns
+    #                      CSV_COLUMNS (+ paper_*)
     notes: list[str] = field(default_factory=list)
     paths: dict[str, Path] = field(default_factory=dict)
-    paired: pd.DataFrame | None = None  # --paired A,B: a row per scenario and seed, + pooled (see :func:`paired`)
+    paired: pd.DataFrame | None = None  # --paired A,B: a row per scenario, overrides and seed, + pooled (see paired)
 
 
 # ----------------------------------------------------------------------------------------------- reading
@@ -183,28 +188,28 @@ def _rank(name: str, order: Sequence[str]) -> tuple[int, str]:
 
 
 def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
-    """All results below folder, one row per (scenario, method, seed) cell in paper order, and notes."""
-    cells: dict[tuple[str, str, int], list[tuple[int, Path, dict[str, Any]]]] = {}
+    """All results below folder, one row per (scenario, method, seed, episode overrides) cell in paper order
+    (column ``episode_overrides``: :func:`episode_overrides` joined by spaces, "" for none), and notes."""
+    cells: dict[tuple[str, str, int, str], list[tuple[int, Path, dict[str, Any]]]] = {}
     for path in find_results(folder):
         rec = load_result(path)
-        key = (rec["scenario"], rec["method"], rec["seed"])
+        key = (rec["scenario"], rec["method"], rec["seed"], " ".join(episode_overrides(rec)))
         cells.setdefault(key, []).append((path.stat().st_mtime_ns, path, rec))
     notes: list[str] = []
     rows = []
-    for (scenario, method, seed), found in cells.items():
+    for (scenario, method, seed, own), found in cells.items():
         found.sort(key=lambda t: (t[0], str(t[1])))
         _, path, rec = found[-1]
         if len(found) > 1:
             older = ", ".join(str(p.relative_to(folder)) for _, p, _ in found[:-1])
-            notes.append(f"duplicate cell ({method}, {scenario}, seed {seed}): kept the newest "
-                         f"{path.relative_to(folder)}, ignored {older}")
-        own = episode_overrides(rec)
+            notes.append(f"duplicate cell ({method}, {scenario}, seed {seed}{', ' + own if own else ''}): kept the "
+                         f"newest {path.relative_to(folder)}, ignored {older}")
         if own:
-            notes.append(f"{method} ({scenario}, seed {seed}) ran with {' '.join(own)}: not {scenario}'s own "
-                         "episodes")
+            notes.append(f"{method} ({scenario}, seed {seed}) ran with {own}: not {scenario}'s own episodes")
         lo, hi = rec["success_ci95"]
         rows.append({
-            "scenario": scenario, "method": method, "episodes": rec["episodes"], "seed": rec["seed"],
+            "scenario": scenario, "method": method, "episode_overrides": own, "episodes": rec["episodes"],
+            "seed": rec["seed"],
             "success_rate": rec["success_rate"], "success_ci_low": lo, "success_ci_high": hi,
             "mean_time_s": math.nan if rec["mean_time_s"] is None else rec["mean_time_s"],
             "formation_error": rec["formation_error"], "collision_rate": rec["collision_rate"],
@@ -213,7 +218,8 @@ def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
                ("out_of_bounds_rate", "distance_error_m", "path_length_m", "min_separation_m")},
             "source": str(path.relative_to(folder)),
         })
-    rows.sort(key=lambda r: (_rank(r["scenario"], SCENARIO_ORDER), _rank(r["method"], METHOD_ORDER), r["seed"]))
+    rows.sort(key=lambda r: (_rank(r["scenario"], SCENARIO_ORDER), _rank(r["method"], METHOD_ORDER),
+                             r["episode_overrides"], r["seed"]))
     table = pd.DataFrame(rows, columns=list(CSV_COLUMNS))
     protocols = sorted({(int(r["episodes"]), int(r["seed"])) for r in rows})
     if len({e for e, _ in protocols}) > 1:  # several seeds of one length are a protocol, not a mismatch
@@ -223,9 +229,11 @@ def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
 
 
 def add_paper(table: pd.DataFrame) -> pd.DataFrame:
-    """SPEC 10 beside ours: columns paper_success_rate, paper_mean_time_s, paper_in_ci (NaN/None: absent)."""
+    """SPEC 10 beside ours: columns paper_success_rate, paper_mean_time_s, paper_in_ci (NaN/None: absent, and for
+    a cell whose overrides drew other episodes than its scenario's)."""
     out = table.copy()
-    paper = [PAPER.get((s, m)) for s, m in zip(out["scenario"], out["method"], strict=True)]
+    paper = [None if own else PAPER.get((s, m))
+             for s, m, own in zip(out["scenario"], out["method"], out["episode_overrides"], strict=True)]
     out["paper_success_rate"] = [math.nan if p is None else p[0] for p in paper]
     out["paper_mean_time_s"] = [math.nan if p is None or p[1] is None else p[1] for p in paper]
     out["paper_in_ci"] = [None if p is None else bool(lo - 1e-12 <= p[0] <= hi + 1e-12) for p, lo, hi in
@@ -242,8 +250,10 @@ def _sec(x: float) -> str:
     return "-" if x is None or math.isnan(x) else f"{x:.1f}"
 
 
-def _label(method: str) -> str:
-    return METHOD_LABELS.get(method, method)
+def _label(method: str, own: str = "") -> str:
+    """A method's name in the tables and the chart, with the overrides that drew its cell's episodes if any."""
+    name = METHOD_LABELS.get(method, method)
+    return f"{name} ({own})" if own else name
 
 
 def _md(df: pd.DataFrame, names: int = 2) -> str:
@@ -263,7 +273,7 @@ def main_table(table: pd.DataFrame) -> str:
     several = _several_seeds(table)
     main = pd.DataFrame({
         "scenario": table["scenario"],
-        "method": [_label(m) for m in table["method"]],
+        "method": [_label(m, o) for m, o in zip(table["method"], table["episode_overrides"], strict=True)],
         **({"seed": table["seed"].astype(str)} if several else {}),
         "episodes": table["episodes"],
         "success [95 % CI]": [f"{_pct(p)} [{100 * lo:.1f}, {100 * hi:.1f}]" for p, lo, hi in
@@ -331,65 +341,66 @@ def _episodes(folder: Path, source: str) -> pd.Series:
     return success
 
 
-def _paired_row(scenario: str, seed: int | str, a: str, b: str, sa: pd.Series, sb: pd.Series) -> dict[str, Any]:
+def _paired_row(scenario: str, seed: int | str, own: str, a: str, b: str, sa: pd.Series, sb: pd.Series
+                ) -> dict[str, Any]:
     from scipy.stats import binomtest
 
     only_a, only_b = int((sa & ~sb).sum()), int((~sa & sb).sum())
     n = len(sa)
-    return {"scenario": scenario, "seed": seed, "episodes": n, "a": a, "b": b,
+    return {"scenario": scenario, "seed": seed, "episode_overrides": own, "episodes": n, "a": a, "b": b,
             "a_success": int(sa.sum()), "b_success": int(sb.sum()), "only_a": only_a, "only_b": only_b,
             "difference": (only_a - only_b) / n,
             "p_value": binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0}
 
 
+def _cell(seed: int, own: str) -> str:
+    return f"seed {seed}" + (f" ({own})" if own else "")
+
+
 def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFrame, list[str]]:
-    """Per scenario and seed where both ``a`` and ``b`` have a cell on the same episodes: the paired success
-    counts and the exact McNemar p-value (a two-sided binomial test of the episodes only one of the two
-    solved); where a scenario has several such seeds, a row ``seed = "pooled"`` tests them together."""
+    """Per scenario, episode overrides and seed where both ``a`` and ``b`` have a cell on the same episodes: the
+    paired success counts and the exact McNemar p-value (a two-sided binomial test of the episodes only one of the
+    two solved); where a scenario has several such seeds (with the same overrides), a row ``seed = "pooled"`` tests
+    them together."""
     for m in (a, b):
         if m not in set(table["method"]):
             raise ReportError(f"--paired {a},{b}: no cell of method {m!r} below {folder}")
     rows, notes = [], []
     for scenario in table["scenario"].drop_duplicates():
         here = table[table["scenario"] == scenario]
-        cells_a = here[here["method"] == a].set_index("seed")
-        cells_b = here[here["method"] == b].set_index("seed")
-        if cells_a.empty or cells_b.empty:
+        cells_a, cells_b = ({(int(r["seed"]), r["episode_overrides"]): r
+                             for _, r in here[here["method"] == m].iterrows()} for m in (a, b))
+        if not cells_a or not cells_b:
             continue
-        seeds = [x for x in cells_a.index if x in cells_b.index]
-        if not seeds:
-            notes.append(f"paired {a},{b} in {scenario}: not the same episodes (seeds "
-                         f"{', '.join(map(str, cells_a.index))} against {', '.join(map(str, cells_b.index))}), skipped")
+        keys = [k for k in cells_a if k in cells_b]  # the same seed and the same episode-changing overrides
+        if not keys:
+            notes.append(f"paired {a},{b} in {scenario}: not the same episodes ({', '.join(_cell(*k) for k in cells_a)}"
+                         f" against {', '.join(_cell(*k) for k in cells_b)}), skipped")
             continue
-        alone = [f"{m} seed {x}" for m, cells in ((a, cells_a), (b, cells_b)) for x in cells.index if x not in seeds]
+        alone = [f"{m} {_cell(*k)}" for m, cells in ((a, cells_a), (b, cells_b)) for k in cells if k not in keys]
         if alone:
             notes.append(f"paired {a},{b} in {scenario}: no partner for {', '.join(alone)}, skipped")
-        pool_a, pool_b = [], []
-        for seed in seeds:
-            ca, cb = cells_a.loc[seed], cells_b.loc[seed]
-            if ca["episodes"] != cb["episodes"]:
-                notes.append(f"paired {a},{b} in {scenario}: not the same episodes (seed {seed}: {ca['episodes']} "
-                             f"against {cb['episodes']}), skipped")
-                continue
-            wa, wb = (episode_overrides(load_result(folder / c["source"])) for c in (ca, cb))
-            if wa != wb:
-                notes.append(f"paired {a},{b} in {scenario}: not the same episodes (seed {seed}: "
-                             f"{' '.join(wa) or 'no world override'} against {' '.join(wb) or 'no world override'})"
-                             ", skipped")
-                continue
-            sa, sb = _episodes(folder, ca["source"]), _episodes(folder, cb["source"])
-            if not sa.index.equals(sb.index) or len(sa) != int(ca["episodes"]):
-                short = [f"{folder / Path(c['source']).parent / 'episodes.csv'} has {len(e)}"
-                         for c, e in ((ca, sa), (cb, sb)) if len(e) != int(ca["episodes"])]
-                notes.append(f"paired {a},{b} in {scenario}: the episodes.csv files do not hold the same "
-                             f"{int(ca['episodes'])} episodes (seed {seed}"
-                             + (f"; {', '.join(short)}" if short else "") + "), skipped")
-                continue
-            rows.append(_paired_row(scenario, int(seed), a, b, sa, sb))
-            pool_a.append(sa.reset_index(drop=True))
-            pool_b.append(sb.reset_index(drop=True))
-        if len(pool_a) > 1:
-            rows.append(_paired_row(scenario, "pooled", a, b, pd.concat(pool_a), pd.concat(pool_b)))
+        for own in dict.fromkeys(o for _, o in keys):
+            pool_a, pool_b = [], []
+            for seed in (x for x, o in keys if o == own):
+                ca, cb = cells_a[seed, own], cells_b[seed, own]
+                if ca["episodes"] != cb["episodes"]:
+                    notes.append(f"paired {a},{b} in {scenario}: not the same episodes ({_cell(seed, own)}: "
+                                 f"{ca['episodes']} against {cb['episodes']}), skipped")
+                    continue
+                sa, sb = _episodes(folder, ca["source"]), _episodes(folder, cb["source"])
+                if not sa.index.equals(sb.index) or len(sa) != int(ca["episodes"]):
+                    short = [f"{folder / Path(c['source']).parent / 'episodes.csv'} has {len(e)}"
+                             for c, e in ((ca, sa), (cb, sb)) if len(e) != int(ca["episodes"])]
+                    notes.append(f"paired {a},{b} in {scenario}: the episodes.csv files do not hold the same "
+                                 f"{int(ca['episodes'])} episodes ({_cell(seed, own)}"
+                                 + (f"; {', '.join(short)}" if short else "") + "), skipped")
+                    continue
+                rows.append(_paired_row(scenario, seed, own, a, b, sa, sb))
+                pool_a.append(sa.reset_index(drop=True))
+                pool_b.append(sb.reset_index(drop=True))
+            if len(pool_a) > 1:
+                rows.append(_paired_row(scenario, "pooled", own, a, b, pd.concat(pool_a), pd.concat(pool_b)))
     if not rows:
         why = f": {'; '.join(notes)}" if notes else ""  # what kept each scenario out (a truncated file, ...)
         raise ReportError(f"--paired {a},{b}: no scenario where both ran the same episodes below {folder}{why}")
@@ -399,7 +410,9 @@ def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFr
 def paired_markdown(pairs: pd.DataFrame) -> str:
     a, b = pairs["a"].iloc[0], pairs["b"].iloc[0]
     t = pd.DataFrame({
-        "scenario": pairs["scenario"], "seed": pairs["seed"].astype(str), "episodes": pairs["episodes"],
+        "scenario": [f"{x} ({o})" if o else x for x, o in zip(pairs["scenario"], pairs["episode_overrides"],
+                                                                 strict=True)],
+        "seed": pairs["seed"].astype(str), "episodes": pairs["episodes"],
         f"{_label(a)} success": [f"{k} ({_pct(k / n)})" for k, n in zip(pairs["a_success"], pairs["episodes"],
                                                                         strict=True)],
         f"{_label(b)} success": [f"{k} ({_pct(k / n)})" for k, n in zip(pairs["b_success"], pairs["episodes"],
@@ -422,17 +435,19 @@ def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -
     import matplotlib.pyplot as plt
 
     scenarios = list(dict.fromkeys(table["scenario"]))
-    several = _several_seeds(table)  # then one bar per (method, seed)
-    table = table.assign(series=[f"{_label(m)} (seed {s})" if several else m
-                                 for m, s in zip(table["method"], table["seed"], strict=True)])
-    methods = list(dict.fromkeys(table["series"]))
-    if not several:
-        methods.sort(key=lambda m: _rank(m, METHOD_ORDER))
-    base = dict(zip(table["series"], table["method"], strict=True))  # the method itself, for SPEC 10's ticks
+    several = _several_seeds(table)  # then one bar per (method, episode overrides, seed)
+
+    def series(r: Any) -> str:  # a bar's name: the method, its cell's episode overrides and (several) seed
+        return _label(r.method, ", ".join(x for x in (r.episode_overrides, f"seed {r.seed}" if several else "") if x))
+
+    rows = sorted(table.itertuples(index=False), key=lambda r: (_rank(r.method, METHOD_ORDER), r.episode_overrides,
+                                                                  r.seed))
+    methods = list(dict.fromkeys(series(r) for r in rows))
     width = 0.8 / len(methods)
-    fig, ax = plt.subplots(figsize=(max(4.5, 1.1 * len(scenarios) * max(1, len(methods)) ** 0.5 + 2), 4),
+    legend = max(2.0, 0.07 * max(map(len, methods)))  # inches right of the axes for the longest name
+    fig, ax = plt.subplots(figsize=(max(4.5, 1.1 * len(scenarios) * max(1, len(methods)) ** 0.5 + legend), 4),
                            dpi=120)
-    cells = {(r.scenario, r.series): r for r in table.itertuples(index=False)}
+    cells = {(r.scenario, series(r)): r for r in rows}
     paper_x: list[float] = []
     paper_y: list[float] = []
     for j, method in enumerate(methods):
@@ -446,13 +461,13 @@ def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -
             ys.append(100 * r.success_rate)
             lo.append(100 * (r.success_rate - r.success_ci_low))
             hi.append(100 * (r.success_ci_high - r.success_rate))
-            if compare_to_paper and (scenario, base[method]) in PAPER:
+            if compare_to_paper and not r.episode_overrides and (scenario, r.method) in PAPER:
                 paper_x.append(x)
-                paper_y.append(100 * PAPER[(scenario, base[method])][0])
+                paper_y.append(100 * PAPER[(scenario, r.method)][0])
         # tab10 repeats after ten methods (the full table has eleven); tab20 keeps every bar its own colour
         # (its dark shades first, then the light ones, so neighbours differ)
         color = f"C{j}" if len(methods) <= 10 else plt.get_cmap("tab20")((2 * j) % 20 + (2 * j // 20) % 2)
-        ax.bar(xs, ys, width * 0.92, yerr=[lo, hi], capsize=3, label=_label(method), color=color,
+        ax.bar(xs, ys, width * 0.92, yerr=[lo, hi], capsize=3, label=method, color=color,
                error_kw={"lw": 1})
     if paper_x:
         ax.plot(paper_x, paper_y, ls="none", marker="_", ms=14, mew=2, color="k", label="paper (SPEC 10)")

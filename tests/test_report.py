@@ -290,6 +290,66 @@ def test_chart_keeps_the_paper_ticks_with_several_seeds(tmp_path: Path, monkeypa
     assert ticks == [[97.0, 97.0]]  # SPEC 10's dense 97 % beside each seed's bar
 
 
+def test_a_sweep_over_the_world_gives_a_cell_per_setting(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """`run.py -m method=orca_f scenario=sparse env.num_agents=3,4,5`: three results.json with the same method,
+    scenario and seed but other worlds are three cells (they were one, two only named in a note), each row named by
+    its overrides; a second run of one setting is still a duplicate; the paper compares only the run without
+    overrides (a results.json without "overrides", as older versions wrote); --paired pairs like worlds only."""
+    import matplotlib.axes
+
+    bars, ticks = [], []
+    real_bar, real_plot = matplotlib.axes.Axes.bar, matplotlib.axes.Axes.plot
+    monkeypatch.setattr(matplotlib.axes.Axes, "bar", lambda self, *a, **k: bars.append(k["label"]) or
+                        real_bar(self, *a, **k))
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", lambda self, x, y, *a, **k: ticks.append(list(y)) or
+                        real_plot(self, x, y, *a, **k))
+    flags = [True] * 6 + [False] * 4
+    _episodes_csv(put(tmp_path / "old", "orca_f", "sparse", 9, n=10), [True] * 9 + [False])  # no "overrides"
+    for i, n in enumerate((3, 4, 5)):  # sensing overrides keep the episodes, so they name no cell
+        _episodes_csv(put(tmp_path / "sweep" / f"{i}_orca_f_sparse", "orca_f", "sparse", 6, n=10,
+                          overrides=["method=orca_f", "scenario=sparse", f"env.num_agents={n}",
+                                     "env.sensing_radius=8"]), flags)
+    older = put(tmp_path / "again", "orca_f", "sparse", 1, n=10, overrides=["env.num_agents=4"])
+    os.utime(older, (1_000_000, 1_000_000))
+    for n, seed in ((3, 0), (4, 0), (3, 1000)):
+        _episodes_csv(put(tmp_path / f"ours_{n}_{seed}", "ours", "sparse", 10, n=10, seed=seed,
+                          overrides=[f"env.num_agents={n}"]), [True] * 10)
+    _episodes_csv(put(tmp_path / "orca_f_3_1000", "orca_f", "sparse", 6, n=10, seed=1000,
+                      overrides=["env.num_agents=3"]), flags)
+    assert main([str(tmp_path), "--compare-to-paper", "--paired", "ours,orca_f"]) == 0
+    err = capsys.readouterr().err
+    t = pd.read_csv(tmp_path / "results.csv").fillna({"episode_overrides": ""})
+    assert list(zip(t["method"], t["episode_overrides"], t["seed"], strict=True)) == [
+        ("ours", "env.num_agents=3", 0), ("ours", "env.num_agents=3", 1000), ("ours", "env.num_agents=4", 0),
+        ("orca_f", "", 0), ("orca_f", "env.num_agents=3", 0), ("orca_f", "env.num_agents=3", 1000),
+        ("orca_f", "env.num_agents=4", 0), ("orca_f", "env.num_agents=5", 0)]
+    orca = t[t["method"] == "orca_f"].set_index(["episode_overrides", "seed"])
+    assert orca.loc[("env.num_agents=4", 0), "source"] == "sweep/1_orca_f_sparse/results.json"
+    assert orca.loc[("env.num_agents=5", 0), "success_rate"] == 0.6 and orca.loc[("", 0), "success_rate"] == 0.9
+    assert ("duplicate cell (orca_f, sparse, seed 0, env.num_agents=4): kept the newest "
+            "sweep/1_orca_f_sparse/results.json, ignored again/results.json") in err
+    assert err.count("duplicate cell") == 1
+    # the paper's 92 % beside the run without overrides only: in the CSV, results.md and the chart
+    assert orca.loc[("", 0), "paper_success_rate"] == 0.92
+    assert t[t["episode_overrides"] != ""]["paper_success_rate"].isna().all()
+    md = (tmp_path / "results.md").read_text()
+    main_md, paper_md = md.split("## Beside the paper")
+    assert "| sparse     | ORCA-F (env.num_agents=5)      | 0      |" in main_md
+    assert "| sparse     | ORCA-F                         | 0      |" in main_md
+    assert "num_agents" not in paper_md.split("## Notes")[0]
+    assert ticks == [[92.0]]
+    assert bars[:2] == ["ours (LSTM) (env.num_agents=3, seed 0)", "ours (LSTM) (env.num_agents=3, seed 1000)"]
+    assert "ORCA-F (seed 0)" in bars and "ORCA-F (env.num_agents=5, seed 0)" in bars and len(bars) == 8
+    # paired: like worlds with like, pooled per world; the orca_f cells without an ours partner are named
+    pairs = pd.read_csv(tmp_path / "paired.csv").fillna({"episode_overrides": ""})
+    assert list(zip(pairs["episode_overrides"], pairs["seed"].astype(str), pairs["only_a"], strict=True)) == [
+        ("env.num_agents=3", "0", 4), ("env.num_agents=3", "1000", 4), ("env.num_agents=3", "pooled", 8),
+        ("env.num_agents=4", "0", 4)]
+    assert "no partner for orca_f seed 0, orca_f seed 0 (env.num_agents=5), skipped" in err
+    assert "| sparse (env.num_agents=3) | pooled |" in md.split("## Paired")[1]
+
+
 @pytest.mark.parametrize(("arg", "expected"), [
     ("ours", "name two different methods"),
     ("ours,ours", "name two different methods"),
@@ -408,3 +468,38 @@ def test_bad_eval_label_is_one_line(label: str) -> None:
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0
     assert "eval.label=" in proc.stdout + proc.stderr and "Traceback" not in proc.stdout + proc.stderr
+
+
+def test_trajectory_polygon_goes_around_the_formation(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """env.formation.shape=offsets with [[1.5, 0], [-1.5, 0], [0, 1.5], [0, -1.5]]: the keyframe polygon joins the
+    agents by angle about the centroid (3, 0, 2, 1), as the viewer does, not in index order (a crossed bow tie)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    import formation.figures as figures
+
+    drawn = []
+
+    class Recorded(figures.Polygon):
+        def __init__(self, xy, *a, **k) -> None:
+            drawn.append(np.asarray(xy))
+            super().__init__(xy, *a, **k)
+
+    monkeypatch.setattr(figures, "Polygon", Recorded)
+    offsets = np.array([[1.5, 0.0], [-1.5, 0.0], [0.0, 1.5], [0.0, -1.5]], dtype=np.float32)
+    ap = np.stack([offsets + [t - 2.0, 0.5 * t] for t in range(5)]).astype(np.float32)
+    rec = {"agent_pos": ap, "obstacle_pos": np.zeros((5, 0, 2)), "obstacle_static": np.zeros(0, bool),
+           "goals": offsets + [6.0, 2.0], "offsets": offsets}
+    cfg = SimpleNamespace(bound=8.0, field_half=9.0, obstacle_radius=0.3, agent_radius=0.2, dt=0.1)
+    figures.trajectory_figure(rec, cfg, tmp_path / "trajectory.png", keyframes=3)
+    assert len(drawn) == 3 and (tmp_path / "trajectory.png").is_file()
+    for xy in drawn:
+        c = xy - xy.mean(axis=0)
+        assert (np.diff(np.unwrap(np.arctan2(c[:, 1], c[:, 0]))) > 0).all()  # once around, no crossing
+    np.testing.assert_array_equal(drawn[0], ap[0, [3, 0, 2, 1]])
+    np.testing.assert_array_equal(figures.formation_order(offsets), [3, 0, 2, 1])
+    # without offsets (an older record) the goal slots give the same order
+    drawn.clear()
+    figures.trajectory_figure({k: v for k, v in rec.items() if k != "offsets"}, cfg, tmp_path / "t2.png", keyframes=1)
+    np.testing.assert_array_equal(drawn[0], ap[0, [3, 0, 2, 1]])
