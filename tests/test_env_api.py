@@ -213,3 +213,23 @@ def test_contracts_say_final_obs_is_not_gymnasium_format_and_present_only_when_d
     section = text.split("## Environment", 1)[1].split("\n## ", 1)[0]
     assert "NOT gymnasium" in section and "final_info" in section
     assert '"episode" in info' in section
+
+
+def test_a_stopped_agents_heading_keeps_the_sign_of_its_commands_zeros() -> None:
+    """docs/CONTRACTS.md: heading is atan2 of the velocity, so a stop action (speed 0) leaves 0 for directions
+    0-2 and 7 and +-pi for 3-6 (signed zeros); the shipped policies were trained with it, so it is pinned."""
+    import math
+
+    import torch
+
+    from formation import make_env
+
+    env = make_env("empty", num_envs=1)
+    obs, _ = env.reset(seed=0)
+    assert torch.equal(obs["own"][0, :, 3], torch.zeros(3))  # still at the start: 0
+    for direction in range(8):
+        obs, *_ = env.step(torch.full((1, 3), direction))  # speed level 0, this direction
+        heading = obs["own"][0, :, 3]
+        assert torch.equal(obs["own"][0, :, 2], torch.zeros(3))  # still
+        expected = math.pi if direction in (3, 4, 5, 6) else 0.0
+        assert torch.allclose(heading.abs(), torch.full((3,), expected)), (direction, heading)
