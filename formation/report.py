@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -187,6 +188,12 @@ def _rank(name: str, order: Sequence[str]) -> tuple[int, str]:
     return (order.index(name), "") if name in order else (len(order), name)
 
 
+def _natural(text: str) -> list[tuple[int, float, str]]:
+    """Sort key that orders the numbers in ``text`` by value (env.num_agents=3 before =10)."""
+    return [(0, float(part), "") if i % 2 else (1, 0.0, part)
+            for i, part in enumerate(re.split(r"(\d+(?:\.\d+)?)", text))]
+
+
 def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
     """All results below folder, one row per (scenario, method, seed, episode overrides) cell in paper order
     (column ``episode_overrides``: :func:`episode_overrides` joined by spaces, "" for none), and notes."""
@@ -197,6 +204,7 @@ def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
         cells.setdefault(key, []).append((path.stat().st_mtime_ns, path, rec))
     notes: list[str] = []
     rows = []
+    other_worlds: dict[str, list[str]] = {}  # overrides -> the cells that ran with them
     for (scenario, method, seed, own), found in cells.items():
         found.sort(key=lambda t: (t[0], str(t[1])))
         _, path, rec = found[-1]
@@ -205,7 +213,7 @@ def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
             notes.append(f"duplicate cell ({method}, {scenario}, seed {seed}{', ' + own if own else ''}): kept the "
                          f"newest {path.relative_to(folder)}, ignored {older}")
         if own:
-            notes.append(f"{method} ({scenario}, seed {seed}) ran with {own}: not {scenario}'s own episodes")
+            other_worlds.setdefault(own, []).append(f"{method} ({scenario}, seed {seed})")
         lo, hi = rec["success_ci95"]
         rows.append({
             "scenario": scenario, "method": method, "episode_overrides": own, "episodes": rec["episodes"],
@@ -218,8 +226,11 @@ def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
                ("out_of_bounds_rate", "distance_error_m", "path_length_m", "min_separation_m")},
             "source": str(path.relative_to(folder)),
         })
+    for own, where in sorted(other_worlds.items(), key=lambda t: _natural(t[0])):
+        whose = "their scenarios'" if len(where) > 1 else "its scenario's"
+        notes.append(f"{', '.join(where)} ran with {own}: not {whose} own episodes (rows named by it)")
     rows.sort(key=lambda r: (_rank(r["scenario"], SCENARIO_ORDER), _rank(r["method"], METHOD_ORDER),
-                             r["episode_overrides"], r["seed"]))
+                             _natural(r["episode_overrides"]), r["seed"]))
     table = pd.DataFrame(rows, columns=list(CSV_COLUMNS))
     protocols = sorted({(int(r["episodes"]), int(r["seed"])) for r in rows})
     if len({e for e, _ in protocols}) > 1:  # several seeds of one length are a protocol, not a mismatch

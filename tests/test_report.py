@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 
 from formation.evaluate import wilson_interval
-from formation.report import PAPER, main, report
+from formation.report import PAPER, collect, main, report
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -229,8 +229,8 @@ def test_runs_whose_overrides_change_the_episodes_are_noted_and_not_paired(tmp_p
         report(tmp_path, pair=("straight_b", "straight"))
     rep = report(tmp_path, pair=("straight_c", "straight"))
     assert rep.paired is not None and int(rep.paired["only_a"].iloc[0]) == 2
-    assert any("straight_b (dense, seed 0) ran with scenario.num_dynamic=0 scenario.num_static=0" in n
-               for n in rep.notes)
+    assert any("straight_b (dense, seed 0) ran with scenario.num_dynamic=0 scenario.num_static=0: not its "
+               "scenario's own episodes" in n for n in rep.notes)
     assert not any("straight_c" in n for n in rep.notes)
     put(tmp_path / "a", "straight", "dense", 10, n=20, overrides="scenario=dense")
     assert main([str(tmp_path)]) == 2 and "overrides" in capsys.readouterr().err
@@ -503,3 +503,16 @@ def test_trajectory_polygon_goes_around_the_formation(tmp_path: Path, monkeypatc
     drawn.clear()
     figures.trajectory_figure({k: v for k, v in rec.items() if k != "offsets"}, cfg, tmp_path / "t2.png", keyframes=1)
     np.testing.assert_array_equal(drawn[0], ap[0, [3, 0, 2, 1]])
+
+
+def test_overrides_sort_by_their_numbers_and_are_noted_once_per_world(tmp_path: Path) -> None:
+    """env.num_agents=10 comes after =3 (as text it came first), and one note per world names all its cells."""
+    for n in (10, 3):
+        for method in ("orca_f", "apf_f"):
+            put(tmp_path / f"{method}_{n}", method, "sparse", 5, n=10, overrides=[f"env.num_agents={n}"])
+    table, notes = collect(tmp_path)
+    assert list(table[table["method"] == "orca_f"]["episode_overrides"]) == ["env.num_agents=3", "env.num_agents=10"]
+    worlds = [n for n in notes if "ran with" in n]
+    assert len(worlds) == 2 and "ran with env.num_agents=3: not their scenarios' own episodes" in worlds[0]
+    assert "orca_f (sparse, seed 0)" in worlds[0] and "apf_f (sparse, seed 0)" in worlds[0]
+    assert "ran with env.num_agents=10" in worlds[1]
