@@ -49,7 +49,9 @@ def _run(cfg: DictConfig) -> None:
                           figure=bool(cfg.eval.figure), checkpoint=getattr(policy, "checkpoint", None),
                           extra={"base_method": str(cfg.method.name), "overrides": command_line_overrides(),
                                  "max_entities": env_cfg.max_entities,  # the K nearest entities it saw
-                                 "num_agents": env_cfg.num_agents})
+                                 "num_agents": env_cfg.num_agents,
+                                 **({"checkpoint_made_by": policy.made_by} if getattr(policy, "made_by", None)
+                                    else {})})
         lo, hi = s["success_ci95"]
         t = "-" if s["mean_time_s"] is None else f"{s['mean_time_s']:.1f} s"
         print(f"{s['method']} on {s['scenario']} ({s['episodes']} episodes, seed {s['seed']}): "

@@ -125,6 +125,8 @@ def test_an_explicit_env_max_entities_is_honoured_for_a_learned_method(tmp_path:
         said[name] = proc.stderr
         seen[name] = json.loads((tmp_path / name / "results.json").read_text())["max_entities"]
     assert seen == {"asked": 4, "default": 8}
+    made_by = json.loads((tmp_path / "default" / "results.json").read_text())["checkpoint_made_by"]
+    assert made_by == torch.load(SHIPPED, weights_only=True)["command"]  # the weights' provenance travels along
     assert "note: env.max_entities=4: ours was trained on the 8 nearest entities and sees 4 here" in said["asked"]
     assert "note:" not in said["default"]
     # every job of a -m sweep says it (one process runs them all; the second job said nothing)

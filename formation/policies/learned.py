@@ -214,6 +214,10 @@ def load_learned_policy(
     )
     policy.max_entities = int(spec["max_entities"])  # evaluation gives the policy the K it was trained with
     policy.trained_agents = int(spec.get("num_agents", 3))  # the N of its training worlds (its critic's)
+    # the command that made these weights (a distillation's own, not its teacher's), for results.json: a run's
+    # reward or env overrides live in that command, not in the evaluation's
+    made_by = (ckpt.get("distill") or {}).get("command") or ckpt.get("command")
+    policy.made_by = None if made_by is None else str(made_by)
     try:  # provenance for results.json and the robustness tables
         policy.checkpoint = str(Path(path).resolve().relative_to(REPO_ROOT))
     except ValueError:  # outside the repository: absolute, since a relative path would be read from its root
