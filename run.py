@@ -24,8 +24,9 @@ def _run(cfg: DictConfig) -> None:
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
     if cfg.mode == "eval":
+        from formation.env.config import command_line_overrides
         from formation.evaluate import evaluate, write_results
-        from formation.methods import command_line_overrides, make_method, run_label, sensed_env
+        from formation.methods import make_method, run_label, sensed_env
 
         label = run_label(cfg)  # a bad label fails before the episodes are played
         episodes, seed, num_envs, record = (config_number(f"eval.{k}", cfg.eval[k], int, **bounds) for k, bounds in

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from formation import make_env
+from formation import group_file, make_env
+from formation.env import ConfigError
 from formation.env.config import CONF_DIR
 from formation.export import export_actor, onnx_session, random_actor, random_observations
 from formation.policies.checkpoint import load_checkpoint
@@ -117,10 +118,11 @@ def main() -> None:
     args = ap.parse_args()
     if args.iters < 1 or args.warmup < 0:
         ap.error(f"--iters {args.iters} --warmup {args.warmup}: at least one timed call, no negative warm-up")
-    known = sorted(p.stem for p in (CONF_DIR / "network").glob("*.yaml"))
-    unknown = [n for n in args.network if n not in known]
-    if unknown and not args.checkpoint:
-        ap.error(f"--network: unknown {', '.join(unknown)}; options: {', '.join(known)}")
+    for name in [] if args.checkpoint else args.network:
+        try:
+            group_file("network", name)
+        except ConfigError as err:
+            ap.error(f"--network: {err}")
     if args.checkpoint:
         try:
             load_checkpoint(args.checkpoint)

@@ -23,7 +23,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from formation import load_env_config  # noqa: E402
+from formation import group_file, load_env_config  # noqa: E402
 from formation.env.config import ConfigError  # noqa: E402
 from formation.env.masks import CollisionShield, EdgeMask, unavailable_moves  # noqa: E402
 from formation.evaluate import validation_score  # noqa: E402
@@ -76,10 +76,11 @@ def main() -> None:
     except ValueError:
         ap.error(f"--horizons {args.horizons} / --margins {args.margins}: comma-separated numbers")
     methods = args.methods.split(",")
-    unknown = [m for m in methods if not (Path(CONF) / "method" / f"{m}.yaml").is_file()]
-    if unknown:
-        known = sorted(p.stem for p in (Path(CONF) / "method").glob("*.yaml"))
-        ap.error(f"--methods: unknown {', '.join(unknown)}; options: {', '.join(known)}")
+    for m in methods:
+        try:
+            group_file("method", m)
+        except ConfigError as err:
+            ap.error(f"--methods: {err}")
     torch.set_num_threads(args.threads)
     try:
         env_cfg = load_env_config(args.scenario)

@@ -30,7 +30,7 @@ import torch  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-from formation import load_env_config  # noqa: E402
+from formation import group_file, load_env_config  # noqa: E402
 from formation.env.config import ConfigError  # noqa: E402
 from formation.evaluate import validation_score  # noqa: E402
 from formation.methods import make_method  # noqa: E402
@@ -85,8 +85,11 @@ def main() -> None:
             ap.error(f"--compare {args.compare}: not a CSV of this script (no column {', '.join(sorted(missing))})")
     if args.episodes < 1:
         ap.error(f"--episodes {args.episodes}: must be >= 1")
-    if args.reference and not (Path(CONF) / "method" / f"{args.reference}.yaml").is_file():
-        ap.error(f"--reference {args.reference}: no conf/method/{args.reference}.yaml")
+    try:
+        if args.reference:
+            group_file("method", args.reference)
+    except ConfigError as err:
+        ap.error(f"--reference: {err}")
     for path in args.checkpoints:  # every checkpoint readable before the first one is evaluated
         try:
             load_checkpoint(path)

@@ -14,7 +14,7 @@ import numpy as np
 import viser
 
 from dashboards.recording import Recording
-from formation.figures import formation_order  # the trajectory PNG draws the same polygon
+from formation.env.geometry import formation_order  # the trajectory PNG draws the same polygon
 
 RGB = tuple[int, int, int]
 

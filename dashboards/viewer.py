@@ -711,15 +711,17 @@ def _pick(
             return key
     want = ", ".join(f"{k}={v}" for k, v in (("scenario", scenario), ("episode", episode), ("seed", seed))
                      if v is not None)
-    have = sorted({k[0] for k in groups})
+    have = ", ".join(sorted({k[0] for k in groups}))
     here = [k for k in groups if scenario is None or k[0] == scenario]
-    episodes = sorted({k[1] for k in here})
-    seeds = sorted({k[2] for k in here})
     if not here:
-        raise ViewerError(f"no recording with {want} (scenarios here: {', '.join(have)})")
-    listed = ", ".join(map(str, episodes[:20])) + (", ..." if len(episodes) > 20 else "")
-    raise ViewerError(f"no recording with {want} (scenarios here: {', '.join(have)}; episodes: {listed}; seeds: "
-                      f"{', '.join(map(str, seeds[:10]))}{', ...' if len(seeds) > 10 else ''})")
+        raise ViewerError(f"no recording with {want} (scenarios here: {have})")
+
+    def first(values: set[int]) -> str:  # what there is to ask for instead, the first 20
+        shown = sorted(values)
+        return ", ".join(map(str, shown[:20])) + (", ..." if len(shown) > 20 else "")
+
+    raise ViewerError(f"no recording with {want} (scenarios here: {have}; episodes: {first({k[1] for k in here})}; "
+                      f"seeds: {first({k[2] for k in here})})")
 
 
 def _method_label(entries: list[Entry], method: str | None) -> str | None:

@@ -12,15 +12,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle, Polygon  # noqa: E402
 
+from formation.env.geometry import formation_order  # noqa: E402
+
 AGENT_COLORS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
-
-
-def formation_order(offsets: np.ndarray) -> np.ndarray:
-    """Agent order around the formation (by angle of the offsets about their centroid), so that the polygon
-    through them does not cross itself whatever the agents' indices (the viewer's polygon too)."""
-    off = np.asarray(offsets, dtype=np.float64).reshape(-1, 2)
-    c = off - off.mean(axis=0, keepdims=True)
-    return np.argsort(np.arctan2(c[:, 1], c[:, 0]), kind="stable")
 
 
 def trajectory_figure(rec: dict[str, Any], cfg: Any, path: Path, title: str = "", keyframes: int = 5) -> Path:

@@ -10,9 +10,10 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from formation.env import ConfigError, EnvConfig
+from formation.env.config import command_line_keys
 from formation.policies.base import Policy
 
-_NOTED: set[tuple[str, Any, Any]] = set()  # the notes this run printed (a robustness grid asks once per cell)
+_NOTED: set[tuple[Any, ...]] = set()  # the notes this run printed (a robustness grid asks once per cell)
 
 
 def scenario_params(cfg: Mapping[str, Any], scenario: str, given: Collection[str] = ()) -> dict[str, Any]:
@@ -24,7 +25,7 @@ def scenario_params(cfg: Mapping[str, Any], scenario: str, given: Collection[str
     params = {k: v for k, v in cfg.items() if k != "per_scenario"}
     unknown = set(per.get(scenario) or {}) - set(params)
     if unknown:
-        raise ValueError(f"per_scenario.{scenario}: unknown key(s) {sorted(unknown)}")
+        raise ConfigError(f"per_scenario.{scenario}: unknown key(s) {sorted(unknown)}")
     for key, value in (per.get(scenario) or {}).items():
         if key in given:
             if value != params[key] and ("per_scenario", key, scenario) not in _NOTED:
@@ -34,11 +35,6 @@ def scenario_params(cfg: Mapping[str, Any], scenario: str, given: Collection[str
             continue
         params[key] = value
     return params
-
-
-def command_line_keys() -> set[str]:
-    """The keys this run's command line set (``key=...``, ``+key=...``, ``++key=...``, ``~key``)."""
-    return {o.split("=", 1)[0].lstrip("+~") for o in command_line_overrides()}
 
 
 def method_keys_given() -> set[str]:
@@ -89,16 +85,6 @@ def _multirun() -> bool:
         return HydraConfig.get().mode == RunMode.MULTIRUN
     except ValueError:  # not under Hydra
         return False
-
-
-def command_line_overrides() -> list[str]:
-    """This run's command-line overrides (``key=value``, ``+key=...``, ...); none outside Hydra."""
-    from hydra.core.hydra_config import HydraConfig
-
-    try:
-        return list(HydraConfig.get().overrides.task)
-    except ValueError:  # not under Hydra (tests, notebooks)
-        return []
 
 
 def _method_choice() -> str | None:
@@ -159,8 +145,9 @@ def sensed_env(policy: Policy, env_cfg: EnvConfig) -> EnvConfig:
     note_team_size(policy, env_cfg)
     keep = command_line_sets("env.max_entities")
     k = getattr(policy, "max_entities", None)
-    if keep and k is not None and k != env_cfg.max_entities and (policy.name, k, env_cfg.max_entities) not in _NOTED:
-        _NOTED.add((policy.name, k, env_cfg.max_entities))
+    key = ("slots", policy.name, k, env_cfg.max_entities)
+    if keep and k is not None and k != env_cfg.max_entities and key not in _NOTED:
+        _NOTED.add(key)
         print(f"note: env.max_entities={env_cfg.max_entities}: {policy.name} was trained on the {k} nearest "
               f"entities and sees {env_cfg.max_entities} here", file=sys.stderr)
     return env_for_method(policy, env_cfg, keep_k=keep)
@@ -174,7 +161,7 @@ def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:
     name = cfg.method.name
     params: dict[str, Any] = OmegaConf.to_container(cfg.method, resolve=True)  # type: ignore[assignment]
     kind = params.get("kind")
-    if params.get("kind") != "learned" and OmegaConf.select(cfg, "eval.checkpoint"):
+    if kind != "learned" and OmegaConf.select(cfg, "eval.checkpoint"):
         # a baseline has no weights: a single run's numbers would pass for the checkpoint's; in a sweep the
         # setting is meant for its learned jobs (results.json records no checkpoint for this one)
         if not _multirun():
@@ -205,24 +192,28 @@ def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:
 def _python_method(params: dict[str, Any], env_cfg: EnvConfig) -> Policy:
     """``_target_(env_cfg=env_cfg, **settings)``: the user's Policy class with the config's other keys (after
     its ``per_scenario`` entries for this scenario) as keyword arguments."""
-    from hydra.utils import get_class
+    import importlib
+    import inspect
 
     target = params.get("_target_")
-    if not isinstance(target, str) or not target.strip():
+    module_name, _, class_name = target.rpartition(".") if isinstance(target, str) else ("", "", "")
+    if not module_name or not class_name:
         raise ConfigError(f"method={params.get('name')}: kind: python needs _target_: <module>.<Class> (a "
-                          "formation.policies.Policy subclass)")
+                          f"formation.policies.Policy subclass), not {target!r}")
     try:
-        cls = get_class(target)
-    except Exception as err:  # noqa: BLE001 - an import error of the user's module, a missing name
-        cause = err.__cause__ or err
-        said = str(cause).splitlines()[0] if str(cause) else ""
-        raise ConfigError(f"method._target_={target!r}: cannot import it ({type(cause).__name__}: {said}); is its "
-                          "folder on PYTHONPATH?") from None
+        module = importlib.import_module(module_name)
+    except ImportError as err:  # the user's module, or one it imports, is not found
+        raise ConfigError(f"method._target_={target!r}: cannot import {module_name} ({type(err).__name__}: {err}); "
+                          "is its folder on PYTHONPATH?") from None
+    cls = getattr(module, class_name, None)
+    if cls is None:
+        raise ConfigError(f"method._target_={target!r}: {module_name} has no {class_name}")
     if not (isinstance(cls, type) and issubclass(cls, Policy)):
         raise ConfigError(f"method._target_={target!r}: not a subclass of formation.policies.Policy")
     settings = {k: v for k, v in scenario_params(params, str(env_cfg.scenario), method_keys_given()).items()
-                if k not in ("name", "kind", "_target_")}
-    try:
-        return cls(env_cfg=env_cfg, **settings)
+                if k not in ("name", "kind", "_target_", "controller")}
+    try:  # the settings are checked against the signature, so that an error inside the class keeps its traceback
+        inspect.signature(cls).bind(env_cfg=env_cfg, **settings)
     except TypeError as err:  # a setting the class does not take, or one it needs and the config lacks
-        raise ConfigError(f"method._target_={target}: {err}") from None
+        raise ConfigError(f"method._target_={target}: {err} (its settings are the method file's other keys)") from None
+    return cls(env_cfg=env_cfg, **settings)

@@ -191,7 +191,7 @@ def _rank(name: str, order: Sequence[str]) -> tuple[int, str]:
 def _natural(text: str) -> list[tuple[int, float, str]]:
     """Sort key that orders the numbers in ``text`` by value (env.num_agents=3 before =10)."""
     return [(0, float(part), "") if i % 2 else (1, 0.0, part)
-            for i, part in enumerate(re.split(r"(\d+(?:\.\d+)?)", text))]
+            for i, part in enumerate(re.split(r"(-?\d+(?:\.\d+)?(?:e-?\d+)?)", text))]
 
 
 def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
@@ -451,8 +451,8 @@ def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -
     def series(r: Any) -> str:  # a bar's name: the method, its cell's episode overrides and (several) seed
         return _label(r.method, ", ".join(x for x in (r.episode_overrides, f"seed {r.seed}" if several else "") if x))
 
-    rows = sorted(table.itertuples(index=False), key=lambda r: (_rank(r.method, METHOD_ORDER), r.episode_overrides,
-                                                                  r.seed))
+    rows = sorted(table.itertuples(index=False), key=lambda r: (_rank(r.method, METHOD_ORDER),
+                                                                  _natural(r.episode_overrides), r.seed))
     methods = list(dict.fromkeys(series(r) for r in rows))
     width = 0.8 / len(methods)
     legend = max(2.0, 0.07 * max(map(len, methods)))  # inches right of the axes for the longest name

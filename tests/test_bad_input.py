@@ -237,20 +237,20 @@ def test_every_size_key_of_another_network_is_refused_naming_it() -> None:
 
 
 @pytest.mark.parametrize(("script", "argv", "message"), [
-    ("bench_latency", ["--network", "nope"], "--network: unknown nope; options: fast"),
+    ("bench_latency", ["--network", "nope"], "--network: unknown network 'nope'; options: fast"),
     ("bench_latency", ["--checkpoint", "/nope.pt"], "--checkpoint: checkpoint not found: /nope.pt"),
     ("bench_latency", ["--iters", "0"], "--iters 0"),
     ("bench_distill_fit", ["--rows", "0"], "--rows 0: must be >= 1"),
     ("bench_distill_fit", ["--batch-sizes", "4096", "0"], "--batch-sizes 4096 0: must be >= 1"),
     ("terminal_rule", ["--seeds", "1000,x"], "--seeds 1000,x: comma-separated integers"),
     ("terminal_rule", ["--episodes", "0"], "--episodes 0: must be >= 1"),
-    ("shield_controls", ["--methods", "orca_f,nope"], "--methods: unknown nope; options: apf_f"),
+    ("shield_controls", ["--methods", "orca_f,nope"], "--methods: unknown method 'nope'; options: apf_f"),
     ("shield_controls", ["--horizons", "0.5,x"], "--horizons 0.5,x / --margins 0,0.05,0.2: comma-separated"),
     ("shield_controls", ["--episodes", "0"], "--episodes 0: must be >= 1"),
     ("shield_controls", ["--scenario", "nope"], "--scenario: unknown scenario 'nope'"),
     ("wall_time_curve", ["/nope.pt", "--out", "x.png"], "checkpoint not found: /nope.pt"),
     ("wall_time_curve", ["formation/policies/shipped/ours.pt", "--out", "x.png", "--reference", "nope"],
-     "--reference nope: no conf/method/nope.yaml"),
+     "--reference: unknown method 'nope'; options: apf_f"),
     ("wall_time_curve", ["formation/policies/shipped/ours.pt", "--out", "x.png", "--scenario", "nope"],
      "--scenario: unknown scenario 'nope'"),
 ])

@@ -186,7 +186,7 @@ def test_time_penalty_every_step_of_a_running_episode():
         avoid = [float(env.step(still(env))[4]["reward_terms"]["avoid"][0]) for env in (plain, timed)]
         assert avoid[0] == 0.0 and avoid[1] == pytest.approx(-50.0 * 0.08)
     for bad in (-1.0, math.nan):
-        with pytest.raises(ConfigError, match=rf"reward.time_penalty={bad}: must be a finite number >= 0"):
+        with pytest.raises(ConfigError, match=rf"reward.time_penalty={bad}: must be a finite number"):
             blank(time_penalty=bad)
     # a run folder's config from before the option (no time_penalty key) still builds, as the paper's reward
     from omegaconf import OmegaConf

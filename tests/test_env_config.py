@@ -58,9 +58,19 @@ def test_the_command_lines_env_keys_win_over_the_scenarios() -> None:
      "env.formation.offsets[1][1]=nan: must be a finite number"),
     ({"formation__side": "abc"}, "env.formation.side='abc': not a number"),
     ({"formation__side": math.inf}, "env.formation.side=inf: must be a finite number"),
-    ({"dt": math.inf}, "env.dt=inf: must be finite"),
-    ({"max_speed": math.nan}, "env.max_speed=nan: must be finite"),
-    ({"speed_levels": [0.0, math.inf]}, "env.speed_levels=(0.0, inf): must be finite"),
+    ({"dt": math.inf}, "env.dt=inf: must be a finite number"),
+    ({"max_speed": math.nan}, "env.max_speed=nan: must be a finite number"),
+    ({"speed_levels": [0.0, math.inf]}, "env.speed_levels[1]=inf: must be a finite number"),
+    # a mistyped value failed deep inside (TypeError) or ran as something else ('no' is true)
+    ({"dt": "abc"}, "env.dt='abc': not a number"),
+    ({"max_speed": None}, "env.max_speed=None: not a number"),
+    ({"goal_tolerance": [1]}, "env.goal_tolerance=[1]: not a number"),
+    ({"dyn_progress_range": [0.1]}, "env.dyn_progress_range=[0.1]: a [low, high] pair"),
+    ({"terminate_on_collision": "no"}, "env.terminate_on_collision='no': must be true or false"),
+    ({"sense_walls": 1}, "env.sense_walls=1: must be true or false"),
+    ({"max_steps": 1.5}, "env.max_steps=1.5: not a whole number"),
+    ({"max_steps": True}, "env.max_steps=True: not a number"),
+    ({"dynamics": 3}, "env.dynamics=3: a name"),
 ])
 def test_a_formation_or_number_that_is_no_world_is_one_line(env: dict[str, object], message: str) -> None:
     with pytest.raises(ConfigError) as err:
@@ -122,3 +132,12 @@ def test_run_py_passes_the_command_lines_env_keys(tmp_path) -> None:
     meta = json.loads(str(np.load(next(tmp_path.glob("episodes/*.npz")))["meta"]))
     off = np.asarray(meta["offsets"])
     assert np.linalg.norm(off[0] - off[1]) == pytest.approx(0.9, abs=1e-5)
+
+
+@pytest.mark.parametrize(("key", "value", "message"), [
+    ("avoid_weight", math.inf, "reward.avoid_weight=inf: must be a finite number"),
+    ("goal_bonus", "abc", "reward.goal_bonus='abc': not a number"),
+])
+def test_a_reward_weight_that_is_no_number_is_one_line(key: str, value: object, message: str) -> None:
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[")):
+        load_env_config("sparse", **{key: value})

@@ -94,6 +94,16 @@ def test_a_python_controller_gets_the_world_and_its_settings(own: Path, monkeypa
     env_cfg = load_env_config("sparse")
     policy = make_method(_cfg(name="brake", kind="python", _target_="mine.brake.BrakePolicy", stop_gap=0.3), env_cfg)
     assert policy.name == "brake" and policy.reach == pytest.approx(0.3 + 1.0)
+    # a file that starts from a baseline's (defaults: [apf_f]) and turns python keeps its controller key: not passed
+    policy = make_method(_cfg(name="brake", kind="python", _target_="mine.brake.BrakePolicy", controller="apf_f"),
+                         env_cfg)
+    assert policy.reach == pytest.approx(0.5 + 1.0)
+    # an error inside the user's class is theirs to debug: its own exception and traceback, not a config line
+    (own / "mine" / "broken.py").write_text("from formation.policies import Policy\n\nclass Broken(Policy):\n"
+                                            "    def __init__(self, env_cfg):\n        len(5)\n\n"
+                                            "    def act(self, obs):\n        return obs\n")
+    with pytest.raises(TypeError, match="has no len"):
+        make_method(_cfg(name="broken", kind="python", _target_="mine.broken.Broken"), env_cfg)
 
 
 @pytest.mark.parametrize(("method", "message"), [
@@ -101,7 +111,10 @@ def test_a_python_controller_gets_the_world_and_its_settings(own: Path, monkeypa
     ({"controller": "apf"}, "method.controller='apf': not a built-in baseline; options: orca_f, apf_f, straight"),
     ({"kind": "magic"}, "method.kind='magic'; options: learned, baseline, python"),
     ({"kind": "python"}, "kind: python needs _target_: <module>.<Class>"),
-    ({"kind": "python", "_target_": "nowhere.Brake"}, "method._target_='nowhere.Brake': cannot import it"),
+    ({"kind": "python", "_target_": "nowhere.Brake"}, "method._target_='nowhere.Brake': cannot import nowhere"),
+    ({"kind": "python", "_target_": "mine.brake.Brak"}, "method._target_='mine.brake.Brak': mine.brake has no Brak"),
+    ({"kind": "python", "_target_": "Brake"}, "kind: python needs _target_: <module>.<Class>"),
+    ({"goal_gian": 3}, "method.goal_gian: not a setting of the apf_f controller; its settings: goal_gain"),
     ({"kind": "python", "_target_": "collections.OrderedDict"}, "not a subclass of formation.policies.Policy"),
     ({"kind": "python", "_target_": "mine.brake.BrakePolicy", "stop_gap": 0.3, "gap": 1},
      "unexpected keyword argument 'gap'"),

@@ -770,3 +770,20 @@ def test_the_bf16_fallback_warning_shows_in_every_run_that_probes(monkeypatch: p
         with pytest.raises(UserWarning, match="runs in fp32"):
             encoder.bf16_lstm_supported("cpu")
 
+
+
+def test_a_learned_policy_knows_the_commands_that_made_its_weights(tmp_path) -> None:
+    """results.json's checkpoint_made_by: a training run's command and its resumes, a distillation's own command
+    (not its teacher's, which the checkpoint's top level carries)."""
+    from formation.policies.checkpoint import load_checkpoint, save_checkpoint
+    from formation.policies.learned import REPO_ROOT, load_learned_policy
+
+    shipped = REPO_ROOT / "formation/policies/shipped"
+    fast = load_checkpoint(shipped / "ours_fast.pt")
+    assert load_learned_policy(shipped / "ours_fast.pt").made_by == fast["distill"]["command"] != fast["command"]
+    ckpt = load_checkpoint(shipped / "ours.pt")
+    ckpt.pop("format")
+    save_checkpoint(tmp_path / "resumed.pt", {**ckpt, "command": "run.py mode=train reward.avoid_weight=25",
+                                              "resume_commands": ["run.py mode=train train.resume=last.pt"]})
+    assert load_learned_policy(tmp_path / "resumed.pt").made_by == (
+        "run.py mode=train reward.avoid_weight=25 ; then run.py mode=train train.resume=last.pt")

@@ -15,6 +15,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from formation.env.geometry import formation_order
 from formation.evaluate import wilson_interval
 from formation.report import PAPER, collect, main, report
 
@@ -498,15 +499,25 @@ def test_trajectory_polygon_goes_around_the_formation(tmp_path: Path, monkeypatc
         c = xy - xy.mean(axis=0)
         assert (np.diff(np.unwrap(np.arctan2(c[:, 1], c[:, 0]))) > 0).all()  # once around, no crossing
     np.testing.assert_array_equal(drawn[0], ap[0, [3, 0, 2, 1]])
-    np.testing.assert_array_equal(figures.formation_order(offsets), [3, 0, 2, 1])
+    np.testing.assert_array_equal(formation_order(offsets), [3, 0, 2, 1])
     # without offsets (an older record) the goal slots give the same order
     drawn.clear()
     figures.trajectory_figure({k: v for k, v in rec.items() if k != "offsets"}, cfg, tmp_path / "t2.png", keyframes=1)
     np.testing.assert_array_equal(drawn[0], ap[0, [3, 0, 2, 1]])
 
 
-def test_overrides_sort_by_their_numbers_and_are_noted_once_per_world(tmp_path: Path) -> None:
-    """env.num_agents=10 comes after =3 (as text it came first), and one note per world names all its cells."""
+def test_overrides_sort_by_their_numbers_and_are_noted_once_per_world(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """env.num_agents=10 comes after =3 (as text it came first), in the table and the chart, and one note per
+    world names all its cells."""
+    import matplotlib.axes
+
+    from formation.report import bar_chart
+
+    bars: list[str] = []
+    real_bar = matplotlib.axes.Axes.bar
+    monkeypatch.setattr(matplotlib.axes.Axes, "bar", lambda self, *a, **k: bars.append(k["label"]) or
+                        real_bar(self, *a, **k))
     for n in (10, 3):
         for method in ("orca_f", "apf_f"):
             put(tmp_path / f"{method}_{n}", method, "sparse", 5, n=10, overrides=[f"env.num_agents={n}"])
@@ -516,3 +527,5 @@ def test_overrides_sort_by_their_numbers_and_are_noted_once_per_world(tmp_path: 
     assert len(worlds) == 2 and "ran with env.num_agents=3: not their scenarios' own episodes" in worlds[0]
     assert "orca_f (sparse, seed 0)" in worlds[0] and "apf_f (sparse, seed 0)" in worlds[0]
     assert "ran with env.num_agents=10" in worlds[1]
+    bar_chart(table, tmp_path / "chart.png")
+    assert [b for b in bars if b.startswith("ORCA-F")] == ["ORCA-F (env.num_agents=3)", "ORCA-F (env.num_agents=10)"]

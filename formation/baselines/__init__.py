@@ -1,4 +1,5 @@
-"""Classical baselines (SPEC 9): ORCA-F and APF-F, built from their conf/method/<name>.yaml."""
+"""Classical baselines (SPEC 9): ORCA-F and APF-F, and the no-avoidance reference `straight`, built from their
+conf/method/<name>.yaml."""
 
 from __future__ import annotations
 
@@ -41,9 +42,14 @@ def make_baseline(name: str, cfg: Mapping[str, Any], env_cfg: Any, given: Collec
         raise ValueError(f"unknown baseline {name!r}; options: {', '.join(BASELINES)}")
     from omegaconf import OmegaConf
 
+    from formation.env import ConfigError
     from formation.env.config import CONF_DIR
 
     tuned = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "method" / f"{name}.yaml"), resolve=True)
+    unknown = sorted(set(cfg) - set(tuned) - {"name", "kind", "controller", "per_scenario"})
+    if unknown:  # a misspelt gain (+method.goal_gian=3) ran the tuned value under the method's name
+        raise ConfigError(f"method.{unknown[0]}: not a setting of the {name} controller; its settings: "
+                          + ", ".join(k for k in tuned if k not in ("name", "kind", "controller", "per_scenario")))
     from formation.methods import method_keys_given
 
     # what the user set (None: the run's command line) wins over the tuned per-scenario values
@@ -58,8 +64,6 @@ def make_baseline(name: str, cfg: Mapping[str, Any], env_cfg: Any, given: Collec
         from formation.baselines.apf_f import ApfFPolicy
 
         return ApfFPolicy(cfg, env_cfg)
-    if name == "straight":
-        from formation.baselines.straight import StraightPolicy
+    from formation.baselines.straight import StraightPolicy  # the last of BASELINES
 
-        return StraightPolicy(env_cfg.max_speed, cfg["goal_gain"], cfg["formation_gain"])
-    raise ValueError(f"unknown baseline {name!r}; options: {', '.join(BASELINES)}")
+    return StraightPolicy(env_cfg.max_speed, cfg["goal_gain"], cfg["formation_gain"])

@@ -155,6 +155,34 @@ def _finite(name: str, value: Any) -> float:
     return number
 
 
+def _typed(name: str, value: Any, kind: str) -> Any:
+    """``value`` as the EnvConfig/RewardConfig field type ``kind`` (its annotation), or a one-line ConfigError
+    naming it: a mistyped value (env.dt=abc, env.terminate_on_collision=no) failed deep inside, or ran as
+    something else (the string 'no' is true)."""
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name}={value!r}: must be true or false")
+        return value
+    if kind in ("int", "float") and isinstance(value, bool):
+        raise ConfigError(f"{name}={value!r}: not a number")
+    if kind == "int":
+        return config_number(name, value, int)
+    if kind == "float":
+        return _finite(name, value)
+    if kind.startswith("tuple[float"):
+        if isinstance(value, (str, bytes, Mapping)) or not hasattr(value, "__iter__"):
+            raise ConfigError(f"{name}={value!r}: a list of numbers")
+        items = tuple(_finite(f"{name}[{i}]", v) for i, v in enumerate(value))
+        if kind == "tuple[float, float]" and len(items) != 2:
+            raise ConfigError(f"{name}={list(value)!r}: a [low, high] pair")
+        if not items:
+            raise ConfigError(f"{name}=[]: at least one number")
+        return items
+    if kind == "str" and not isinstance(value, str):
+        raise ConfigError(f"{name}={value!r}: a name")
+    return value
+
+
 def _offsets_from(formation: Any, num_agents: int) -> tuple[tuple[float, float], ...]:
     if not isinstance(formation, Mapping):
         raise ConfigError(f"env.formation={formation!r}: a mapping with shape (regular_polygon or offsets) and its "
@@ -249,10 +277,10 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, gi
         raise ConfigError(f"env: missing key(s) {sorted(missing)}")
     max_dyn = env_d.pop("max_dynamic", None)
     max_sta = env_d.pop("max_static", None)
-    max_dyn = counts["num_dynamic"] if max_dyn is None else int(max_dyn)
-    max_sta = counts["num_static"] if max_sta is None else int(max_sta)
-    for tup in ("speed_levels", "dyn_progress_range", "static_progress_range"):
-        env_d[tup] = tuple(float(x) for x in env_d[tup])
+    max_dyn = counts["num_dynamic"] if max_dyn is None else config_number("env.max_dynamic", max_dyn, int, at_least=0)
+    max_sta = counts["num_static"] if max_sta is None else config_number("env.max_static", max_sta, int, at_least=0)
+    kinds = {f.name: str(f.type) for f in dataclasses.fields(EnvConfig)}
+    env_d = {k: _typed(f"env.{k}", v, kinds[k]) for k, v in env_d.items()}
     bad = set(rew_d) - rew_fields
     if bad:
         raise ConfigError(f"reward: unknown key(s) {sorted(bad)}")
@@ -266,7 +294,7 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, gi
         offsets=_offsets_from(formation, n),
         max_dynamic=max_dyn,
         max_static=max_sta,
-        reward=RewardConfig(**{k: float(v) for k, v in rew_d.items()}),
+        reward=RewardConfig(**{k: _finite(f"reward.{k}", v) for k, v in rew_d.items()}),
         **counts,
         **env_d,
     )
@@ -274,26 +302,34 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, gi
     return cfg
 
 
-def _env_keys_given() -> set[str]:
-    """The ``env.<key>`` settings of this run's command line (without the prefix); none outside Hydra."""
-    try:
-        from hydra.core.hydra_config import HydraConfig
+def command_line_overrides() -> list[str]:
+    """This run's command-line overrides (``key=value``, ``+key=...``, ...); none outside Hydra."""
+    from hydra.core.hydra_config import HydraConfig
 
-        overrides = list(HydraConfig.get().overrides.task)
-    except (ImportError, ValueError):  # not under Hydra
-        return set()
-    keys = {o.split("=", 1)[0].lstrip("+~") for o in overrides}
-    return {k.removeprefix("env.") for k in keys if k.startswith("env.")}
+    try:
+        return list(HydraConfig.get().overrides.task)
+    except ValueError:  # not under Hydra (tests, notebooks)
+        return []
+
+
+def command_line_keys() -> set[str]:
+    """The keys this run's command line set (``key=...``, ``+key=...``, ``++key=...``, ``~key``)."""
+    return {o.split("=", 1)[0].lstrip("+~") for o in command_line_overrides()}
+
+
+def _env_keys_given() -> set[str]:
+    """The ``env.<key>`` settings of this run's command line (without the prefix)."""
+    return {k.removeprefix("env.") for k in command_line_keys() if k.startswith("env.")}
 
 
 def validate(cfg: EnvConfig) -> None:
     """Reject values that cannot describe a working world, each with a one-line message."""
-    for field in dataclasses.fields(cfg):  # inf passed every bound below and made a world of nan later
-        value = getattr(cfg, field.name)
-        values = value if isinstance(value, tuple) and field.name != "offsets" else (value,)
-        for v in values:
-            if isinstance(v, float) and not math.isfinite(v):
-                raise ConfigError(f"env.{field.name}={value!r}: must be finite")
+    for part, prefix in ((cfg, "env."), (cfg.reward, "reward.")):  # inf passed the bounds below, nan came later
+        for field in dataclasses.fields(part):
+            value = getattr(part, field.name)
+            if any(isinstance(v, float) and not math.isfinite(v) for v in (value if isinstance(value, tuple)
+                                                                          else (value,))):
+                raise ConfigError(f"{prefix}{field.name}={value!r}: must be finite")
     positive = ["field_half", "bound", "dt", "agent_radius", "obstacle_radius", "max_speed", "goal_distance",
                 "start_box", "goal_tolerance", "sensing_radius"]
     for name in positive:

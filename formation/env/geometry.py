@@ -1,14 +1,16 @@
 """Formation geometry and reward shapes (SPEC sections 2 and 6), batched over leading dims.
 
-Every function here is pure: tensors in, tensors out, so the reward and the metrics are unit-testable
-against hand-computed answers and invariances.
+Every function here is pure (tensors in, tensors out; formation_order: an array, for the drawings), so the
+reward and the metrics are unit-testable against hand-computed answers and invariances.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+from typing import Any
 
+import numpy as np
 import torch
 
 
@@ -22,6 +24,15 @@ def regular_polygon_offsets(num_agents: int, side: float) -> torch.Tensor:
     circumradius = side / (2.0 * math.sin(math.pi / num_agents))
     angles = torch.arange(num_agents, dtype=torch.float64) * (2.0 * math.pi / num_agents)
     return torch.stack([torch.cos(angles), torch.sin(angles)], dim=-1) * circumradius
+
+
+def formation_order(offsets: Any) -> np.ndarray:
+    """Agent order around the formation (by angle of the offsets about their centroid), so that a polygon drawn
+    through the agents in this order does not cross itself whatever their indices (the trajectory PNG, the
+    viewer)."""
+    off = np.asarray(offsets, dtype=np.float64).reshape(-1, 2)
+    c = off - off.mean(axis=0, keepdims=True)
+    return np.argsort(np.arctan2(c[:, 1], c[:, 0]), kind="stable")
 
 
 def normalized_laplacian(positions: torch.Tensor) -> torch.Tensor:

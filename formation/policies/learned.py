@@ -213,11 +213,13 @@ def load_learned_policy(
         edge_mask=edge_mask, shield=shield, terminal=terminal,
     )
     policy.max_entities = int(spec["max_entities"])  # evaluation gives the policy the K it was trained with
-    policy.trained_agents = int(spec.get("num_agents", 3))  # the N of its training worlds (its critic's)
-    # the command that made these weights (a distillation's own, not its teacher's), for results.json: a run's
-    # reward or env overrides live in that command, not in the evaluation's
-    made_by = (ckpt.get("distill") or {}).get("command") or ckpt.get("command")
-    policy.made_by = None if made_by is None else str(made_by)
+    policy.trained_agents = int(spec.get("num_agents", 3))  # the N of its training worlds (3: before it was kept)
+    # the commands that made these weights (a distillation's own, not its teacher's; a training run's first and
+    # its resumes), for results.json: a run's reward or env overrides live in them, not in the evaluation's
+    distilled = ckpt.get("distill") or {}
+    made_by = [distilled["command"]] if distilled.get("command") else \
+        [c for c in (ckpt.get("command"), *ckpt.get("resume_commands", [])) if c]
+    policy.made_by = " ; then ".join(map(str, made_by)) or None
     try:  # provenance for results.json and the robustness tables
         policy.checkpoint = str(Path(path).resolve().relative_to(REPO_ROOT))
     except ValueError:  # outside the repository: absolute, since a relative path would be read from its root
