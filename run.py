@@ -11,15 +11,64 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import CompactHydraException
 from omegaconf import DictConfig
 
 from formation.env import ConfigError, build_env_config, config_number
+
+# what run.py checks against the config files itself (env, reward and the methods check their own)
+CHECKED_HERE = ("mode", "seed", "device", "threads", "viewer", "export", "eval", "train", "distill", "robustness")
+
+
+class SweepJobFailed(CompactHydraException):
+    """A job of a -m sweep that failed on bad input: Hydra runs the sweep's other jobs, then stops with this
+    one line (a sys.exit in a job ended the whole sweep there)."""
+
+
+def check_device(name: str, value: object) -> None:
+    """A one-line ConfigError unless ``value`` names a torch device this machine has."""
+    try:
+        device = torch.device(str(value))
+    except RuntimeError:
+        raise ConfigError(f"{name}={value!r}: not a torch device (cpu, cuda, cuda:0, ...)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"{name}={value}: this machine has no CUDA device (torch.cuda.is_available() is false); "
+                          "use cpu")
+
+
+def check_run(cfg: DictConfig) -> None:
+    """What the command line set, against the same config files without it: unknown keys, values of the wrong
+    kind, a device this machine lacks, and a sweep preset given without -m (which ran one job silently)."""
+    from hydra import compose
+    from hydra.types import RunMode
+    from omegaconf import OmegaConf
+
+    from formation.env.config import check_settings
+
+    hydra_cfg = HydraConfig.get()
+    params = OmegaConf.select(hydra_cfg, "sweeper.params") or {}
+    if hydra_cfg.mode != RunMode.MULTIRUN and params:
+        raise ConfigError(f"hydra.sweeper.params ({', '.join(params)}) only sweep with -m (python run.py -m ...): "
+                          "this single run would ignore them")
+    choices = {g: c for g, c in hydra_cfg.runtime.choices.items() if "/" not in g and g != "sweep" and c}
+    base = OmegaConf.to_container(compose("config", overrides=[f"{g}={c}" for g, c in choices.items()]),
+                                  resolve=True)
+    given = OmegaConf.to_container(cfg, resolve=True)
+    check_settings({k: v for k, v in given.items() if k in CHECKED_HERE or k not in base},  # type: ignore[union-attr]
+                   {k: v for k, v in base.items() if k in CHECKED_HERE},  # type: ignore[union-attr]
+                   optional=("distill.teacher_method",), free=("distill.bf16",))
+    for name in ("device", "train.device"):
+        if OmegaConf.select(cfg, name) is not None:
+            check_device(name, OmegaConf.select(cfg, name))
+    if cfg.viewer.live and cfg.mode not in ("eval", "train"):
+        print(f"note: viewer.live=true: mode={cfg.mode} has no live view (eval and train have)", file=sys.stderr)
 
 
 def _run(cfg: DictConfig) -> None:
     from formation.methods import new_run
 
     new_run()  # a -m sweep runs its jobs in one process: each prints its own notes
+    check_run(cfg)
     torch.set_num_threads(config_number("threads", cfg.threads, int, at_least=1))
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot)
@@ -93,6 +142,11 @@ def main(cfg: DictConfig) -> None:
     except (ConfigError, FileNotFoundError, ValueError) as err:
         # Bad input is the user's to fix: one line, no traceback (Hydra would print one).
         print(f"error: {err}", file=sys.stderr)
+        from formation.methods import _multirun
+
+        if _multirun():
+            job = HydraConfig.get().job.num
+            raise SweepJobFailed(f"error: job {job} of the sweep failed (its line above); the other jobs ran") from None
         sys.exit(2)
 
 

@@ -17,6 +17,17 @@ from formation.env.config import CONF_DIR
 __all__ = ["CAUSES", "ConfigError", "EnvConfig", "FormationEnv", "load_env_config", "make_env"]
 
 
+def group_options(group: str) -> list[str]:
+    """The options of a config group: conf/<group>/'s files and, under run.py, those of every folder on Hydra's
+    search path (a ``--config-dir`` of the user's own methods)."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    options = {p.stem for p in (CONF_DIR / group).glob("*.yaml")}
+    if GlobalHydra.instance().is_initialized():
+        options |= set(GlobalHydra.instance().config_loader().get_group_options(group))
+    return sorted(options)
+
+
 def group_file(group: str, name: str) -> Path:
     """conf/<group>/<name>.yaml, or a one-line ConfigError naming the options."""
     path = CONF_DIR / group / f"{name}.yaml"

@@ -50,13 +50,11 @@ def compose_with(cfg: DictConfig, group: str, name: str, key: str) -> DictConfig
     from hydra import compose
     from hydra.core.global_hydra import GlobalHydra
 
-    from formation import group_file
+    from formation import group_options
     from formation.env.config import CONF_DIR
 
-    try:
-        group_file(group, name)
-    except ConfigError as err:
-        raise ConfigError(f"{key}={name!r}: {err}") from None
+    if name not in (options := group_options(group)):
+        raise ConfigError(f"{key}={name!r}: unknown {group} {name!r}; options: {', '.join(options)}")
     overrides = [f"{group}={name}", f"scenario={cfg.scenario.name}"]
     if GlobalHydra.instance().is_initialized():  # under run.py
         return compose("config", overrides=overrides)
@@ -106,10 +104,10 @@ def run_label(cfg: DictConfig) -> str:
         raise ConfigError(f"eval.label={label!r}: give a non-empty name without ',' or '/' "
                           "(report --paired takes two labels separated by a comma)")
     label = label.strip()
-    from formation.env.config import CONF_DIR
+    from formation import group_options
     from formation.report import METHOD_LABELS
 
-    if label not in (cfg.method.name, _method_choice()) and (CONF_DIR / "method" / f"{label}.yaml").is_file():
+    if label not in (cfg.method.name, _method_choice()) and label in group_options("method"):
         raise ConfigError(f"eval.label={label!r} is another method's name: the tables (and --compare-to-paper) "
                           f"would take this {cfg.method.name} run for {label}; choose a new name")
     shown = [m for m, name in METHOD_LABELS.items() if name == label and m != cfg.method.name]

@@ -31,6 +31,7 @@ from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
 from formation.env import CAUSES, ConfigError, FormationEnv, build_env_config, config_number
+from formation.env.config import run_command
 from formation.env.masks import TERMINAL_SETTINGS
 from formation.methods import compose_with, scenario_params
 from formation.policies.checkpoint import (
@@ -585,7 +586,7 @@ def train(cfg: DictConfig) -> Path:
     if ckpt is not None and "world" in ckpt:
         for note in world_changes(ckpt["world"], world):
             print(f"note: train.resume: {note}")
-    command = " ".join(sys.argv)  # the command that started the run, and those that resumed it (each trains on)
+    command = run_command()  # the command that started the run, and those that resumed it (each trains on)
     history = {"command": command, "resume_commands": []} if ckpt is None else {
         "command": ckpt.get("command", ""), "resume_commands": [*ckpt.get("resume_commands", []), command]}
 
@@ -626,7 +627,7 @@ def train(cfg: DictConfig) -> Path:
     if bc.get("enabled") and ckpt is None:
         t_bc = time.time()
         frozen["until"] = max(frozen["until"], int(_get(bc, "critic_warmup", 10)))  # before bc.pt is written
-        _warm_start(st, bc, writer, save)
+        _warm_start(cfg, st, bc, writer, save)
         elapsed_before += time.time() - t_bc  # wall-clock figures include the warm start
         wall0 += time.time() - t_bc
     total = int(tc["iterations"])
@@ -755,14 +756,16 @@ def _anchor(st: dict[str, Any]) -> tuple[float, dict[str, torch.Tensor] | None]:
     return coef, copy.deepcopy(st["runner"].alg._raw_actor.state_dict())  # init_from's actor, as loaded
 
 
-def _warm_start(st: dict[str, Any], bc: dict[str, Any], writer: Any, save: Callable[[int, str], Path]) -> None:
+def _warm_start(cfg: DictConfig, st: dict[str, Any], bc: dict[str, Any], writer: Any,
+                save: Callable[[int, str], Path]) -> None:
     """Behaviour-clone the actor on expert demonstrations (bc.py) and write bc.pt."""
-    from formation.baselines import make_baseline
+    from formation.methods import make_method
     from formation.policies.bc import behaviour_clone, collect_demonstrations
 
     tc, net, alg = st["tc"], st["net"], st["runner"].alg
     name = str(_get(bc, "expert", "orca_f"))
-    expert = make_baseline(name, {}, st["env_cfg"])  # its tuned conf/method/<name>.yaml settings
+    # any method file (a baseline, a variant, a controller of one's own) with its own settings, not the run's
+    expert = make_method(compose_with(cfg, "method", name, "train.bc.expert"), st["env_cfg"])
     demo_env = FormationEnv(st["env_cfg"], num_envs=int(_get(bc, "num_envs", 300)),
                             seed=training_episode_seed(tc["seed"] + 1))
     t0 = time.time()

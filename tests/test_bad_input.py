@@ -45,6 +45,17 @@ ROOT = Path(__file__).resolve().parents[1]
     (["method.time_horizon=-5"], "error: method.time_horizon=-5: must be > 0"),  # ran on
     (["method=apf_f", "method.static_gain=-1"], "error: method.static_gain=-1: must be >= 0"),
     (["method=straight", "method.goal_gain=x"], "error: method.goal_gain='x': not a number"),
+    # checked against the config files: a string was true, a + key nobody read, a preset that sweeps only with -m
+    (["eval.greedy=maybe"], "error: eval.greedy='maybe': must be true or false"),
+    (["viewer.live=maybe"], "error: viewer.live='maybe': must be true or false"),
+    (["+eval.episode=3"], "error: eval.episode: not a setting; eval has episodes, seed"),
+    (["+foo=1"], "error: foo: not a setting; the top level has"),
+    (["seed=abc"], "error: seed='abc': not a number"),
+    (["+sweep=table2"], "error: hydra.sweeper.params (method, scenario) only sweep with -m"),
+    (["device=cuda"] if not torch.cuda.is_available() else ["device=cuda:99"],
+     "error: device=cuda" if not torch.cuda.is_available() else "error:"),
+    (["device=nope"], "error: device='nope': not a torch device"),
+    (["+method.goal_gian=3"], "error: method.goal_gian: not a setting of the orca_f controller"),
 ])
 def test_bad_run_settings_are_one_line(tmp_path: Path, overrides: list[str], message: str) -> None:
     import subprocess
@@ -269,3 +280,36 @@ def test_a_benchmarks_bad_argument_is_one_line(script: str, argv: list[str], mes
         module.main()
     said = exit_.value.code if isinstance(exit_.value.code, str) else capsys.readouterr().err.strip().splitlines()[-1]
     assert message in said
+
+
+def test_a_sweep_runs_its_other_jobs_past_one_with_bad_input(tmp_path: Path) -> None:
+    """A job's one-line error used to sys.exit the whole -m sweep there; now the others run and the sweep ends
+    with a line naming the failed job (exit 1)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "run.py", "-m", "method=straight", "scenario=sparse", "eval.episodes=1",
+                           "eval.figure=false", "eval.seed=-1,0", f"hydra.sweep.dir={tmp_path}"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert "error: seed=-1: must be a whole number" in proc.stderr
+    assert "error: job 0 of the sweep failed (its line above); the other jobs ran" in proc.stderr
+    assert (tmp_path / "1_straight_sparse" / "results.json").is_file()
+    assert "Traceback" not in proc.stderr
+
+
+def test_check_settings_against_the_files() -> None:
+    from formation.env.config import ConfigError, check_settings
+
+    base = {"eval": {"episodes": 100, "greedy": True, "label": None}, "distill": {"bf16": False}}
+    check_settings({"eval": {"episodes": 5.0, "greedy": False, "label": "x"}, "distill": {"bf16": "all"}}, base,
+                   free=("distill.bf16",))
+    check_settings({"distill": {"bf16": False, "teacher_method": {"a": 1}}}, base,
+                   optional=("distill.teacher_method",))
+    for given, message in (({"eval": {"episodes": "x"}}, "eval.episodes='x': not a number"),
+                           ({"eval": {"episodes": float("inf")}}, "eval.episodes=inf: must be a finite number"),
+                           ({"eval": {"episodes": True}}, "eval.episodes=True: must be a finite number"),
+                           ({"eval": 3}, "eval=3: a group of settings (episodes, greedy, label)"),
+                           ({"distill": {"bf16": "all"}}, "distill.bf16='all': must be true or false")):
+        with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+            check_settings(given, base)

@@ -129,3 +129,17 @@ def test_a_method_that_cannot_be_built_is_one_line(own: Path, monkeypatch: pytes
     with pytest.raises(ConfigError) as err:
         make_method(cfg, load_env_config("sparse"))
     assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_method_from_the_config_dir_is_found_where_a_method_is_named(own: Path) -> None:
+    """train.shield_loss_from (and distill.teacher, eval.label) look a method up beyond conf/: a --config-dir one
+    was "unknown method" there while method= ran it."""
+    (own / "conf" / "method" / "ours_shield_mine.yaml").write_text(
+        "defaults:\n  - ours_shield\n  - _self_\nname: ours_shield_mine\nshield_margin: 0.2\n")
+    run = subprocess.run([sys.executable, str(ROOT / "run.py"), "--config-dir", str(own / "conf"), "mode=train",
+                          "method=ours", "train.iterations=1", "train.num_envs=8", "train.shield_loss=1.0",
+                          "train.shield_loss_from=ours_shield_mine", "train.progress=false",
+                          f"hydra.run.dir={own / 'run'}"], capture_output=True, text=True, timeout=300, cwd=own,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert run.returncode == 0, run.stderr[-1500:]
+    assert (own / "run" / "last.pt").is_file()

@@ -369,6 +369,13 @@ def test_warm_start_from_orca_demonstrations(tmp_path: Path) -> None:
     assert changed
 
 
+def test_the_warm_starts_expert_is_any_method_file(tmp_path: Path) -> None:
+    """train.bc.expert goes through make_method: straight (not a baseline of the old list) clones too."""
+    train(_cfg(tmp_path, "train.iterations=1", "train.bc.enabled=true", "train.bc.expert=straight",
+               "train.bc.num_envs=8", "train.bc.steps=10", "train.bc.epochs=1", "train.bc.critic_warmup=0"))
+    assert json.loads((tmp_path / "bc_metrics.json").read_text())["bc_rows"] == 8 * 10 * 3
+
+
 def test_resume_inside_a_warm_start_keeps_its_critic_warmup(tmp_path: Path) -> None:
     """bc.critic_warmup is not train.critic_warmup: the checkpoint keeps the length in force for a resume."""
     pytest.importorskip("formation.baselines.orca_f")
@@ -601,3 +608,20 @@ def test_sigterm_in_the_last_iteration_ends_a_finished_run(tmp_path: Path, monke
 
     monkeypatch.setattr(DensityCurriculum, "record", record_and_kill)
     assert load_checkpoint(train(_cfg(tmp_path, "train.iterations=2")))["iteration"] == 2  # returns: not Interrupted
+
+
+def test_a_sweep_jobs_checkpoint_names_its_own_command(tmp_path: Path) -> None:
+    """Each job of a -m training sweep records run.py with its own overrides (sys.argv named the whole sweep, so
+    results.json's checkpoint_made_by lost the job's reward weight)."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, "run.py", "-m", "mode=train", "method=ours", "train.iterations=1",
+                          "train.num_envs=8", "train.progress=false", "reward.avoid_weight=10,20",
+                          f"hydra.sweep.dir={tmp_path}"], cwd=root, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-1500:]
+    for job, weight in ((0, 10), (1, 20)):
+        command = load_checkpoint(next(tmp_path.glob(f"{job}_*")) / "last.pt")["command"]
+        assert command.startswith("run.py mode=train method=ours") and f"reward.avoid_weight={weight}" in command
+        assert f"(job {job} of: " in command

@@ -48,6 +48,35 @@ def config_number(name: str, value: Any, kind: type = float, at_least: float | N
     return number
 
 
+def check_settings(given: Mapping[str, Any], base: Mapping[str, Any], prefix: str = "",
+                   optional: Collection[str] = (), free: Collection[str] = ()) -> None:
+    """A one-line ConfigError for the first setting of ``given`` that ``base`` (the same config files with no
+    command-line overrides) does not have, or whose value is not of the file's kind: true/false for a bool, a
+    finite number for a number. Hydra passes ``eval.greedy=maybe`` on as a string (which is true) and
+    ``+eval.episode=3`` as a new key that nothing reads. ``optional``: keys (dotted) that may be added;
+    ``free``: keys whose value may be of another kind than the file's (``distill.bf16``: false, true or all)."""
+    for key, value in given.items():
+        name = f"{prefix}{key}"
+        if key not in base:
+            if not any(name == o or name.startswith(f"{o}.") for o in optional):
+                raise ConfigError(f"{name}: not a setting; {prefix.rstrip('.') or 'the top level'} has "
+                                  f"{', '.join(map(str, base))}")
+            continue
+        default = base[key]
+        if name in free or value is None or default is None:
+            continue
+        if isinstance(default, Mapping):
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"{name}={value!r}: a group of settings ({', '.join(map(str, default))})")
+            check_settings(value, default, f"{name}.", optional, free)
+        elif isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ConfigError(f"{name}={value!r}: must be true or false")
+        elif isinstance(default, (int, float)):
+            if isinstance(value, bool) or not math.isfinite(config_number(name, value)):
+                raise ConfigError(f"{name}={value!r}: must be a finite number")
+
+
 def action_table(speed_levels: Any, num_directions: int) -> torch.Tensor:
     """World velocity [levels x directions, 2] (float64) of each discrete action, index = speed * dirs + direction."""
     speeds = torch.tensor([float(v) for v in speed_levels], dtype=torch.float64)
@@ -310,6 +339,25 @@ def command_line_overrides() -> list[str]:
         return list(HydraConfig.get().overrides.task)
     except ValueError:  # not under Hydra (tests, notebooks)
         return []
+
+
+def run_command() -> str:
+    """The command that gives this run (for a checkpoint's provenance): the command line, or for a job of a -m
+    sweep, run.py with the job's own overrides (the sweep's line names every job's values at once)."""
+    import sys
+
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    command = " ".join(sys.argv)
+    try:
+        hydra_cfg = HydraConfig.get()
+    except ValueError:  # not under Hydra
+        return command
+    if hydra_cfg.mode != RunMode.MULTIRUN:
+        return command
+    return (f"run.py {' '.join(hydra_cfg.overrides.task)} hydra.run.dir={hydra_cfg.runtime.output_dir} "
+            f"(job {hydra_cfg.job.num} of: {command})")
 
 
 def command_line_keys() -> set[str]:

@@ -94,9 +94,12 @@ def check_network(
     differ = [k for k in keys if saved.get(k) != spec.get(k)]
     diff = [f"{k}={saved.get(k)!r} (config {spec.get(k)!r})" for k in differ]
     if diff:
-        # the sizes come from network= (K too, network.max_entities), the team size from env.num_agents
+        # the sizes come from network= (K too, network.max_entities), the team size from env.num_agents, the
+        # encoder from the method (ours: lstm, mappo: nearest)
         fix = [f"env.num_agents={saved.get('num_agents')!r}"] if "num_agents" in differ else []
-        fix += ["the matching network= config"] if set(differ) - {"num_agents"} else []
+        fix += [f"a method with encoder {saved.get('encoder')!r} (ours and its variants: lstm; mappo: nearest)"] \
+            if "encoder" in differ else []
+        fix += ["the matching network= config"] if set(differ) - {"num_agents", "encoder"} else []
         raise CheckpointMismatchError(
             f"checkpoint {path} has a different network: " + ", ".join(diff) + "; use " + " and ".join(fix)
         )

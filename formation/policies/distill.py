@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import copy
 import json
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -34,6 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from formation.env import ConfigError, FormationEnv, build_env_config, config_number
+from formation.env.config import run_command
 from formation.env.masks import TERMINAL_SETTINGS
 from formation.methods import compose_with, env_for_method
 from formation.policies.checkpoint import (
@@ -488,7 +488,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                                              # what a resume needs to re-collect this round and to go on after it
                                              "generator_start": generator_start, "generator_next": gen.get_state(),
                                              "window_first": window_first, "world": world,
-                                             "command": " ".join(sys.argv), "resumed_from": str(resume or ""),
+                                             "command": run_command(), "resumed_from": str(resume or ""),
                                              "settings": dc}}  # the full distill config: defaults change
             path = save_checkpoint(out_dir / "last.pt", payload)
             save_checkpoint(out_dir / f"round_{r:02d}.pt", payload)
