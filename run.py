@@ -34,6 +34,8 @@ def check_device(name: str, value: object) -> None:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"{name}={value}: this machine has no CUDA device (torch.cuda.is_available() is false); "
                           "use cpu")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ConfigError(f"{name}={value}: this machine has {torch.cuda.device_count()} CUDA device(s)")
 
 
 def check_run(cfg: DictConfig) -> None:
@@ -43,16 +45,21 @@ def check_run(cfg: DictConfig) -> None:
     from hydra.types import RunMode
     from omegaconf import OmegaConf
 
-    from formation.env.config import check_settings
+    from formation.env.config import check_settings, command_line_keys
 
     hydra_cfg = HydraConfig.get()
-    params = OmegaConf.select(hydra_cfg, "sweeper.params") or {}
-    if hydra_cfg.mode != RunMode.MULTIRUN and params:
-        raise ConfigError(f"hydra.sweeper.params ({', '.join(params)}) only sweep with -m (python run.py -m ...): "
-                          "this single run would ignore them")
-    choices = {g: c for g, c in hydra_cfg.runtime.choices.items() if "/" not in g and g != "sweep" and c}
-    base = OmegaConf.to_container(compose("config", overrides=[f"{g}={c}" for g, c in choices.items()]),
-                                  resolve=True)
+    unpinned = set(OmegaConf.select(hydra_cfg, "sweeper.params") or {}) - command_line_keys()
+    if hydra_cfg.mode != RunMode.MULTIRUN and unpinned:  # (a sweep job's recorded command pins them all)
+        raise ConfigError(f"hydra.sweeper.params ({', '.join(sorted(unpinned))}) only sweep with -m (python run.py "
+                          "-m ...): this single run would ignore them")
+    # the same config files without the other overrides: the command line's group choices, + ones included
+    groups = [o for o in hydra_cfg.overrides.task if o.split("=", 1)[0].lstrip("+~") in hydra_cfg.runtime.choices]
+    try:
+        base = OmegaConf.to_container(compose(hydra_cfg.job.config_name, overrides=groups), resolve=True)
+    except Exception as err:  # noqa: BLE001 - a composition this check cannot redo: Hydra composed the run itself
+        print(f"note: the command line is not checked against the config files ({type(err).__name__})",
+              file=sys.stderr)
+        return
     given = OmegaConf.to_container(cfg, resolve=True)
     check_settings({k: v for k, v in given.items() if k in CHECKED_HERE or k not in base},  # type: ignore[union-attr]
                    {k: v for k, v in base.items() if k in CHECKED_HERE},  # type: ignore[union-attr]
@@ -146,7 +153,8 @@ def main(cfg: DictConfig) -> None:
 
         if _multirun():
             job = HydraConfig.get().job.num
-            raise SweepJobFailed(f"error: job {job} of the sweep failed (its line above); the other jobs ran") from None
+            raise SweepJobFailed(f"error: job {job} of the sweep failed, the first that did (each failed job printed "
+                                 "its error above); the other jobs ran") from None
         sys.exit(2)
 
 

@@ -151,11 +151,12 @@ def sensed_env(policy: Policy, env_cfg: EnvConfig) -> EnvConfig:
     return env_for_method(policy, env_cfg, keep_k=keep)
 
 
-def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:
+def make_method(cfg: DictConfig, env_cfg: EnvConfig, given: Collection[str] | None = None) -> Policy:
     """The Policy of cfg.method, by its ``kind``: ``learned`` loads a checkpoint, ``baseline`` builds the
     built-in ``controller`` (orca_f, apf_f, straight; default: the config's name), ``python`` instantiates the
     user's ``_target_`` class. The policy carries the config's ``name``, so a variant (a new conf/method file
-    with its own name) is told apart in results, recordings and tables."""
+    with its own name) is told apart in results, recordings and tables. ``given``: the method keys the user set
+    for this config (None: the run's command line, for the run's own method; () for one composed beside it)."""
     name = cfg.method.name
     params: dict[str, Any] = OmegaConf.to_container(cfg.method, resolve=True)  # type: ignore[assignment]
     kind = params.get("kind")
@@ -169,7 +170,7 @@ def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:
     if kind == "learned":  # ours, mappo, ours_edge, or any config of that kind
         from formation.policies.learned import load_learned_policy
 
-        return load_learned_policy(cfg, env_cfg)
+        return load_learned_policy(cfg, env_cfg, given=given)
     if kind == "baseline":
         from formation.baselines import BASELINES, make_baseline
 
@@ -178,16 +179,16 @@ def make_method(cfg: DictConfig, env_cfg: EnvConfig) -> Policy:
             why = "method.controller" if "controller" in params else "method.name (no method.controller given)"
             raise ConfigError(f"{why}={controller!r}: not a built-in baseline; options: {', '.join(BASELINES)} "
                               "(a controller of your own: kind: python with _target_, docs/CONTRACTS.md)")
-        policy = make_baseline(controller, params, env_cfg)
+        policy = make_baseline(controller, params, env_cfg, given=given)
     elif kind == "python":
-        policy = _python_method(params, env_cfg)
+        policy = _python_method(params, env_cfg, method_keys_given() if given is None else given)
     else:
         raise ConfigError(f"method={name}: method.kind={kind!r}; options: learned, baseline, python")
     policy.name = str(name)
     return policy
 
 
-def _python_method(params: dict[str, Any], env_cfg: EnvConfig) -> Policy:
+def _python_method(params: dict[str, Any], env_cfg: EnvConfig, given: Collection[str]) -> Policy:
     """``_target_(env_cfg=env_cfg, **settings)``: the user's Policy class with the config's other keys (after
     its ``per_scenario`` entries for this scenario) as keyword arguments."""
     import importlib
@@ -208,7 +209,7 @@ def _python_method(params: dict[str, Any], env_cfg: EnvConfig) -> Policy:
         raise ConfigError(f"method._target_={target!r}: {module_name} has no {class_name}")
     if not (isinstance(cls, type) and issubclass(cls, Policy)):
         raise ConfigError(f"method._target_={target!r}: not a subclass of formation.policies.Policy")
-    settings = {k: v for k, v in scenario_params(params, str(env_cfg.scenario), method_keys_given()).items()
+    settings = {k: v for k, v in scenario_params(params, str(env_cfg.scenario), given).items()
                 if k not in ("name", "kind", "_target_", "controller")}
     try:  # the settings are checked against the signature, so that an error inside the class keeps its traceback
         inspect.signature(cls).bind(env_cfg=env_cfg, **settings)

@@ -8,6 +8,8 @@ loops. Each cell's environment is the plain evaluation's (``build_env_config(cfg
 cfg.reward, cfg.robot)``) with only the four sim-to-real fields replaced, so the cell (noise 0, delay 0,
 ideal) reproduces ``mode=eval`` episode for episode, and every method faces the same episodes; the noise draws
 are a function of seed, episode, step and the number of sensed entities, so methods with the same K see the same.
+The command line's ``env.*`` settings apply to every cell, except that the arena cells keep the keys the arena's
+own env block sets (its lengths: they were given for the composed scenario).
 
 Writes into the run folder: ``robustness.csv`` (one row per cell: the results.json metrics),
 ``robustness_episodes.csv`` (every episode of every cell), ``robustness.md`` (tables) and

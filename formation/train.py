@@ -765,7 +765,7 @@ def _warm_start(cfg: DictConfig, st: dict[str, Any], bc: dict[str, Any], writer:
     tc, net, alg = st["tc"], st["net"], st["runner"].alg
     name = str(_get(bc, "expert", "orca_f"))
     # any method file (a baseline, a variant, a controller of one's own) with its own settings, not the run's
-    expert = make_method(compose_with(cfg, "method", name, "train.bc.expert"), st["env_cfg"])
+    expert = make_method(compose_with(cfg, "method", name, "train.bc.expert"), st["env_cfg"], given=())
     demo_env = FormationEnv(st["env_cfg"], num_envs=int(_get(bc, "num_envs", 300)),
                             seed=training_episode_seed(tc["seed"] + 1))
     t0 = time.time()

@@ -51,9 +51,10 @@ ROOT = Path(__file__).resolve().parents[1]
     (["+eval.episode=3"], "error: eval.episode: not a setting; eval has episodes, seed"),
     (["+foo=1"], "error: foo: not a setting; the top level has"),
     (["seed=abc"], "error: seed='abc': not a number"),
-    (["+sweep=table2"], "error: hydra.sweeper.params (method, scenario) only sweep with -m"),
+    (["+sweep=reward_weights"],
+     "error: hydra.sweeper.params (reward.avoid_weight, reward.formation_weight) only sweep with -m"),
     (["device=cuda"] if not torch.cuda.is_available() else ["device=cuda:99"],
-     "error: device=cuda" if not torch.cuda.is_available() else "error:"),
+     "error: device=cuda" if not torch.cuda.is_available() else "error: device=cuda:99: this machine has"),
     (["device=nope"], "error: device='nope': not a torch device"),
     (["+method.goal_gian=3"], "error: method.goal_gian: not a setting of the orca_f controller"),
 ])
@@ -293,7 +294,7 @@ def test_a_sweep_runs_its_other_jobs_past_one_with_bad_input(tmp_path: Path) -> 
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
     assert "error: seed=-1: must be a whole number" in proc.stderr
-    assert "error: job 0 of the sweep failed (its line above); the other jobs ran" in proc.stderr
+    assert "error: job 0 of the sweep failed, the first that did" in proc.stderr
     assert (tmp_path / "1_straight_sparse" / "results.json").is_file()
     assert "Traceback" not in proc.stderr
 
@@ -313,3 +314,15 @@ def test_check_settings_against_the_files() -> None:
                            ({"distill": {"bf16": "all"}}, "distill.bf16='all': must be true or false")):
         with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
             check_settings(given, base)
+
+
+def test_a_sweep_preset_runs_alone_when_the_command_line_pins_what_it_sweeps(tmp_path: Path) -> None:
+    """A sweep job's recorded command (+sweep=... with every swept key given) runs without -m."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "run.py", "+sweep=table2", "method=orca_f", "scenario=sparse",
+                           "eval.episodes=1", "eval.figure=false", f"hydra.run.dir={tmp_path}"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-800:]
+    assert (tmp_path / "results.json").is_file()

@@ -145,6 +145,8 @@ def test_a_resume_continues_the_run_as_if_it_had_not_stopped(tmp_path: Path, cap
     resumed = distill(_cfg("distill.rounds=2", f"distill.resume={stopped / 'last.pt'}", *RESUME), tmp_path / "x")
     assert "re-collecting rounds 0-1 for the row window" in capsys.readouterr().out
     assert resumed == stopped / "last.pt" and load_checkpoint(resumed)["distill"]["round"] == 3
+    first, last = (load_checkpoint(stopped / f"round_{r:02d}.pt")["distill"] for r in (1, 3))
+    assert last["command"] == first["command"] and len(last["resume_commands"]) == 1  # the start and the resume
     for r in (2, 3):
         assert _same_actor(load_checkpoint(straight.parent / f"round_{r:02d}.pt"),
                            load_checkpoint(stopped / f"round_{r:02d}.pt")), r

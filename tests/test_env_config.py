@@ -141,3 +141,20 @@ def test_run_py_passes_the_command_lines_env_keys(tmp_path) -> None:
 def test_a_reward_weight_that_is_no_number_is_one_line(key: str, value: object, message: str) -> None:
     with pytest.raises(ConfigError, match=message.replace("[", r"\[")):
         load_env_config("sparse", **{key: value})
+
+
+def test_another_scenario_of_the_run_keeps_its_own_env_block(tmp_path) -> None:
+    """The command line's env.formation.side=2.5 is for scenario=dense; the robustness grid's arena cell keeps the
+    arena's 0.6 m (2.5 m slots do not fit the 6 m arena, so the run would stop there)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, str(root / "run.py"), "mode=robustness", "method=straight",
+                          "scenario=dense", "env.formation.side=2.5", "robustness.episodes=1",
+                          "robustness.obs_noise=[0.0]", "robustness.action_delay=[0]", "robustness.dynamics=[ideal]",
+                          "robustness.figure=false", f"hydra.run.dir={tmp_path}"],
+                         capture_output=True, text=True, timeout=120, cwd=root)
+    assert run.returncode == 0, run.stderr[-1500:]
+    assert "arena ideal noise 0 delay 0" in run.stdout

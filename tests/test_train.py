@@ -624,4 +624,4 @@ def test_a_sweep_jobs_checkpoint_names_its_own_command(tmp_path: Path) -> None:
     for job, weight in ((0, 10), (1, 20)):
         command = load_checkpoint(next(tmp_path.glob(f"{job}_*")) / "last.pt")["command"]
         assert command.startswith("run.py mode=train method=ours") and f"reward.avoid_weight={weight}" in command
-        assert f"(job {job} of: " in command
+        assert f"  # job {job} of: " in command and "hydra.run.dir" not in command.split("#")[0]

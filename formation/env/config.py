@@ -256,11 +256,11 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, gi
                      **overrides: Any) -> EnvConfig:
     """Merge the config groups and validate. A scenario may set env keys under `env:` (the arena's lengths);
     the keys in ``given`` (``formation.side``, ``agent_radius``, ...: default, the ``env.`` keys of this run's
-    command line) keep env's value, since the user set them for this run."""
+    command line, when ``scenario`` is the run's own) keep env's value, since the user set them for this run."""
     env_d = _as_dict(env)
     scen_d = _as_dict(scenario)
     if given is None:
-        given = _env_keys_given()
+        given = _env_keys_given(str(scen_d.get("name", "")))
     for key, value in _as_dict(scen_d.get("env")).items():
         if key == "formation" and isinstance(value, Mapping) and isinstance(env_d.get(key), Mapping):
             if key not in given:  # merged key by key: env.formation.side=... on the command line wins
@@ -356,8 +356,7 @@ def run_command() -> str:
         return command
     if hydra_cfg.mode != RunMode.MULTIRUN:
         return command
-    return (f"run.py {' '.join(hydra_cfg.overrides.task)} hydra.run.dir={hydra_cfg.runtime.output_dir} "
-            f"(job {hydra_cfg.job.num} of: {command})")
+    return f"run.py {' '.join(hydra_cfg.overrides.task)}  # job {hydra_cfg.job.num} of: {command}"
 
 
 def command_line_keys() -> set[str]:
@@ -365,8 +364,18 @@ def command_line_keys() -> set[str]:
     return {o.split("=", 1)[0].lstrip("+~") for o in command_line_overrides()}
 
 
-def _env_keys_given() -> set[str]:
-    """The ``env.<key>`` settings of this run's command line (without the prefix)."""
+def _env_keys_given(scenario: str) -> set[str]:
+    """The ``env.<key>`` settings of this run's command line (without the prefix), for the run's own scenario:
+    they were set for it, and another scenario the run builds (robustness's arena cells, a distillation's
+    validation) keeps its own env block."""
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        own = HydraConfig.get().runtime.choices.get("scenario")
+    except ValueError:  # not under Hydra
+        return set()
+    if own is not None and own != scenario:
+        return set()
     return {k.removeprefix("env.") for k in command_line_keys() if k.startswith("env.")}
 
 

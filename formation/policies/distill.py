@@ -386,6 +386,9 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
     student_actor, student_spec, resumed = _load_student(cfg, dc, teacher, base)
     resume = dc.get("resume")
     start = int(resumed["round"]) + 1 if resumed else 0
+    commands = {"command": resumed.get("command", ""),  # (a checkpoint before the list: its last command)
+                "resume_commands": [*resumed.get("resume_commands", []), run_command()]} if resumed else \
+        {"command": run_command(), "resume_commands": []}
     minutes_before = float(resumed.get("elapsed_minutes", 0.0))
     if resumed and 0 < max_minutes <= minutes_before:  # the clock is read after a round: it would run one more
         raise ConfigError(f"distill.resume={resume}: the run has distilled {minutes_before:.1f} min, so "
@@ -488,7 +491,8 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
                                              # what a resume needs to re-collect this round and to go on after it
                                              "generator_start": generator_start, "generator_next": gen.get_state(),
                                              "window_first": window_first, "world": world,
-                                             "command": run_command(), "resumed_from": str(resume or ""),
+                                             # the command that started the run and those that resumed it
+                                             **commands, "resumed_from": str(resume or ""),
                                              "settings": dc}}  # the full distill config: defaults change
             path = save_checkpoint(out_dir / "last.pt", payload)
             save_checkpoint(out_dir / f"round_{r:02d}.pt", payload)

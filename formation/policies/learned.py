@@ -216,9 +216,8 @@ def load_learned_policy(
     policy.trained_agents = int(spec.get("num_agents", 3))  # the N of its training worlds (3: before it was kept)
     # the commands that made these weights (a distillation's own, not its teacher's; a training run's first and
     # its resumes), for results.json: a run's reward or env overrides live in them, not in the evaluation's
-    distilled = ckpt.get("distill") or {}
-    made_by = [distilled["command"]] if distilled.get("command") else \
-        [c for c in (ckpt.get("command"), *ckpt.get("resume_commands", [])) if c]
+    made = ckpt.get("distill") if (ckpt.get("distill") or {}).get("command") else ckpt
+    made_by = [c for c in (made.get("command"), *made.get("resume_commands", [])) if c]
     policy.made_by = " ; then ".join(map(str, made_by)) or None
     try:  # provenance for results.json and the robustness tables
         policy.checkpoint = str(Path(path).resolve().relative_to(REPO_ROOT))
