@@ -85,9 +85,10 @@ def _run(cfg: DictConfig) -> None:
         from formation.methods import make_method, run_label, sensed_env
 
         label = run_label(cfg)  # a bad label fails before the episodes are played
-        episodes, seed, num_envs, record = (config_number(f"eval.{k}", cfg.eval[k], int, **bounds) for k, bounds in
-                                            (("episodes", {"at_least": 1}), ("seed", {}), ("num_envs", {"at_least": 1}),
-                                             ("record", {"at_least": 0})))
+        bounds = {"episodes": {"at_least": 1}, "seed": {"at_least": 0, "at_most": 2**32 - 1},  # the env's seeds
+                  "num_envs": {"at_least": 1}, "record": {"at_least": 0}}
+        episodes, seed, num_envs, record = (config_number(f"eval.{k}", cfg.eval[k], int, **b) for k, b in
+                                            bounds.items())
         policy = make_method(cfg, env_cfg)
         env_cfg = sensed_env(policy, env_cfg)  # the K it was trained with, unless the command line set one
         live = None

@@ -100,7 +100,9 @@ def resolve_settings(cfg: DictConfig) -> dict[str, Any]:
             raise ConfigError(f"{name} and network.{key} are both null: set one of them")
     tc["ppo"] = ppo
     tc["threads"] = int(_get(tc, "threads", cfg.get("threads", 1)))
-    tc["seed"] = int(_get(tc, "seed", cfg.get("seed", 0)))
+    # training episodes are seeds 2**31 + seed (never an evaluation seed), which must stay below 2**32
+    tc["seed"] = config_number("train.seed", _get(tc, "seed", cfg.get("seed", 0)), int, at_least=0,
+                               at_most=2**31 - 2)  # (a warm start's demonstrations use seed + 1)
     tc["device"] = str(_get(tc, "device", cfg.get("device", "cpu")))
     return {"train": tc, "network": net, "method": method}
 

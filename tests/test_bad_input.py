@@ -51,6 +51,8 @@ ROOT = Path(__file__).resolve().parents[1]
     (["+eval.episode=3"], "error: eval.episode: not a setting; eval has episodes, seed"),
     (["+foo=1"], "error: foo: not a setting; the top level has"),
     (["seed=abc"], "error: seed='abc': not a number"),
+    (["eval.seed=-1"], "error: eval.seed=-1: must be >= 0"),  # "seed=-1", from the env, did not name the key
+    (["eval.seed=4294967296"], "error: eval.seed=4294967296: must be <= 4294967295"),
     (["+sweep=reward_weights"],
      "error: hydra.sweeper.params (reward.avoid_weight, reward.formation_weight) only sweep with -m"),
     (["device=cuda"] if not torch.cuda.is_available() else ["device=cuda:99"],
@@ -293,7 +295,7 @@ def test_a_sweep_runs_its_other_jobs_past_one_with_bad_input(tmp_path: Path) -> 
                            "eval.figure=false", "eval.seed=-1,0", f"hydra.sweep.dir={tmp_path}"], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
-    assert "error: seed=-1: must be a whole number" in proc.stderr
+    assert "error: eval.seed=-1: must be >= 0" in proc.stderr
     assert "error: job 0 of the sweep failed, the first that did" in proc.stderr
     assert (tmp_path / "1_straight_sparse" / "results.json").is_file()
     assert "Traceback" not in proc.stderr

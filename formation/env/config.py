@@ -39,12 +39,15 @@ def config_number(name: str, value: Any, kind: type = float, at_least: float | N
     except (TypeError, ValueError):
         what = "not a whole number" if kind is int and fractional_kind else "not a number"
         raise ConfigError(f"{name}={value!r}: {what}") from None
+    def shown(bound: float) -> str:  # 4294967295, not 4.29497e+09
+        return str(int(bound)) if float(bound).is_integer() else f"{bound:g}"
+
     if at_least is not None and not number >= at_least:
-        raise ConfigError(f"{name}={value!r}: must be >= {at_least:g}")
+        raise ConfigError(f"{name}={value!r}: must be >= {shown(at_least)}")
     if above is not None and not number > above:
-        raise ConfigError(f"{name}={value!r}: must be > {above:g}")
+        raise ConfigError(f"{name}={value!r}: must be > {shown(above)}")
     if at_most is not None and not number <= at_most:
-        raise ConfigError(f"{name}={value!r}: must be <= {at_most:g}")
+        raise ConfigError(f"{name}={value!r}: must be <= {shown(at_most)}")
     return number
 
 
