@@ -10,9 +10,11 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from formation.env import ConfigError, EnvConfig
-from formation.env.config import command_line_keys
+from formation.env.config import command_line_keys, run_choice
 from formation.policies.base import Policy
 
+# the keys of a conf/method file that say what the method is, not settings passed to its controller
+METHOD_FILE_KEYS = ("name", "kind", "controller", "_target_", "per_scenario")
 _NOTED: set[tuple[Any, ...]] = set()  # the notes this run printed (a robustness grid asks once per cell)
 
 
@@ -85,16 +87,6 @@ def _multirun() -> bool:
         return False
 
 
-def _method_choice() -> str | None:
-    """The conf/method file this run composed (``method=<file>``); None outside Hydra."""
-    from hydra.core.hydra_config import HydraConfig
-
-    try:
-        return HydraConfig.get().runtime.choices.get("method")
-    except ValueError:  # not under Hydra
-        return None
-
-
 def run_label(cfg: DictConfig) -> str:
     """The name results.json, robustness.csv and the report tables give this run: eval.label, or the method's."""
     label = cfg.eval.get("label")
@@ -107,7 +99,7 @@ def run_label(cfg: DictConfig) -> str:
     from formation import group_options
     from formation.report import METHOD_LABELS
 
-    if label not in (cfg.method.name, _method_choice()) and label in group_options("method"):
+    if label not in (cfg.method.name, run_choice("method")) and label in group_options("method"):
         raise ConfigError(f"eval.label={label!r} is another method's name: the tables (and --compare-to-paper) "
                           f"would take this {cfg.method.name} run for {label}; choose a new name")
     shown = [m for m, name in METHOD_LABELS.items() if name == label and m != cfg.method.name]
@@ -210,7 +202,7 @@ def _python_method(params: dict[str, Any], env_cfg: EnvConfig, given: Collection
     if not (isinstance(cls, type) and issubclass(cls, Policy)):
         raise ConfigError(f"method._target_={target!r}: not a subclass of formation.policies.Policy")
     settings = {k: v for k, v in scenario_params(params, str(env_cfg.scenario), given).items()
-                if k not in ("name", "kind", "_target_", "controller")}
+                if k not in METHOD_FILE_KEYS}
     try:  # the settings are checked against the signature, so that an error inside the class keeps its traceback
         inspect.signature(cls).bind(env_cfg=env_cfg, **settings)
     except TypeError as err:  # a setting the class does not take, or one it needs and the config lacks

@@ -46,11 +46,12 @@ def make_baseline(name: str, cfg: Mapping[str, Any], env_cfg: Any, given: Collec
     from formation.env.config import CONF_DIR
 
     tuned = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "method" / f"{name}.yaml"), resolve=True)
-    unknown = sorted(set(cfg) - set(tuned) - {"name", "kind", "controller", "per_scenario"})
+    from formation.methods import METHOD_FILE_KEYS, method_keys_given
+
+    unknown = sorted(set(cfg) - set(tuned) - set(METHOD_FILE_KEYS))
     if unknown:  # a misspelt gain (+method.goal_gian=3) ran the tuned value under the method's name
         raise ConfigError(f"method.{unknown[0]}: not a setting of the {name} controller; its settings: "
-                          + ", ".join(k for k in tuned if k not in ("name", "kind", "controller", "per_scenario")))
-    from formation.methods import method_keys_given
+                          + ", ".join(k for k in tuned if k not in METHOD_FILE_KEYS))
 
     # what the user set (None: the run's command line) wins over the tuned per-scenario values
     cfg = scenario_params({**tuned, **cfg}, getattr(env_cfg, "scenario", ""),  # type: ignore[dict-item]

@@ -23,6 +23,7 @@ from omegaconf import OmegaConf
 from formation import make_env
 from formation.baselines import make_baseline
 from formation.env import CAUSES
+from formation.methods import METHOD_FILE_KEYS
 
 CONF_METHOD = Path(__file__).resolve().parents[2] / "conf" / "method"
 
@@ -34,7 +35,7 @@ def method_config(name: str, overrides: dict[str, Any] | None = None) -> dict[st
     unknown = sorted(set(overrides) - set(cfg))
     if unknown:  # a misspelt key would run the yaml's value under the row's label
         raise ValueError(f"--cfg: {name} has no setting {', '.join(unknown)}; options: "
-                         f"{', '.join(k for k in cfg if k not in ('per_scenario', 'name', 'kind', 'controller'))}")
+                         f"{', '.join(k for k in cfg if k not in METHOD_FILE_KEYS)}")
     cfg.update(overrides)
     for per in (cfg.get("per_scenario") or {}).values():  # an override wins over a scenario's tuned value too
         for key in overrides:

@@ -51,6 +51,13 @@ def config_number(name: str, value: Any, kind: type = float, at_least: float | N
     return number
 
 
+def _finite(name: str, value: Any) -> float:
+    number = config_number(name, value)
+    if not math.isfinite(number):
+        raise ConfigError(f"{name}={value!r}: must be a finite number")
+    return number
+
+
 def check_settings(given: Mapping[str, Any], base: Mapping[str, Any], prefix: str = "",
                    optional: Collection[str] = (), free: Collection[str] = ()) -> None:
     """A one-line ConfigError for the first setting of ``given`` that ``base`` (the same config files with no
@@ -76,8 +83,9 @@ def check_settings(given: Mapping[str, Any], base: Mapping[str, Any], prefix: st
             if not isinstance(value, bool):
                 raise ConfigError(f"{name}={value!r}: must be true or false")
         elif isinstance(default, (int, float)):
-            if isinstance(value, bool) or not math.isfinite(config_number(name, value)):
+            if isinstance(value, bool):
                 raise ConfigError(f"{name}={value!r}: must be a finite number")
+            _finite(name, value)
 
 
 def action_table(speed_levels: Any, num_directions: int) -> torch.Tensor:
@@ -178,13 +186,6 @@ def _as_dict(node: Any) -> dict:
     except ImportError:  # pragma: no cover
         pass
     return dict(node)
-
-
-def _finite(name: str, value: Any) -> float:
-    number = config_number(name, value)
-    if not math.isfinite(number):
-        raise ConfigError(f"{name}={value!r}: must be a finite number")
-    return number
 
 
 def _typed(name: str, value: Any, kind: str) -> Any:
@@ -367,16 +368,21 @@ def command_line_keys() -> set[str]:
     return {o.split("=", 1)[0].lstrip("+~") for o in command_line_overrides()}
 
 
+def run_choice(group: str) -> str | None:
+    """The option of config group ``group`` this run composed (``method=<file>``); None outside Hydra."""
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        return HydraConfig.get().runtime.choices.get(group)
+    except ValueError:  # not under Hydra
+        return None
+
+
 def _env_keys_given(scenario: str) -> set[str]:
     """The ``env.<key>`` settings of this run's command line (without the prefix), for the run's own scenario:
     they were set for it, and another scenario the run builds (robustness's arena cells, a distillation's
     validation) keeps its own env block."""
-    from hydra.core.hydra_config import HydraConfig
-
-    try:
-        own = HydraConfig.get().runtime.choices.get("scenario")
-    except ValueError:  # not under Hydra
-        return set()
+    own = run_choice("scenario")
     if own is not None and own != scenario:
         return set()
     return {k.removeprefix("env.") for k in command_line_keys() if k.startswith("env.")}
