@@ -4,7 +4,7 @@ overhead per step, and spawning's cost per episode. `bench_env.py --compile` tim
 
     python benchmarks/profile_env.py [--sizes 300,1024] [--compiled]
 
-The numbers behind README's "The environment" paragraph after the speed table.
+The numbers behind docs/environment.md's eager-mode and compiled costs (after the speed table).
 """
 
 from __future__ import annotations
