@@ -193,3 +193,27 @@ def test_a_partial_config_gets_the_tuned_settings_and_the_sensing_radius() -> No
     assert make_baseline("orca_f", method_cfg("orca_f", neighbor_dist=10.0), far).params.neighbor_dist == 8.0
     with pytest.raises(ValueError, match="unknown baseline 'zzz'"):
         make_baseline("zzz", {}, dense)
+
+
+def test_tune_composes_a_variant_of_a_baseline(tmp_path: Path) -> None:
+    """formation.baselines.tune loaded conf/method/<name>.yaml raw, so a variant (defaults: [apf_f, _self_]) had
+    no controller and none of its parent's gains; now it is composed as run.py composes it."""
+    from formation.baselines.tune import method_config, score
+
+    (tmp_path / "method").mkdir()
+    (tmp_path / "method" / "apf_soft.yaml").write_text("defaults: [apf_f, _self_]\nname: apf_soft\n"
+                                                       "dynamic_gain: 0.02\n")
+    variant = method_config("apf_soft", config_dir=tmp_path)
+    parent = method_config("apf_f")
+    assert variant["dynamic_gain"] == 0.02 and variant["name"] == "apf_soft"
+    assert {k: v for k, v in variant.items() if k not in ("dynamic_gain", "name")} == {
+        k: v for k, v in parent.items() if k not in ("dynamic_gain", "name")}
+    # the variant set back to its parent's gain plays the parent's episodes exactly
+    back = method_config("apf_soft", {"dynamic_gain": parent["dynamic_gain"]}, config_dir=tmp_path)
+    a, b = score("apf_soft", back, "sparse", 1000, episodes=8), score("apf_f", parent, "sparse", 1000, episodes=8)
+    timing = ("policy_s", "env_s")
+    assert {k: v for k, v in a.items() if k not in timing} == {k: v for k, v in b.items() if k not in timing}
+    with pytest.raises(ValueError, match="method 'ours' is not a tunable baseline"):
+        method_config("ours")
+    with pytest.raises(ValueError, match="unknown method 'apf_sfot'; options: .*apf_f"):
+        method_config("apf_sfot", config_dir=tmp_path)

@@ -2,7 +2,9 @@
 
     python -m formation.baselines.tune orca_f --seeds 1000,1001,1002 --cfg '{"formation_gain": 0.5}'
 
-Loads conf/method/<name>.yaml, applies the JSON overrides, runs `make_env(scenario, num_envs=episodes,
+Composes method=<name> as run.py does (a variant file, ``defaults: [apf_f, _self_]`` with its own name and
+gains, tunes its built-in controller from the variant's values; ``--config-dir`` adds a folder of your own
+method files), applies the JSON overrides, runs `make_env(scenario, num_envs=episodes,
 seed=seed)` until every world has finished one episode and counts only each world's first episode (so the
 episodes are 0..episodes-1 of the seed, as in the evaluation). Seeds >= 1000 are training seeds; the
 evaluation seed 0 is refused unless --allow-eval-seed is given. One JSON line per (seed, scenario).
@@ -20,17 +22,35 @@ from typing import Any
 import torch
 from omegaconf import OmegaConf
 
-from formation import make_env
-from formation.baselines import make_baseline
-from formation.env import CAUSES
+from formation import group_options, make_env
+from formation.baselines import BASELINES, make_baseline
+from formation.env import CAUSES, ConfigError
+from formation.env.config import CONF_DIR
 from formation.methods import METHOD_FILE_KEYS
 
-CONF_METHOD = Path(__file__).resolve().parents[2] / "conf" / "method"
 
+def method_config(name: str, overrides: dict[str, Any] | None = None,
+                  config_dir: str | Path | None = None) -> dict[str, Any]:
+    """The composed config of method=<name> (its defaults list resolved, as run.py composes it) as a dict, with
+    overrides applied; ``config_dir``: a folder of one's own ``method/<name>.yaml`` files, as run.py's
+    --config-dir. A method that is not a built-in baseline controller is refused in one line."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
 
-def method_config(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """conf/method/<name>.yaml as a dict, with overrides applied."""
-    cfg: dict[str, Any] = OmegaConf.to_container(OmegaConf.load(CONF_METHOD / f"{name}.yaml"))  # type: ignore
+    search = [f"hydra.searchpath=[file://{Path(config_dir).resolve()}]"] if config_dir else []
+    GlobalHydra.instance().clear()
+    options = set(group_options("method"))
+    if config_dir:
+        options |= {p.stem for p in (Path(config_dir) / "method").glob("*.yaml")}
+    if name not in options:
+        raise ValueError(f"unknown method {name!r}; options: {', '.join(sorted(options))}")
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        composed = compose("config", overrides=[f"method={name}", *search]).method
+    cfg: dict[str, Any] = OmegaConf.to_container(composed, resolve=True)  # type: ignore[assignment]
+    controller = cfg.get("controller", name)
+    if cfg.get("kind") != "baseline" or controller not in set(BASELINES) - {"straight"}:  # straight has no gains
+        raise ValueError(f"method {name!r} is not a tunable baseline (kind: baseline with controller orca_f or "
+                         f"apf_f); it is kind {cfg.get('kind')!r}, controller {controller!r}")
     overrides = dict(overrides or {})
     unknown = sorted(set(overrides) - set(cfg))
     if unknown:  # a misspelt key would run the yaml's value under the row's label
@@ -48,7 +68,7 @@ def score(name: str, cfg: dict[str, Any], scenario: str, seed: int, episodes: in
     """Outcome counts, mean time to goal of the successes, mean formation error, and timings."""
     env = make_env(scenario, num_envs=episodes, seed=seed)
     obs, _ = env.reset(seed=seed)
-    policy = make_baseline(name, cfg, env.cfg)
+    policy = make_baseline(cfg.get("controller", name), cfg, env.cfg, given=())
     policy.reset(None)
     finished = torch.zeros(episodes, dtype=torch.bool)
     cause = torch.full((episodes,), -1, dtype=torch.long)
@@ -77,7 +97,8 @@ def score(name: str, cfg: dict[str, Any], scenario: str, seed: int, episodes: in
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("name", choices=["orca_f", "apf_f"])
+    ap.add_argument("name", help="orca_f, apf_f or a variant of one (a conf/method file with controller: ...)")
+    ap.add_argument("--config-dir", help="a folder with method/<name>.yaml files of your own (as run.py's)")
     ap.add_argument("--seeds", default="1000", help="comma-separated training seeds (>= 1000)")
     ap.add_argument("--scenarios", default="sparse,medium,dense")
     ap.add_argument("--episodes", type=int, default=100)
@@ -96,8 +117,8 @@ def main() -> None:
             raise ValueError(f"--cfg {args.cfg!r}: not JSON ({err})") from None
         if not isinstance(overrides, dict):
             raise ValueError(f"--cfg {args.cfg}: a JSON object of settings, e.g. '{{\"formation_gain\": 1.0}}'")
-        cfg = method_config(args.name, overrides)
-    except ValueError as err:  # one line
+        cfg = method_config(args.name, overrides, args.config_dir)
+    except (ValueError, ConfigError) as err:  # one line
         ap.error(str(err))
     for seed in seeds:
         for scenario in args.scenarios.split(","):
