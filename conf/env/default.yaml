@@ -39,7 +39,7 @@ static_clear_static: 2.5
 spawn_attempts: 24           # rejection sampling: candidates per round ...
 spawn_rounds: 512            # ... and rounds (a jammed static layout is redrawn whole) before giving up
 spawn_pool: 1024             # auto-reset episodes spawned ahead in one batch (0: one spawn per reset); same episodes
-compile: false               # torch.compile the step: same episodes, 1.7-3.5x the steps/s after a 20-60 s compile
+compile: false               # torch.compile the step: same episodes, 1.9-2.7x the steps/s after a 20-60 s compile
 terminate_on_collision: true # training may set false to continue after a collision
 # Sim-to-real options (issue 7), all off by default: the robustness suite turns them on.
 dynamics: ideal              # ideal | mecanum (wheel PID chain of conf/robot/mecanum.yaml)
