@@ -158,3 +158,56 @@ def test_another_scenario_of_the_run_keeps_its_own_env_block(tmp_path) -> None:
                          capture_output=True, text=True, timeout=120, cwd=root)
     assert run.returncode == 0, run.stderr[-1500:]
     assert "arena ideal noise 0 delay 0" in run.stdout
+
+
+def _still_formation_avoid(env) -> float:
+    """The avoid term of one step with the agents standing in their slots around their start (no obstacles)."""
+    env.reset(seed=0)
+    env.agent_pos[:] = env.agent_pos.mean(1, keepdim=True) + env.offsets
+    _, _, _, _, info = env.step(torch.zeros(env.num_envs, env.num_agents, dtype=torch.long))
+    return float(info["reward_terms"]["avoid"].min())
+
+
+def test_the_arena_scales_the_danger_lengths_with_its_world() -> None:
+    """The arena scales every length of the main scenarios by 0.3 but left the reward's danger zone at 0.5 m: the
+    0.3 m body gap of its 0.6 m triangle sat inside it, so keeping the formation cost about -100 per step (4x
+    the full-speed progress reward), and its policy spread the triangle to 2 m sides (the scale-free formation
+    error cannot see that). Its reward block now scales delta and c; other scenarios keep the paper's."""
+    from formation import make_env
+
+    arena, dense = make_env("arena", num_envs=2, num_dynamic=0), make_env("dense", num_envs=2)
+    assert (arena.cfg.reward.danger_distance, arena.cfg.reward.danger_c) == (0.15, 0.15)
+    assert (dense.cfg.reward.danger_distance, dense.cfg.reward.danger_c) == (0.5, 0.5)
+    assert arena.cfg.reward.danger_b == dense.cfg.reward.danger_b  # a magnitude, not a length
+    assert _still_formation_avoid(arena) == 0.0
+    unscaled = make_env("arena", num_envs=2, num_dynamic=0, danger_distance=0.5, danger_c=0.5)
+    assert _still_formation_avoid(unscaled) < -90.0
+    # the same curve at scaled gaps: r(0.3 g) in the arena is r(g) in the field
+    from formation.env.geometry import danger_penalty
+
+    g = torch.tensor([0.05, 0.2, 0.4])
+    assert torch.allclose(danger_penalty(0.3 * g, 0.15, 0.5, 0.15, 2.5), danger_penalty(g, 0.5, 0.5, 0.5, 2.5))
+
+
+def test_the_command_lines_reward_keys_win_over_the_scenarios() -> None:
+    """reward.danger_distance=0.4 with scenario=arena is the user's, as env.* keys are; the block's other key
+    stays, and a run's other scenario (robustness's arena cells beside dense) keeps its own block."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+
+    from formation.env.config import CONF_DIR
+
+    def built(*overrides: str, scenario: str | None = None):
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = compose("config", overrides=list(overrides), return_hydra_config=True)
+            HydraConfig.instance().set_config(cfg)
+            scen = cfg.scenario if scenario is None else OmegaConf.load(group_file("scenario", scenario))
+            return build_env_config(cfg.env, scen, cfg.reward).reward
+
+    try:
+        own = built("scenario=arena", "reward.danger_distance=0.4")
+        assert (own.danger_distance, own.danger_c) == (0.4, 0.15)
+        other = built("scenario=dense", "reward.danger_distance=0.4", scenario="arena")
+        assert (other.danger_distance, other.danger_c) == (0.15, 0.15)
+    finally:
+        HydraConfig.instance().cfg = None

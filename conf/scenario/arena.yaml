@@ -1,6 +1,8 @@
 # The paper's real-robot arena (SPEC 11): 6 m x 6 m, 3 robots and 3 moving obstacles, all of radius
 # 0.15 m, obstacle speeds 0-1 m/s. Lengths of the main scenarios are scaled by 0.3 (radius 0.5 -> 0.15)
-# where the paper gives nothing: formation side, start-goal distance, clearances, goal tolerance.
+# where the paper gives nothing: formation side, start-goal distance, clearances, goal tolerance, and the
+# reward's danger lengths (delta and c of SPEC 6): unscaled, the 0.3 m body gap of the 0.6 m triangle sat inside
+# the 0.5 m danger zone, so keeping the formation cost -95 to -109 per step.
 name: arena
 num_dynamic: 3
 num_static: 0
@@ -23,3 +25,6 @@ env:
   static_lateral: 0.6
   static_clear_slot: 0.6
   static_clear_static: 0.75
+reward:
+  danger_distance: 0.15 # delta: 0.5 m x 0.3
+  danger_c: 0.15        # the danger penalty's length scale: 0.5 m x 0.3 (the same curve at scaled gaps)

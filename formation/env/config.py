@@ -258,11 +258,14 @@ def _offsets_from(formation: Any, num_agents: int) -> tuple[tuple[float, float],
 
 def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, given: Collection[str] | None = None,
                      **overrides: Any) -> EnvConfig:
-    """Merge the config groups and validate. A scenario may set env keys under `env:` (the arena's lengths);
+    """Merge the config groups and validate. A scenario may set env keys under `env:` (the arena's lengths) and
+    reward keys under `reward:` (the arena's danger lengths);
     the keys in ``given`` (``formation.side``, ``agent_radius``, ...: default, the ``env.`` keys of this run's
     command line, when ``scenario`` is the run's own) keep env's value, since the user set them for this run."""
     env_d = _as_dict(env)
     scen_d = _as_dict(scenario)
+    # the command line's reward.* keys win over the scenario's reward block as its env.* keys do over its env block
+    given_reward = _reward_keys_given(str(scen_d.get("name", ""))) if given is None else set()
     if given is None:
         given = _env_keys_given(str(scen_d.get("name", "")))
     for key, value in _as_dict(scen_d.get("env")).items():
@@ -272,6 +275,9 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, gi
         elif key not in given:
             env_d[key] = value
     rew_d = _as_dict(reward)
+    for key, value in _as_dict(scen_d.get("reward")).items():  # the arena's danger lengths, scaled like its world
+        if key not in given_reward:
+            rew_d[key] = value
     counts = {"num_dynamic": scen_d.get("num_dynamic"), "num_static": scen_d.get("num_static")}
     rew_fields = {f.name for f in dataclasses.fields(RewardConfig)}
     for key, value in overrides.items():
@@ -386,6 +392,15 @@ def _env_keys_given(scenario: str) -> set[str]:
     if own is not None and own != scenario:
         return set()
     return {k.removeprefix("env.") for k in command_line_keys() if k.startswith("env.")}
+
+
+def _reward_keys_given(scenario: str) -> set[str]:
+    """The ``reward.<key>`` settings of this run's command line, for the run's own scenario (as
+    :func:`_env_keys_given`): they win over the scenario's ``reward:`` block."""
+    own = run_choice("scenario")
+    if own is not None and own != scenario:
+        return set()
+    return {k.removeprefix("reward.") for k in command_line_keys() if k.startswith("reward.")}
 
 
 def validate(cfg: EnvConfig) -> None:
