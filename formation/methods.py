@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 from collections.abc import Collection, Mapping
+from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
@@ -112,6 +113,40 @@ def run_label(cfg: DictConfig) -> str:
 def command_line_sets(key: str) -> bool:
     """Whether this run's command line set ``key`` (:func:`command_line_keys`)."""
     return key in command_line_keys()
+
+
+def move_hydra_folder_into(run_dir: Path) -> None:
+    """A resume trains on in the run it resumes, so Hydra's fresh folder for it (under outputs/, holding only the
+    resume's .hydra/ and run.log) goes into that run, as ``<run>/resumes/<its time>``: no second folder to tell
+    apart from the run, and the run's own .hydra/ keeps the command that started it. A rename, so the open run.log
+    follows; a -m job, a hydra.run.dir the user gave (a folder of theirs) and a run outside Hydra stay as they are."""
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        hydra = HydraConfig.get()
+    except ValueError:  # not under Hydra
+        return
+    if _multirun() or any(o.split("=", 1)[0].lstrip("+") == "hydra.run.dir" for o in hydra.overrides.hydra):
+        return
+    hydra_dir = Path(hydra.runtime.output_dir).resolve()
+    run_dir = run_dir.resolve()
+    if hydra_dir == run_dir or run_dir in hydra_dir.parents:
+        return
+    target = run_dir / "resumes" / hydra_dir.name
+    try:
+        target.parent.mkdir(exist_ok=True)
+        hydra_dir.rename(target)
+    except OSError as err:  # another file system, a name taken: the folder stays, and the run says where
+        print(f"note: the resume's Hydra folder stays in {hydra_dir} ({err.strerror})", file=sys.stderr)
+        return
+    cwd = Path(hydra.runtime.cwd).resolve()
+    for folder in hydra_dir.parents:  # outputs/<mode>/<method>_<scenario>/ and up, where this run made them
+        if folder == cwd or cwd not in folder.parents:
+            break
+        try:
+            folder.rmdir()  # only if empty
+        except OSError:
+            break
 
 
 def new_run() -> None:

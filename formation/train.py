@@ -33,7 +33,7 @@ from tqdm import tqdm
 from formation.env import CAUSES, ConfigError, FormationEnv, build_env_config, config_number
 from formation.env.config import run_command
 from formation.env.masks import TERMINAL_SETTINGS
-from formation.methods import compose_with, scenario_params
+from formation.methods import compose_with, move_hydra_folder_into, scenario_params
 from formation.policies.checkpoint import (
     Interrupted,
     check_network,
@@ -457,6 +457,8 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
 
     out_dir = _out_dir(cfg, tc, resume)
     out_dir.mkdir(parents=True, exist_ok=True)
+    if resume:
+        move_hydra_folder_into(out_dir)
     episode_seed = training_episode_seed(tc["seed"])
     env = FormationEnv(env_cfg, num_envs=int(tc["num_envs"]), seed=episode_seed, device=tc["device"])
     cur_cfg = tc.get("curriculum", {}) or {}

@@ -553,3 +553,29 @@ def test_shipped_fast_pipeline_policy() -> None:
                  for p in (fast, ours)]
     safe = [float((data["target"].gather(1, a) > 0).float().mean()) for a in picks]
     assert safe[1] == 0.0 and safe[0] > 0.75, safe  # 0.88 of 310 rows when shipped
+
+
+def test_a_resume_keeps_hydras_folder_inside_the_run(tmp_path: Path) -> None:
+    """run.py mode=distill distill.resume=<run>/last.pt distilled on in <run> but left a fresh outputs/distill/...
+    folder holding only .hydra/ and run.log; it now moves to <run>/resumes/<time>/, beside the run's own .hydra/."""
+    import subprocess
+    import sys
+
+    run_py = Path(CONF).parent / "run.py"
+    cwd, run = tmp_path / "cwd", tmp_path / "run"
+    cwd.mkdir()
+
+    def run_py_with(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, str(run_py), *TINY, "distill.rounds=1", *args], cwd=cwd,
+                              capture_output=True, text=True, timeout=300)
+
+    start = run_py_with(f"hydra.run.dir={run}")
+    assert start.returncode == 0, start.stderr[-1500:]
+    started = (run / ".hydra" / "overrides.yaml").read_text()
+    resume = run_py_with(f"distill.resume={run / 'last.pt'}")
+    assert resume.returncode == 0, resume.stderr[-1500:]
+    assert list(cwd.iterdir()) == [] and (run / ".hydra" / "overrides.yaml").read_text() == started
+    (resumed,) = (run / "resumes").iterdir()
+    assert (resumed / "run.log").is_file() and f"distill.resume={run / 'last.pt'}" in (
+        resumed / ".hydra" / "overrides.yaml").read_text()
+    assert load_checkpoint(run / "last.pt")["distill"]["round"] == 1

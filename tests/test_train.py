@@ -625,3 +625,44 @@ def test_a_sweep_jobs_checkpoint_names_its_own_command(tmp_path: Path) -> None:
         command = load_checkpoint(next(tmp_path.glob(f"{job}_*")) / "last.pt")["command"]
         assert command.startswith("run.py mode=train method=ours") and f"reward.avoid_weight={weight}" in command
         assert f"  # job {job} of: " in command and "hydra.run.dir" not in command.split("#")[0]
+
+
+def test_a_resume_keeps_hydras_folder_inside_the_run(tmp_path: Path) -> None:
+    """run.py mode=train train.resume=<run>/last.pt trained on in <run> but left a fresh outputs/train/... folder
+    holding only .hydra/ and run.log; that folder now moves to <run>/resumes/<time>/, the run's own .hydra/ (the
+    command that started it) is kept, and a hydra.run.dir the user gives still wins."""
+    import subprocess
+    import sys
+
+    run_py = Path(__file__).resolve().parents[1] / "run.py"
+    cwd, run = tmp_path / "cwd", tmp_path / "run"
+    cwd.mkdir()
+
+    def run_py_with(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, str(run_py), "mode=train", "method=ours", "train.num_envs=8",
+                               "train.progress=false", *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+
+    start = run_py_with("train.iterations=1", f"hydra.run.dir={run}")
+    assert start.returncode == 0, start.stderr[-1500:]
+    started = (run / ".hydra" / "overrides.yaml").read_text()
+    resume = run_py_with("train.iterations=2", f"train.resume={run / 'last.pt'}")
+    assert resume.returncode == 0, resume.stderr[-1500:]
+    assert f"resumed {run / 'last.pt'} at iteration 1" in resume.stdout
+    assert list(cwd.iterdir()) == []  # no outputs/ folder beside the run
+    assert (run / ".hydra" / "overrides.yaml").read_text() == started
+    (resumed,) = (run / "resumes").iterdir()
+    assert (resumed / "run.log").is_file() and f"train.resume={run / 'last.pt'}" in (
+        resumed / ".hydra" / "overrides.yaml").read_text()
+    ckpt = load_checkpoint(run / "last.pt")
+    assert ckpt["iteration"] == 2 and ckpt["resume_commands"][0].endswith(f"train.resume={run / 'last.pt'}")
+    assert [r["iteration"] for r in _metrics(run)][-2:] == [1, 2]
+    # a hydra.run.dir given with the resume is Hydra's folder, as for any run
+    elsewhere = tmp_path / "elsewhere"
+    given = run_py_with("train.iterations=3", f"train.resume={run / 'last.pt'}", f"hydra.run.dir={elsewhere}")
+    assert given.returncode == 0, given.stderr[-1500:]
+    assert (elsewhere / ".hydra").is_dir() and len(list((run / "resumes").iterdir())) == 1
+    assert load_checkpoint(run / "last.pt")["iteration"] == 3
+    # a resume of no checkpoint is the one-line error it was
+    missing = run_py_with(f"train.resume={tmp_path / 'nowhere' / 'last.pt'}")
+    assert missing.returncode == 2 and "Traceback" not in missing.stderr
+    assert missing.stderr.strip().splitlines()[-1] == f"error: checkpoint not found: {tmp_path / 'nowhere' / 'last.pt'}"

@@ -35,7 +35,7 @@ from tqdm import tqdm
 from formation.env import ConfigError, FormationEnv, build_env_config, config_number
 from formation.env.config import run_command
 from formation.env.masks import TERMINAL_SETTINGS
-from formation.methods import compose_with, env_for_method
+from formation.methods import compose_with, env_for_method, move_hydra_folder_into
 from formation.policies.checkpoint import (
     SIZE_KEYS,
     WIDTH_KEYS,
@@ -400,6 +400,7 @@ def distill(cfg: DictConfig, out_dir: Path) -> Path:
         for note in world_changes(resumed["world"], world) if "world" in resumed else []:
             print(f"note: distill.resume: {note}")  # the rebuilt window is collected in the new world
         trim_metrics(out_dir / "metrics.jsonl", "round", int(resumed["round"]))
+        move_hydra_folder_into(out_dir)
     student = LearnedPolicy(student_actor, name=str(method["name"]))
     student.max_entities = teacher.max_entities
     out_dir.mkdir(parents=True, exist_ok=True)
