@@ -36,6 +36,23 @@ FORMATION_COLOR: RGB = (20, 20, 20)
 COLLISION_COLOR: RGB = (255, 0, 0)
 BOUND_COLOR: RGB = (230, 120, 120)
 
+def _swatch(rgb: RGB) -> str:
+    return f'<span style="color: rgb{rgb}; font-size: 1.2em">&#9632;</span>'
+
+
+# what each colour is (the viewer's Legend folder): nothing on the canvas says it
+LEGEND_HTML = "<div style='font-size: 0.85em; line-height: 1.5'>" + "<br>".join([
+    f"{''.join(_swatch(c) for c in AGENT_COLORS[:3])} agents a0, a1, a2, ... (discs), their goal slots (rings), "
+    "paths",
+    f"{_swatch(FORMATION_COLOR)} the formation now &nbsp; {_swatch(KEYFRAME_COLOR)} the formation at the keyframes",
+    f"{_swatch(DYNAMIC_COLOR)} moving obstacles &nbsp; {_swatch(TRACK_COLOR)} their tracks",
+    f"{_swatch(STATIC_COLOR)} static obstacles",
+    f"{_swatch(BOUND_COLOR)} the field's edge: a centre past it is out of bounds",
+    f"{_swatch(COLLISION_COLOR)} a collision: rings on both bodies and a link",
+    "Formation error: the Laplacian error f of SPEC 2, scale-free (0: the desired shape at any size; "
+    "the slots' distance error is in results.json)",
+]) + "</div>"
+
 LAYERS: tuple[str, ...] = (
     "grid",
     "labels",
@@ -333,7 +350,7 @@ class EpisodeScene:
             line = self.scene.add_line_segments(f"{self.prefix}/keyframes/k{k}", seg, col, thickness=0.035)
             top = pts[:, 1].max() + self.rec.agent_radius + 0.15
             label = self.scene.add_label(
-                f"{self.prefix}/keyframes/k{k}/label",
+                f"{self.prefix}/keyframes/k{k}_label",  # a sibling: a child went with its line's removal (a warning)
                 f"t={self.rec.time_at(t):.1f}s",
                 position=(float(pts[:, 0].mean() + self.origin[0]), float(top + self.origin[1]), Z_KEY),
                 anchor="bottom-center",
@@ -482,11 +499,14 @@ def field_camera(
     field_half: float,
     fov: float = math.radians(60.0),
     aspect: float = 1.4,
+    panel: float = 0.0,
 ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    """A nearly top-down camera (position, look_at) that frames fields centred at ``centers``."""
+    """A nearly top-down camera (position, look_at) that frames fields centred at ``centers``; ``panel``: the
+    share of the canvas's width that a control panel covers on the right, kept free of the fields."""
     c = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
     lo = c.min(axis=0) - field_half
     hi = c.max(axis=0) + field_half
+    hi[0] += (hi[0] - lo[0]) * panel / (1.0 - panel)
     mid = (lo + hi) / 2
     half_w, half_h = (hi - lo) / 2 * 1.08
     tan = math.tan(fov / 2)

@@ -15,6 +15,7 @@ import contextlib
 import dataclasses
 import errno
 import io
+import logging
 import math
 import os
 import socket
@@ -41,6 +42,7 @@ from dashboards.recording import (
 from dashboards.scene import (
     AGENT_COLORS,
     LAYERS,
+    LEGEND_HTML,
     EpisodeScene,
     describe_collision,
     field_camera,
@@ -170,7 +172,7 @@ def build_scenes(
                 rec,
                 name,
                 origin=(k * step_x, 0.0),
-                title=label,
+                title=episode_title(rec, label),
                 keyframes=keyframes,
                 visible_layers=layers,
             )
@@ -188,9 +190,16 @@ def build_scenes(
                 visible_layers=layers,
             )
         else:
-            sc = EpisodeScene(scene, rec, name, keyframes=keyframes, visible_layers=layers)
+            sc = EpisodeScene(scene, rec, name, title=episode_title(rec, label), keyframes=keyframes,
+                              visible_layers=layers)
         scenes.append(sc)
     return scenes
+
+
+def episode_title(rec: Recording, label: str) -> str:
+    """What a field's title says: whose episode it is and how it ended (the static export has no panel)."""
+    return (f"{label} · {rec.scenario} episode {rec.episode} (seed {rec.seed}) · {rec.outcome} at "
+            f"{float(rec.meta['time_s']):.1f} s")
 
 
 def scene_centers(scenes: Sequence[EpisodeScene]) -> list[tuple[float, float]]:
@@ -228,8 +237,19 @@ def check_port_free(host: str, port: int, option: str = "--port") -> None:
             raise ViewerError(f"cannot listen on {host}:{port}: {err.strerror}") from None
 
 
+class _NoHandshakeNoise(logging.Filter):
+    """A connection that is not a browser's websocket (a port probe, a page closed while it loads) made the
+    websockets library log ~30 lines of traceback; the server goes on, so it is not news for the user."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "opening handshake failed" not in record.getMessage()
+
+
 def make_server(host: str, port: int, option: str = "--port") -> viser.ViserServer:
     """A viser server on exactly ``host:port`` (port 0: any free port); ViewerError if it is taken."""
+    handshake_log = logging.getLogger("websockets.server")
+    if not any(isinstance(f, _NoHandshakeNoise) for f in handshake_log.filters):
+        handshake_log.addFilter(_NoHandshakeNoise())
     check_port_free(host, port, option)
     with _quiet_stdout():
         server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -266,10 +286,13 @@ def stop_server(server: viser.ViserServer, wait: float = 1.0) -> None:
     t.join(timeout=wait)
 
 
-def _set_initial_camera(server: viser.ViserServer, scenes: Sequence[EpisodeScene]) -> None:
+PANEL = 0.25  # the share of a browser window's width that the served viewer's control panel covers
+
+
+def _set_initial_camera(server: viser.ViserServer, scenes: Sequence[EpisodeScene], panel: float = 0.0) -> None:
     if not scenes:
         return
-    pos, look = field_camera(scene_centers(scenes), scenes[0].rec.field_half, CAMERA_FOV)
+    pos, look = field_camera(scene_centers(scenes), scenes[0].rec.field_half, CAMERA_FOV, panel=panel)
     server.initial_camera.look_at = look
     server.initial_camera.position = pos
     server.initial_camera.up = (0.0, 0.0, 1.0)
@@ -392,6 +415,8 @@ class ReplayViewer:
             self.clear_txt = gui.add_text("Min clearance", "", disabled=True)
             self.collision_txt = gui.add_text("Collision", "", disabled=True)
             self.compare_md = gui.add_markdown("")
+        with gui.add_folder("Legend", expand_by_default=False):
+            gui.add_html(LEGEND_HTML)
 
         self.episode_dd.on_update(lambda _: self._on_episode())
         self.method_dd.on_update(lambda _: self._on_selection())
@@ -487,7 +512,17 @@ class ReplayViewer:
                     labels.append(e.label)
                 except RecordingError as err:
                     self._warn(str(err))
-                    if e is primary:
+                    if e is primary:  # clear the stage: the last episode stayed drawn under this one's name
+                        self.pause()
+                        for s in self.scenes:
+                            s.remove()
+                        self.scenes, self._shown = [], None
+                        for txt in (self.time_txt, self.state_txt, self.outcome_txt, self.ferr_txt, self.clear_txt,
+                                    self.collision_txt):
+                            txt.value = ""
+                        self.compare_md.content = ""
+                        self.step_slider.max = 1
+                        self.step_slider.value = 0
                         self.file_md.content = f"**Cannot show this recording:** {err}"
                         return
             signature = (tuple(e.path for e in ordered), self.compare_dd.value)
@@ -519,12 +554,12 @@ class ReplayViewer:
                 self._render(0)
 
     def _frame_cameras(self) -> None:
-        _set_initial_camera(self.server, self.scenes)
-        pos, look = field_camera(self._centers, self.scenes[0].rec.field_half, CAMERA_FOV)
+        _set_initial_camera(self.server, self.scenes, PANEL)
+        pos, look = field_camera(self._centers, self.scenes[0].rec.field_half, CAMERA_FOV, panel=PANEL)
         for client in self.server.get_clients().values():
-            try:
-                client.camera.look_at = look
+            try:  # position first: viser's position setter moves look_at by the same offset
                 client.camera.position = pos
+                client.camera.look_at = look
             except Exception:  # a client that is going away
                 pass
 
@@ -765,7 +800,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 mode=mode,
                 keyframes=args.keyframes,
             )
-            print(f"viewer: wrote {out} ({out.stat().st_size / 1e6:.1f} MB); open it in a browser, no server needed")
+            shown = ", ".join(episode_title(r, lbl) for r, lbl in zip(recs, [e.label for e in ordered], strict=False))
+            print(f"viewer: wrote {out} ({out.stat().st_size / 1e6:.1f} MB; {shown}); open it in a browser, no server "
+                  "needed")
             return 0
         if not 0 <= args.port <= 65535:
             raise ViewerError(f"invalid port {args.port}")

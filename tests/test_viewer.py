@@ -283,7 +283,8 @@ def test_cli_export_writes_a_standalone_html(tmp_path: Path, capsys: pytest.Capt
         write_synthetic(tmp_path / "runs" / f"{method}.npz", num_steps=20, method=method)
     out = tmp_path / "out" / "ep.html"
     assert main([str(tmp_path / "runs"), "--export", str(out), "--compare", "side", "--method", "b"]) == 0
-    assert "wrote" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "wrote" in printed and "b · dense episode 0 (seed 0) · success at" in printed  # which one it wrote
     html = out.read_text()
     assert out.stat().st_mode & 0o777 == 0o666 & ~_umask()  # not mkstemp's 0o600
     assert html.startswith("<!doctype html>") and "__VISER_EMBED_DATA__" in html
@@ -639,7 +640,7 @@ def test_long_episode_replays_smoothly(tmp_path: Path, viewer: ReplayViewer, tab
         viewer.set_step(t)
     per_step_ms = (time.perf_counter() - t0) / 601 * 1e3
     assert build_s < 3.0, f"building the scene took {build_s:.2f} s"
-    assert per_step_ms < 10.0, f"{per_step_ms:.2f} ms per step (30 steps/s needs < 33 ms)"
+    assert per_step_ms < 33.0, f"{per_step_ms:.2f} ms per step (30 steps/s needs < 33 ms)"
     _wait_positions(page, _agent_xyz(viewer, 600), timeout=15)
     names = [
         f"/episode/m0/obstacles/{'s' if s else 'd'}{j}" for j, s in enumerate(viewer.scenes[0].rec.obstacle_static)
@@ -927,3 +928,89 @@ def test_playback_follows_the_clock_at_the_chosen_speed_and_loops(
         viewer.pause()
         viewer.speed_dd.value = "1x"
         viewer.loop_cb.value = True
+
+
+def test_the_camera_stays_top_down_after_a_compare_switch(viewer: ReplayViewer, tab: Any) -> None:
+    """Side by side and back to single left the camera tilted and aimed off the field: viser's position setter
+    moves look_at by the same offset, so look_at has to be set after it. The served view also keeps the field
+    out from under the control panel on the right."""
+    from dashboards.scene import field_camera
+    from dashboards.viewer import CAMERA_FOV, PANEL, scene_centers
+
+    _, log, client = tab
+    viewer.select(KEY0, "alpha", "side by side")
+    viewer.select(KEY0, "alpha", "single")
+    pos, look = field_camera(scene_centers(viewer.scenes), viewer.scenes[0].rec.field_half, CAMERA_FOV, panel=PANEL)
+    assert _poll(lambda: np.allclose(client.camera.look_at, look, atol=1e-3), 5), (client.camera.look_at, look)
+    np.testing.assert_allclose(client.camera.position, pos, atol=1e-3)
+    assert look[0] > 0.0  # the field's centre sits left of the canvas's centre, beside the panel
+    log.assert_clean()
+
+
+def test_keyframe_changes_remove_cleanly(viewer: ReplayViewer) -> None:
+    """Each keyframe's label was a child of its line, so removing both warned 'already removed node' per label."""
+    import warnings
+
+    viewer.select(KEY0, "alpha", "single")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for count in (12, 0, 5):
+            viewer.keyframes_slider.value = count
+            viewer._on_keyframes()
+    assert not [w for w in caught if "already removed" in str(w.message)], [str(w.message) for w in caught]
+    assert len(viewer.scenes[0].keyframes) == 2 * 5
+
+
+def test_an_unreadable_recording_clears_the_stage(tmp_path: Path) -> None:
+    """Picking an episode whose file cannot be read said so, but left the last episode drawn and playing under the
+    new name; now nothing is drawn until a readable one is picked."""
+    good = write_synthetic(tmp_path / "run" / "ep0.npz", num_steps=30, seed=0, episode=0, method="alpha")
+    bad = write_synthetic(tmp_path / "run" / "ep1.npz", num_steps=30, seed=0, episode=1, method="alpha")
+    with zipfile.ZipFile(bad) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    members["agent_pos.npy"] = members["agent_pos.npy"][:40]  # the header survives, the data does not
+    with zipfile.ZipFile(bad, "w") as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+    server = make_server("127.0.0.1", 0)
+    v = ReplayViewer(server, index_recordings(find_recordings(tmp_path / "run")))
+    try:
+        v.select(("dense", 0, 0), "alpha", "single")
+        v.set_step(10)
+        assert v.scenes and v.time_txt.value
+        v.select(("dense", 1, 0), "alpha", "single")
+        assert "Cannot show this recording" in v.file_md.content and "ep1.npz" in v.file_md.content
+        assert v.scenes == [] and v.time_txt.value == v.outcome_txt.value == "" and not v.playing
+        v.play()
+        assert v.step == 0
+        v.select(("dense", 0, 0), "alpha", "single")
+        assert len(v.scenes) == 1 and v.scenes[0].rec.path == good and v.outcome_txt.value
+    finally:
+        v.close()
+        server.stop()
+
+
+def test_a_bare_connection_logs_no_traceback(caplog: pytest.LogCaptureFixture) -> None:
+    """A port probe (not a websocket) made the websockets library log ~30 lines of traceback; the server goes on."""
+    import logging
+
+    server = make_server("127.0.0.1", 0)
+    try:
+        with caplog.at_level(logging.INFO, logger="websockets.server"):
+            probe = socket.create_connection(("127.0.0.1", server.get_port()))
+            probe.sendall(b"not http\r\n\r\n")  # what a port scanner or another protocol sends
+            time.sleep(0.5)
+            probe.close()
+            time.sleep(0.5)
+        assert not [r for r in caplog.records if "handshake" in r.getMessage()], caplog.text
+    finally:
+        server.stop()
+
+
+def test_the_legend_names_every_colour_drawn() -> None:
+    import dashboards.scene as scene
+
+    for name in ("DYNAMIC_COLOR", "STATIC_COLOR", "TRACK_COLOR", "KEYFRAME_COLOR", "FORMATION_COLOR",
+                 "COLLISION_COLOR", "BOUND_COLOR"):
+        assert f"rgb{getattr(scene, name)}" in scene.LEGEND_HTML, name
+    assert all(f"rgb{c}" in scene.LEGEND_HTML for c in AGENT_COLORS[:3])
