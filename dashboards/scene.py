@@ -507,6 +507,7 @@ def field_camera(
     lo = c.min(axis=0) - field_half
     hi = c.max(axis=0) + field_half
     hi[0] += (hi[0] - lo[0]) * panel / (1.0 - panel)
+    hi[1] += 0.1 * field_half  # room for a field's title above it
     mid = (lo + hi) / 2
     half_w, half_h = (hi - lo) / 2 * 1.08
     tan = math.tan(fov / 2)
