@@ -420,6 +420,18 @@ def shareable_mode() -> int:
     return 0o666 & ~mask
 
 
+def _recorded_none(folder: Path) -> bool:
+    """Whether every run under ``folder`` says (its .hydra/config.yaml) that it recorded no episode."""
+    import yaml
+
+    configs = list(folder.rglob(".hydra/config.yaml"))
+    try:
+        return bool(configs) and all((yaml.safe_load(c.read_text()) or {}).get("eval", {}).get("record") == 0
+                                     for c in configs)
+    except (OSError, yaml.YAMLError, AttributeError):
+        return False
+
+
 def find_recordings(path: str | os.PathLike[str]) -> list[Path]:
     """The ``.npz`` files of a recording file, a run folder or a multirun folder (recursively), sorted."""
     p = Path(path)
@@ -431,6 +443,8 @@ def find_recordings(path: str | os.PathLike[str]) -> list[Path]:
     if not found:
         why = ""
         if (p / "run.log").is_file() and not any(p.rglob("results.json")):
-            why = " (and no results.json: a run that failed or was refused; its run.log says why)"
+            why = " (and no results.json: a run that failed or was refused; its error was printed where it ran)"
+        elif any(p.rglob("results.json")) and _recorded_none(p):
+            why = " (its runs were made with eval.record=0: run again with eval.record=<episodes to keep>)"
         raise RecordingError(f"{_name(p)}: no recordings (*.npz) found in this folder{why}")
     return found

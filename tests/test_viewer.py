@@ -238,7 +238,11 @@ def test_cli_errors_exit_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureF
     empty.mkdir()
     failed = tmp_path / "failed"  # what Hydra leaves of a refused run: its log only
     failed.mkdir()
-    (failed / "run.log").write_text("error: ...\n")
+    (failed / "run.log").write_text("")
+    unrecorded = tmp_path / "unrecorded"  # a run made with eval.record=0: its results, no episodes
+    (unrecorded / ".hydra").mkdir(parents=True)
+    (unrecorded / ".hydra" / "config.yaml").write_text("eval:\n  record: 0\n")
+    (unrecorded / "results.json").write_text("{}")
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
@@ -247,7 +251,8 @@ def test_cli_errors_exit_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureF
             "missing": ([str(tmp_path / "nope.npz")], "no such file"),
             "truncated": ([str(tmp_path / "bad.npz")], "truncated"),
             "empty folder": ([str(empty)], "no recordings"),
-            "a failed run's folder": ([str(failed)], "a run that failed or was refused; its run.log says why"),
+            "a failed run's folder": ([str(failed)], "a run that failed or was refused; its error was printed"),
+            "a run without recordings": ([str(unrecorded)], "made with eval.record=0: run again with eval.record="),
             "port in use": ([str(good), "--port", str(port)], "already in use (choose another with --port)"),
             "unknown method": ([str(good), "--method", "zzz"], "zzz"),
         }
