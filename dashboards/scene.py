@@ -36,6 +36,7 @@ FORMATION_COLOR: RGB = (20, 20, 20)
 COLLISION_COLOR: RGB = (255, 0, 0)
 BOUND_COLOR: RGB = (230, 120, 120)
 
+
 def _swatch(rgb: RGB) -> str:
     return f'<span style="color: rgb{rgb}; font-size: 1.2em">&#9632;</span>'
 
