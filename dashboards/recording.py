@@ -441,10 +441,10 @@ def find_recordings(path: str | os.PathLike[str]) -> list[Path]:
         return [p]
     found = sorted(q for q in p.rglob("*.npz") if q.is_file())
     if not found:
-        why = ""
-        if (p / "run.log").is_file() and not any(p.rglob("results.json")):
+        why, has_results = "", any(p.rglob("results.json"))
+        if (p / "run.log").is_file() and not has_results:
             why = " (and no results.json: a run that failed or was refused; its error was printed where it ran)"
-        elif any(p.rglob("results.json")) and _recorded_none(p):
+        elif has_results and _recorded_none(p):
             why = " (its runs were made with eval.record=0: run again with eval.record=<episodes to keep>)"
         raise RecordingError(f"{_name(p)}: no recordings (*.npz) found in this folder{why}")
     return found

@@ -512,17 +512,8 @@ class ReplayViewer:
                     labels.append(e.label)
                 except RecordingError as err:
                     self._warn(str(err))
-                    if e is primary:  # clear the stage: the last episode stayed drawn under this one's name
-                        self.pause()
-                        for s in self.scenes:
-                            s.remove()
-                        self.scenes, self._shown = [], None
-                        for txt in (self.time_txt, self.state_txt, self.outcome_txt, self.ferr_txt, self.clear_txt,
-                                    self.collision_txt):
-                            txt.value = ""
-                        self.compare_md.content = ""
-                        self.step_slider.max = 1
-                        self.step_slider.value = 0
+                    if e is primary:  # the last episode stayed drawn (and played) under this one's name
+                        self._clear_stage()
                         self.file_md.content = f"**Cannot show this recording:** {err}"
                         return
             signature = (tuple(e.path for e in ordered), self.compare_dd.value)
@@ -552,6 +543,18 @@ class ReplayViewer:
                 self.step_slider.value = 0  # triggers _on_step
             else:
                 self._render(0)
+
+    def _clear_stage(self) -> None:
+        """No episode drawn: scenes removed, status empty, playback stopped at step 0."""
+        self.pause()
+        for s in self.scenes:
+            s.remove()
+        self.scenes, self._shown = [], None
+        for txt in (self.time_txt, self.state_txt, self.outcome_txt, self.ferr_txt, self.clear_txt, self.collision_txt):
+            txt.value = ""
+        self.compare_md.content = ""
+        self.step_slider.max = 1
+        self.step_slider.value = 0
 
     def _frame_cameras(self) -> None:
         _set_initial_camera(self.server, self.scenes, PANEL)

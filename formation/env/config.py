@@ -265,9 +265,9 @@ def build_env_config(env: Any, scenario: Any, reward: Any, robot: Any = None, gi
     env_d = _as_dict(env)
     scen_d = _as_dict(scenario)
     # the command line's reward.* keys win over the scenario's reward block as its env.* keys do over its env block
-    given_reward = _reward_keys_given(str(scen_d.get("name", ""))) if given is None else set()
+    given_reward = _keys_given("reward", str(scen_d.get("name", ""))) if given is None else set()
     if given is None:
-        given = _env_keys_given(str(scen_d.get("name", "")))
+        given = _keys_given("env", str(scen_d.get("name", "")))
     for key, value in _as_dict(scen_d.get("env")).items():
         if key == "formation" and isinstance(value, Mapping) and isinstance(env_d.get(key), Mapping):
             if key not in given:  # merged key by key: env.formation.side=... on the command line wins
@@ -384,23 +384,14 @@ def run_choice(group: str) -> str | None:
         return None
 
 
-def _env_keys_given(scenario: str) -> set[str]:
-    """The ``env.<key>`` settings of this run's command line (without the prefix), for the run's own scenario:
-    they were set for it, and another scenario the run builds (robustness's arena cells, a distillation's
-    validation) keeps its own env block."""
+def _keys_given(group: str, scenario: str) -> set[str]:
+    """The ``<group>.<key>`` settings (``env``, ``reward``) of this run's command line, without the prefix, for the
+    run's own scenario: they were set for it, and win over its ``env:`` / ``reward:`` block; another scenario the
+    run builds (robustness's arena cells, a distillation's validation) keeps its own blocks."""
     own = run_choice("scenario")
     if own is not None and own != scenario:
         return set()
-    return {k.removeprefix("env.") for k in command_line_keys() if k.startswith("env.")}
-
-
-def _reward_keys_given(scenario: str) -> set[str]:
-    """The ``reward.<key>`` settings of this run's command line, for the run's own scenario (as
-    :func:`_env_keys_given`): they win over the scenario's ``reward:`` block."""
-    own = run_choice("scenario")
-    if own is not None and own != scenario:
-        return set()
-    return {k.removeprefix("reward.") for k in command_line_keys() if k.startswith("reward.")}
+    return {k.removeprefix(f"{group}.") for k in command_line_keys() if k.startswith(f"{group}.")}
 
 
 def validate(cfg: EnvConfig) -> None:
