@@ -44,6 +44,7 @@ def random_rows(n: int, max_entities: int, num_actions: int, seed: int = 0) -> d
     return {"own": torch.randn(n, OWN_DIM, generator=g),
             "entities": torch.randn(n, max_entities, ENTITY_DIM, generator=g),
             "entity_count": torch.randint(0, max_entities + 1, (n,), generator=g),
+            "agent": (torch.arange(n) % 3).to(torch.int8),  # teams of 3, as collect_round's rows
             "target": torch.softmax(torch.randn(n, num_actions, generator=g), -1),
             "bind": torch.rand(n, generator=g) < 0.1}
 

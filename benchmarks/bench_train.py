@@ -4,8 +4,8 @@
         python benchmarks/bench_train.py --config hidden=64,K=8,bf16=1,mb=8192 --config paper
 
 Each --config is a comma list of key=value (hidden, K, bf16, mb (rows per minibatch), worlds, steps,
-epochs, minibatches, method, threads), with or without one of the words ``paper``/``fast``/``wide`` (the conf/network
-presets; ``fast`` when none is named). The rollout is
+epochs, minibatches, method, threads, shared (0: one actor per agent)), with or without one of the words
+``paper``/``fast``/``wide`` (the conf/network presets; ``fast`` when none is named). The rollout is
 timed on the dense scenario (every world at 15 + 4 obstacles, the most expensive stage), split into
 the environment's step and the actor/critic forward; the update is timed as one epoch of
 minibatches of the requested size and projected to the recipe's epochs x minibatches (update time
@@ -34,7 +34,7 @@ CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
 
 PRESETS = ("paper", "fast", "wide")  # conf/network
-KEYS = ("hidden", "K", "bf16", "mb", "worlds", "steps", "epochs", "minibatches", "method", "threads")
+KEYS = ("hidden", "K", "bf16", "mb", "worlds", "steps", "epochs", "minibatches", "method", "threads", "shared")
 
 
 def parse(spec: str) -> dict:
@@ -74,9 +74,10 @@ def run(spec: dict, repeat: int, threads: int) -> dict:
         "steps": "network.num_steps",
         "epochs": "network.num_learning_epochs",
         "minibatches": "network.num_mini_batches",
+        "shared": "network.shared_actor",
     }
     for k, v in spec.items():
-        if k == "bf16":
+        if k in ("bf16", "shared"):
             v = "true" if v in ("1", "true") else "false"
         if k in names:
             ov.append(f"{names[k]}={v}")

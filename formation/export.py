@@ -46,7 +46,6 @@ from formation.policies.models import (
     EntityActor,
     ExportedActor,
     build_actor,
-    canonical_entities,
     canonical_own,
     network_spec,
     to_world_actions,
@@ -54,6 +53,7 @@ from formation.policies.models import (
 
 FORMAT = "formation-policy-v1"
 INPUT_NAMES = ("own", "entities", "entity_count")
+AGENT_INPUT = "agent"  # separate actors (network.shared_actor=false): i64 [B], the row's agent index
 OUTPUT_NAMES = ("logits", "action")
 ONNX_OPSET = 18
 # Export checks: logits agree to float32 rounding of a different kernel order; actions must be equal.
@@ -79,12 +79,9 @@ class PolicyModule(nn.Module):
         self.register_buffer("action_ids", torch.arange(NUM_ACTIONS), persistent=False)
 
     def forward(
-        self, own: torch.Tensor, entities: torch.Tensor, entity_count: torch.Tensor
+        self, own: torch.Tensor, entities: torch.Tensor, entity_count: torch.Tensor, agent: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        c = self.core
-        feats, q = canonical_own(own, self.frame)
-        enc = c.encoder(canonical_entities(entities, q), entity_count, feats[..., 2:4])
-        local = c.mlp(torch.cat([c.obs_normalizer(feats), enc], dim=-1)).float()
+        local, q = self.core.local_logits(own, entities, entity_count, agent)
         action = to_world_actions(local.argmax(dim=-1), q)
         if q is None:
             return local, action
@@ -130,15 +127,16 @@ def random_actor(spec: dict[str, Any], seed: int = 0) -> EntityActor:
         torch.manual_seed(seed)
         actor = build_actor(spec).eval()
     gen = torch.Generator().manual_seed(seed)
-    norm = actor.obs_normalizer
-    if hasattr(norm, "_mean"):
+    for core in actor.cores():  # separate actors: every agent's network
+        norm = core.obs_normalizer
+        if hasattr(norm, "_mean"):
+            with torch.no_grad():
+                norm._mean.copy_(torch.randn(norm._mean.shape, generator=gen))
+                norm._std.copy_(torch.rand(norm._std.shape, generator=gen) * 2 + 0.2)
+                norm._var.copy_(norm._std.square())
+        last = [m for m in core.mlp.modules() if isinstance(m, nn.Linear)][-1]
         with torch.no_grad():
-            norm._mean.copy_(torch.randn(norm._mean.shape, generator=gen))
-            norm._std.copy_(torch.rand(norm._std.shape, generator=gen) * 2 + 0.2)
-            norm._var.copy_(norm._std.square())
-    last = [m for m in actor.mlp.modules() if isinstance(m, nn.Linear)][-1]
-    with torch.no_grad():
-        last.weight.copy_(torch.randn(last.weight.shape, generator=gen) / last.weight.shape[1] ** 0.5)
+            last.weight.copy_(torch.randn(last.weight.shape, generator=gen) / last.weight.shape[1] ** 0.5)
     return actor
 
 
@@ -207,12 +205,24 @@ def random_observations(
 # --------------------------------------------------------------------------------------
 # Writing and loading
 # --------------------------------------------------------------------------------------
+def input_names(module: PolicyModule) -> tuple[str, ...]:
+    """The graph's inputs: separate actors also take each row's agent index."""
+    return INPUT_NAMES if module.core.shared else (*INPUT_NAMES, AGENT_INPUT)
+
+
+def _example(module: PolicyModule, k: int) -> tuple[torch.Tensor, ...]:
+    rows = random_observations(4, k)
+    return rows if module.core.shared else (*rows, torch.arange(4) % (len(module.core.peers) + 1))
+
+
 def export_onnx(module: PolicyModule, path: Path, k: int) -> Path:
     """torch.export-based ONNX export with dynamic batch and entity-slot dimensions."""
-    example = random_observations(4, k)
+    example = _example(module, k)
     batch = torch.export.Dim("batch", min=1, max=1 << 16)
     slots = torch.export.Dim("slots", min=1, max=1024)
     shapes = {"own": {0: batch}, "entities": {0: batch, 1: slots}, "entity_count": {0: batch}}
+    if not module.core.shared:
+        shapes[AGENT_INPUT] = {0: batch}
     path.parent.mkdir(parents=True, exist_ok=True)
     # torch 2.13 workaround: the exporter swaps in a while_loop LSTM decomposition (dynamic sequence
     # length) only while it runs, but aten.lstm's dispatch cache keeps the kernel resolved by an earlier
@@ -231,7 +241,7 @@ def export_onnx(module: PolicyModule, path: Path, k: int) -> Path:
         with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
             warnings.simplefilter("ignore")
             prog = torch.onnx.export(
-                module, example, dynamo=True, opset_version=ONNX_OPSET, input_names=list(INPUT_NAMES),
+                module, example, dynamo=True, opset_version=ONNX_OPSET, input_names=list(input_names(module)),
                 output_names=list(OUTPUT_NAMES), dynamic_shapes=shapes, verbose=False,
             )
     finally:
@@ -244,7 +254,7 @@ def export_onnx(module: PolicyModule, path: Path, k: int) -> Path:
 
 def export_torchscript(module: PolicyModule, path: Path, k: int) -> Path:
     """Traced TorchScript (tracing keeps B and K dynamic: the encoder has no data-dependent branch)."""
-    example = random_observations(4, k)
+    example = _example(module, k)
     path.parent.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings():  # nn.LSTM's shape checks warn under tracing; shapes stay dynamic
         warnings.simplefilter("ignore")
@@ -265,10 +275,12 @@ def onnx_session(path: str | Path, threads: int = 1) -> Any:
     return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
 
 
-def run_onnx(session: Any, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor
-             ) -> tuple[np.ndarray, np.ndarray]:
+def run_onnx(session: Any, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor,
+             agent: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
     feeds = {"own": own.numpy().astype(np.float32), "entities": entities.numpy().astype(np.float32),
              "entity_count": count.numpy().astype(np.int64)}
+    if agent is not None:
+        feeds[AGENT_INPUT] = agent.numpy().astype(np.int64)
     logits, action = session.run(list(OUTPUT_NAMES), feeds)
     return logits, action
 
@@ -280,10 +292,10 @@ def onnx_ops(path: str | Path) -> set[str]:
     return {n.op_type for n in onnx.load(str(path)).graph.node}
 
 
-def live_logits(actor: EntityActor, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor
-                ) -> torch.Tensor:
+def live_logits(actor: EntityActor, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor,
+                agent: torch.Tensor | None = None) -> torch.Tensor:
     """The live actor's logits ``[B, 40]`` in world action order (what :class:`PolicyModule` returns)."""
-    logits = actor.logits(own, entities, count)
+    logits = actor.logits(own, entities, count, agent)
     if getattr(actor, "frame", "world") == "world":
         return logits
     _, q = canonical_own(own, actor.frame)
@@ -307,13 +319,19 @@ def check_export(actor: EntityActor, paths: ExportPaths, k: int, rows: int = 256
         scripted = torch.jit.load(str(paths.torchscript))
     gen = torch.Generator().manual_seed(seed)
     worst = {"onnx_max_abs_logit_diff": 0.0, "torchscript_max_abs_logit_diff": 0.0}
+    n = len(actor.cores())  # separate actors: rows in teams of n, agents 0..n-1, as the evaluation's
     for kk, b in ((k, rows), (2 * k, 7), (k, 1)):
+        b = -(-b // n) * n
         own, ent, count = random_observations(b, kk, gen)
+        agent = None if actor.shared else torch.arange(b) % n
+        extra = () if agent is None else (agent,)
         with torch.inference_mode():
-            ref = live_logits(actor, own, ent, count)
-            ref_a = live.act({"own": own[:, None], "entities": ent[:, None], "entity_count": count[:, None]})[:, 0]
-            ts_logits, ts_a = scripted(own, ent, count)
-        ox_logits, ox_a = run_onnx(session, own, ent, count)
+            ref = live_logits(actor, own, ent, count, agent)
+            team = {"own": own.view(b // n, n, 6), "entities": ent.view(b // n, n, kk, 4),
+                    "entity_count": count.view(b // n, n)}
+            ref_a = live.act(team).reshape(b)
+            ts_logits, ts_a = scripted(own, ent, count, *extra)
+        ox_logits, ox_a = run_onnx(session, own, ent, count, agent)
         for name, lg, a in (("onnx", torch.from_numpy(ox_logits), torch.from_numpy(ox_a)),
                             ("torchscript", ts_logits, ts_a)):
             diff = float((lg - ref).abs().max())
@@ -339,11 +357,15 @@ def export_actor(actor: EntityActor, out_dir: str | Path, k: int, meta: dict[str
         "format": FORMAT,
         "inputs": {"own": "f32 [B, 6] g_x, g_y, speed, heading, v_fx, v_fy",
                    "entities": "f32 [B, K, 4] rel_x, rel_y, v_x, v_y; far to near, zero right-padded",
-                   "entity_count": "i64 [B] valid entities per row"},
+                   "entity_count": "i64 [B] valid entities per row",
+                   **({} if actor.shared else {AGENT_INPUT: "i64 [B] the row's agent index (separate actors)"})},
         "outputs": {"logits": "f32 [B, 40] scores of the env's world action indices (speed_idx * 8 + dir_idx)",
                     "action": "i64 [B] greedy world action index"},
         "max_entities": int(k),
         "encoder": actor.encoder_kind,
+        # separate actors take the row's agent index; formation.runtime feeds its robot's
+        "shared_actor": actor.shared,
+        **({} if actor.shared else {"actor_agents": len(actor.cores())}),
         "onnx_opset": ONNX_OPSET,
         "torch": torch.__version__,
         **(meta or {}),

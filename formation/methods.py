@@ -158,6 +158,10 @@ def note_team_size(policy: Policy, env_cfg: EnvConfig) -> None:
     """A note, once per run, when a learned policy plays another team size than it was trained with: its actor
     is per agent, so it runs, but the result is a generalisation test, not the trained setting."""
     n = getattr(policy, "trained_agents", None)
+    actor = getattr(policy, "actor", None)
+    if n is not None and n != env_cfg.num_agents and actor is not None and not getattr(actor, "shared", True):
+        raise ConfigError(f"env.num_agents={env_cfg.num_agents}: {policy.name}'s checkpoint has separate actors for "
+                          f"{n} agents (network.shared_actor=false), one per agent index, so it plays {n} agents only")
     if n is not None and n != env_cfg.num_agents and ("agents", policy.name, n, env_cfg.num_agents) not in _NOTED:
         _NOTED.add(("agents", policy.name, n, env_cfg.num_agents))
         print(f"note: env.num_agents={env_cfg.num_agents}: {policy.name} was trained with {n} agents (its actor acts "

@@ -83,6 +83,7 @@ class Observation:
     entities: torch.Tensor
     entity_count: torch.Tensor
     entity_kind: torch.Tensor  # [R, K] 0 pad, 1 agent, 2 moving / 3 static obstacle, 4 wall (the env's codes)
+    agent: torch.Tensor | None = None  # [R] each row's index in the formation (a separate-actor policy needs it)
 
 
 def formation_offsets(canonical: ArrayLike, heading: float) -> np.ndarray:
@@ -114,11 +115,13 @@ def _t(x: ArrayLike | None, shape: tuple[int, ...], name: str = "input") -> torc
 
 
 class _Backend:
-    """(own, entities, count) -> (logits [R, 40] np.float32, action [R] np.int64)."""
+    """(own, entities, count[, agent]) -> (logits [R, 40] np.float32, action [R] np.int64); ``separate``: the
+    export of separate actors (network.shared_actor=false), which also takes each row's agent index."""
 
-    def __init__(self, model_path: Path, backend: str | None, threads: int) -> None:
+    def __init__(self, model_path: Path, backend: str | None, threads: int, separate: bool = False) -> None:
         kind = backend or ("onnx" if model_path.suffix == ".onnx" else "torchscript")
         self.kind = kind
+        self.separate = separate
         if kind == "onnx":
             from formation.export import onnx_session
 
@@ -128,15 +131,22 @@ class _Backend:
         else:
             raise ValueError(f"backend={backend!r}: expected 'onnx' or 'torchscript'")
 
-    def __call__(self, own: torch.Tensor, ent: torch.Tensor, count: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, own: torch.Tensor, ent: torch.Tensor, count: torch.Tensor,
+                 agent: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
+        extra: tuple[torch.Tensor, ...] = ()
+        if self.separate:
+            if agent is None:
+                raise ValueError("this policy has separate actors per agent: give each row's agent index "
+                                 "(Observation.agent; observe and observe_team set it)")
+            extra = (agent.long().reshape(-1),)
         if self.kind == "onnx":
-            logits, action = self.session.run(
-                ["logits", "action"],
-                {"own": own.numpy(), "entities": ent.numpy(), "entity_count": count.numpy().astype(np.int64)},
-            )
+            feeds = {"own": own.numpy(), "entities": ent.numpy(), "entity_count": count.numpy().astype(np.int64)}
+            if extra:
+                feeds["agent"] = extra[0].numpy()
+            logits, action = self.session.run(["logits", "action"], feeds)
             return logits, action
         with torch.inference_mode():
-            logits, action = self.module(own, ent, count)
+            logits, action = self.module(own, ent, count, *extra)
         return logits.numpy(), action.numpy()
 
 
@@ -254,7 +264,12 @@ class FormationRuntime:
         if max(levels) > self.max_speed + 1e-9:
             raise ValueError(f"speed_levels {levels} exceed max_speed={self.max_speed}")
         self.action_table_list = [(float(x), float(y)) for x, y in self.action_table.tolist()]
-        self.policy = _Backend(self.model_path, backend, threads)
+        separate = not self.meta.get("shared_actor", True)
+        trained = int(self.meta.get("actor_agents", self.num_agents))
+        if separate and trained != self.num_agents:
+            raise ValueError(f"offsets give {self.num_agents} robots: this policy has separate actors for {trained} "
+                             "agents (network.shared_actor=false), one per formation index")
+        self.policy = _Backend(self.model_path, backend, threads, separate)
         def setting(key: str, given: Any, default: Any) -> Any:  # the masks' keys sit at policy.json's top level
             return self.meta.get(key, default) if given is None else given
 
@@ -351,7 +366,7 @@ class FormationRuntime:
         sensing = Sensing(self.sensing_radius, K, self.sense_walls, self.bound, self.consensus_gain, self.max_speed)
         obs = observe(ap, av, gp, self.offsets.unsqueeze(0), op, ov, kinds, sensing)
         own, ent, count, kind = obs["own"], obs["entities"], obs["entity_count"], obs["entity_kind"]
-        return Observation(own[0, sel], ent[0, sel], count[0, sel], kind[0, sel])
+        return Observation(own[0, sel], ent[0, sel], count[0, sel], kind[0, sel], sel)
 
     def observe(
         self,
@@ -381,7 +396,7 @@ class FormationRuntime:
     # ------------------------------------------------------------------ decisions
     def decide(self, obs: Observation, headings: ArrayLike | float = 0.0) -> list[Command]:
         """Run the policy on ``obs`` and turn each row's action into velocities and wheel speeds."""
-        logits, action = self.policy(obs.own.contiguous(), obs.entities.contiguous(), obs.entity_count)
+        logits, action = self.policy(obs.own.contiguous(), obs.entities.contiguous(), obs.entity_count, obs.agent)
         bad = None
         if self._edge is not None or self._shield is not None:  # the exported logits are in world action order
             bad = unavailable_moves(obs.entities, obs.entity_kind, self._edge, self._shield)

@@ -45,11 +45,13 @@ from formation.policies.curriculum import DensityCurriculum
 from formation.policies.encoder import reprobe_bf16_lstm
 from formation.policies.learned import masks_for_method
 from formation.policies.models import (
-    ACTOR_GROUPS,
     CRITIC_GROUPS,
     actor_cfg,
+    actor_groups,
+    build_actor,
     critic_cfg,
     network_spec,
+    separate_actor_state,
     widen_actor_state,
 )
 from formation.policies.rsl_env import RslFormationEnv
@@ -447,11 +449,14 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
             raise ConfigError(f"checkpoint {resume} was trained with curriculum stages {saved_stages}, the config "
                               f"gives {[list(x) for x in stages]}: pass its train.curriculum.stages (and scenario) "
                               "to resume, or train.init_from to start a new run from its weights")
-    widen = False
+    widen = separate = False
     if init is not None:
-        # A policy trained without the closest-approach features may start one that has them (zero columns)
+        # A policy trained without the closest-approach features may start one that has them (zero columns),
+        # a shared actor may start separate ones (each agent its copy)
         widen = spec["approach_features"] and not init.get("network", {}).get("approach_features", False)
-        check_network(init, {**spec, "approach_features": False} if widen else spec, init_from)
+        separate = not spec["shared_actor"] and init.get("network", {}).get("shared_actor", True)
+        check_network(init, {**spec, **({"approach_features": False} if widen else {}),
+                             **({"shared_actor": True} if separate else {})}, init_from)
     anchor_kl, anchor_state = _check_anchor(tc, ckpt, resume, init, spec)
     shield_coef, advise, shield_from, shield_cfg = _check_shield_loss(cfg, tc, ckpt, resume, env_cfg)
 
@@ -487,9 +492,9 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     runner_cfg = {
         "num_steps_per_env": int(tc["num_steps"]),
         "save_interval": int(tc["save_interval"]),
-        "obs_groups": {"actor": list(ACTOR_GROUPS), "critic": list(CRITIC_GROUPS)},
+        "obs_groups": {"actor": actor_groups(net), "critic": list(CRITIC_GROUPS)},
         "algorithm": {"class_name": "formation.policies.ppo:FormationPPO", **ppo},
-        "actor": actor_cfg(net),
+        "actor": actor_cfg(net, num_agents=env_cfg.num_agents),
         "critic": critic_cfg(net, value_norm),
         "check_for_nan": True,
         "logger": "tensorboard",
@@ -507,6 +512,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         "stages": stages,
         "env_cfg": env_cfg,
         "widen": widen,
+        "separate": separate,
         "spec": spec,
         "out_dir": out_dir,
         "env": env,
@@ -555,7 +561,10 @@ def train(cfg: DictConfig) -> Path:
         # over; optimiser, iteration count, curriculum and wall clock start fresh.
         actor_state = st["init"]["actor_state_dict"]
         if st["widen"]:
-            actor_state = widen_actor_state(actor_state, alg._raw_actor)
+            actor_state = widen_actor_state(
+                actor_state, build_actor({**spec, "shared_actor": True}) if st["separate"] else alg._raw_actor)
+        if st["separate"]:
+            actor_state = separate_actor_state(actor_state, alg._raw_actor)
         alg._raw_actor.load_state_dict(actor_state)
         alg._raw_critic.load_state_dict(st["init"]["critic_state_dict"])
         print(f"initialised from {tc['init_from']} (its iteration {int(st['init']['iteration'])})")

@@ -579,3 +579,29 @@ def test_a_resume_keeps_hydras_folder_inside_the_run(tmp_path: Path) -> None:
     assert (resumed / "run.log").is_file() and f"distill.resume={run / 'last.pt'}" in (
         resumed / ".hydra" / "overrides.yaml").read_text()
     assert load_checkpoint(run / "last.pt")["distill"]["round"] == 1
+
+
+def test_fit_trains_separate_actors_each_on_its_agents_rows() -> None:
+    """A separate-actor student (network.shared_actor=false): the rows carry their agent, each agent's network is
+    fitted to its own rows only."""
+    from formation.policies.models import build_actor, separate_actor_state
+
+    teacher, env = _teacher()
+    gen = torch.Generator().manual_seed(0)
+    data, _ = collect_round(env, teacher, teacher, steps=20, beta=1.0, keep=0.3, gen=gen)
+    assert sorted(data["agent"].unique().tolist()) == [0, 1, 2]
+    spec = {**teacher_spec(teacher), "shared_actor": False}
+    student = build_actor(spec)
+    student.load_state_dict(separate_actor_state(teacher.actor.state_dict(), student))
+    only = {k: v[data["agent"] == 1] for k, v in data.items()}  # agent 1's rows alone
+    before = copy.deepcopy(student.state_dict())
+    fit(student, only, epochs=1, lr=1e-3, bind_weight=10.0, bf16="lstm")
+    after = student.state_dict()
+    assert torch.equal(after["mlp.0.weight"], before["mlp.0.weight"])  # agent 0: no row, no step
+    assert not torch.equal(after["peers.0.mlp.0.weight"], before["peers.0.mlp.0.weight"])  # agent 1
+    assert torch.equal(after["peers.1.mlp.0.weight"], before["peers.1.mlp.0.weight"])
+    assert all(core.encoder.bf16 == teacher.actor.encoder.bf16 for core in student.cores())  # acts as before
+
+
+def teacher_spec(teacher: LearnedPolicy) -> dict:
+    return dict(load_checkpoint(Path(__file__).resolve().parents[1] / teacher.checkpoint)["network"])

@@ -787,3 +787,107 @@ def test_a_learned_policy_knows_the_commands_that_made_its_weights(tmp_path) -> 
                                               "resume_commands": ["run.py mode=train train.resume=last.pt"]})
     assert load_learned_policy(tmp_path / "resumed.pt").made_by == (
         "run.py mode=train reward.avoid_weight=25 ; then run.py mode=train train.resume=last.pt")
+
+
+# -- separate actors per agent (network.shared_actor=false, SPEC 7's option) ---------------------------------
+SEPARATE = {**SPEC, "shared_actor": False, "frame": "goal", "relative_velocity": True}
+
+
+def _rows(m: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    ent, count = _entities(m, 6, gen)
+    return torch.randn(m, 6, generator=gen) * 3, ent, count, torch.arange(m) % 3
+
+
+def test_separate_actors_route_each_row_to_its_agents_weights() -> None:
+    from formation.policies.models import ActorCore
+
+    torch.manual_seed(0)
+    actor = build_actor(SEPARATE)
+    assert not actor.shared and len(actor.cores()) == 3 and all(isinstance(p, ActorCore) for p in actor.peers)
+    own, ent, count, agent = _rows(30)
+    logits = actor.logits(own, ent, count, agent)
+    for k, core in enumerate(actor.cores()):  # each row is its agent's own network, computed alone
+        i = agent == k
+        alone = core.mlp(actor.latent_from_tensors(own[i], ent[i], count[i], core=core))
+        assert torch.allclose(logits[i], alone, atol=1e-6)
+    # the agents' networks start different, and a change to one agent's weights moves its rows only
+    assert not torch.allclose(logits[agent == 0], actor.cores()[1].mlp(
+        actor.latent_from_tensors(own[agent == 0], ent[agent == 0], count[agent == 0], core=actor.cores()[1])))
+    with torch.no_grad():
+        actor.peers[0].mlp[-1].bias += 1.0 + torch.arange(40.0)
+    moved = (actor.logits(own, ent, count, agent) - logits).abs().amax(-1) > 1e-3
+    assert torch.equal(moved, agent == 1)
+    # shuffled rows (PPO's minibatches) give the same logits, shuffled
+    perm = torch.randperm(30, generator=torch.Generator().manual_seed(1))
+    logits = actor.logits(own, ent, count, agent)
+    assert torch.allclose(actor.logits(own[perm], ent[perm], count[perm], agent[perm]), logits[perm], atol=1e-6)
+    # and the rsl-rl path reads the identity from the observation's agent_id group
+    obs = TensorDict({"own": own, "entities": ent, "entity_count": count,
+                      "agent_id": torch.nn.functional.one_hot(agent, 3).float()}, batch_size=[30])
+    assert torch.allclose(actor.masked_logits(obs), logits, atol=1e-6)
+
+
+def test_separate_actors_refuse_rows_without_their_agent() -> None:
+    actor = build_actor(SEPARATE)
+    own, ent, count, agent = _rows(6)
+    with pytest.raises(ValueError, match="need each row's agent index"):
+        actor.logits(own, ent, count)
+    with pytest.raises(ValueError, match=r"in 0\.\.2, got 6 for 6 rows with values \[0, 1, 3\]"):
+        actor.logits(own, ent, count, agent + (agent == 2).long())
+    with pytest.raises(ValueError, match="shared_actor='no'"):
+        network_spec({**SPEC, "shared_actor": "no"}, num_agents=3, max_entities=6)
+    # the shared actor is unchanged by the option: the same layers, and the agent index is ignored
+    shared = build_actor(SPEC)
+    assert shared.shared and not any(k.startswith("peers.") for k in shared.state_dict())
+    assert torch.equal(shared.logits(own, ent, count), shared.logits(own, ent, count, agent))
+
+
+def test_a_shared_actor_copied_into_separate_ones_is_the_same_policy_for_every_agent() -> None:
+    from formation.policies.models import separate_actor_state
+
+    shared = build_actor({**SEPARATE, "shared_actor": True})
+    norm = shared.obs_normalizer
+    norm.update(torch.randn(500, 6) * 4 + 1)  # non-trivial statistics travel too
+    separate = build_actor(SEPARATE)
+    separate.load_state_dict(separate_actor_state(shared.state_dict(), separate))
+    own, ent, count, agent = _rows(24, seed=3)
+    assert torch.allclose(separate.logits(own, ent, count, agent), shared.logits(own, ent, count), atol=1e-6)
+    # copies, not the same tensors: training one agent leaves the others
+    assert separate.peers[0].mlp[0].weight.data_ptr() != separate.mlp[0].weight.data_ptr()
+
+
+def test_each_agents_normaliser_moves_with_its_own_rows() -> None:
+    actor = build_actor(SEPARATE)
+    own, _, _, agent = _rows(300)
+    own[agent == 2, 0] += 50.0  # agent 2's goal offsets are far larger
+    actor.train()
+    actor.normalize_rows(own, agent)
+    means = [float(core.obs_normalizer._mean[0, 0]) for core in actor.cores()]
+    assert means[2] > means[0] + 10 and means[2] > means[1] + 10
+    with pytest.raises(ValueError, match="agent index"):
+        actor.normalize_rows(own)
+
+
+def test_separate_actors_grow_wider_with_the_same_policy() -> None:
+    from formation.policies.models import widen_actor_state
+
+    torch.manual_seed(0)
+    old = build_actor(SEPARATE)
+    new = build_actor({**SEPARATE, "encoder_hidden": 24, "hidden_dims": [48, 48, 48]})
+    new.load_state_dict(widen_actor_state(old.state_dict(), new))
+    own, ent, count, agent = _rows(40, seed=2)
+    assert torch.allclose(new.logits(own, ent, count, agent), old.logits(own, ent, count, agent), atol=1e-5)
+
+
+def test_the_exported_separate_actors_act_as_the_live_ones() -> None:
+    """ExportedActor runs every agent's network on every row and keeps the row's own (a static graph)."""
+    from formation.policies.models import ExportedActor
+
+    actor = build_actor(SEPARATE).eval()
+    own, ent, count, _ = _rows(30, seed=4)
+    team = {"own": own.view(10, 3, 6), "entities": ent.view(10, 3, 6, 4), "entity_count": count.view(10, 3)}
+    want = LearnedPolicy(actor).act(team).reshape(30)
+    with torch.no_grad():
+        got = ExportedActor(actor)(own, ent, count, torch.arange(30) % 3)
+    assert torch.equal(got, want)

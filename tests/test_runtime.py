@@ -352,3 +352,36 @@ def test_a_bad_heading_or_another_field_is_named(exported: tuple[Path, LearnedPo
         warnings.simplefilter("error")  # the exported bound, given or not, is no reason to warn
         FormationRuntime(model, team, bound=9.5, meta_path=field)
         FormationRuntime(model, team, meta_path=field)
+
+
+def test_separate_actors_run_on_the_robot_with_their_formation_index(tmp_path: Path) -> None:
+    """An export of separate actors (network.shared_actor=false) takes each row's agent index: the runtime feeds
+    its robot's index (act) or every robot's (act_team), and its decisions are the live policy's."""
+    actor = random_actor({**SPEC, "shared_actor": False}, seed=11)
+    paths = export_actor(actor, tmp_path, K, {"env": {"sensing_radius": 6.0}})  # checked against the live actor
+    meta = json.loads(paths.meta.read_text())
+    assert meta["shared_actor"] is False and meta["actor_agents"] == 3 and "agent" in meta["inputs"]
+    policy = LearnedPolicy(actor)
+    env = _stepped_env("dense", num_envs=4, seed=5, steps=20, max_entities=K)
+    want = policy.act(env.observation)
+    for model in (paths.onnx, paths.torchscript):
+        rts = [FormationRuntime(model, env.offsets[0], index=i) for i in range(3)]
+        for b in range(env.num_envs):
+            w = _world(env, b)
+            for i, rt in enumerate(rts):
+                rt.set_offsets(env.offsets[b])
+                others = [j for j in range(3) if j != i]
+                one = rt.act(w["team_positions"][i], w["team_velocities"][i], w["goals"][i],
+                             w["team_positions"][others], w["team_velocities"][others], w["obstacle_positions"],
+                             w["obstacle_velocities"])
+                assert one.action == int(want[b, i]), (model.suffix, b, i)
+            assert [c.action for c in rts[0].act_team(**w)] == want[b].tolist()
+    # the index matters: the same observation scored by another agent's network differs
+    obs = rts[1].observe_team(**_world(env, 0))
+    logits = rts[1].policy(obs.own, obs.entities, obs.entity_count, obs.agent)[0]
+    other = rts[1].policy(obs.own, obs.entities, obs.entity_count, (obs.agent + 1) % 3)[0]
+    assert not np.allclose(logits, other)
+    with pytest.raises(ValueError, match="give each row's agent index"):
+        rts[1].policy(obs.own, obs.entities, obs.entity_count)
+    with pytest.raises(ValueError, match="offsets give 4 robots: .* separate actors for 3 agents"):
+        FormationRuntime(paths.onnx, np.zeros((4, 2)), index=0)

@@ -666,3 +666,53 @@ def test_a_resume_keeps_hydras_folder_inside_the_run(tmp_path: Path) -> None:
     missing = run_py_with(f"train.resume={tmp_path / 'nowhere' / 'last.pt'}")
     assert missing.returncode == 2 and "Traceback" not in missing.stderr
     assert missing.stderr.strip().splitlines()[-1] == f"error: checkpoint not found: {tmp_path / 'nowhere' / 'last.pt'}"
+
+
+def test_separate_actors_train_resume_and_evaluate(tmp_path: Path) -> None:
+    """network.shared_actor=false (SPEC 7's option): every agent trains an actor of its own inside the one PPO;
+    the checkpoint says so, a resume needs the same setting, and evaluation routes each agent to its weights."""
+    from formation import load_env_config
+    from formation.methods import sensed_env
+
+    run = tmp_path / "run"
+    path = train(_cfg(run, "train.iterations=2", "network.shared_actor=false"))
+    ckpt = load_checkpoint(path)
+    assert ckpt["network"]["shared_actor"] is False
+    state = ckpt["actor_state_dict"]
+    assert {k.split(".")[1] for k in state if k.startswith("peers.")} == {"0", "1"}
+    for key in ("mlp.0.weight", "encoder.lstm.weight_hh_l0"):  # three networks, trained apart
+        assert not torch.equal(state[key], state[f"peers.0.{key}"])
+        assert not torch.equal(state[f"peers.0.{key}"], state[f"peers.1.{key}"])
+    for n in ("1", "2"):  # every agent's normaliser saw its own rows
+        assert float(state[f"peers.{int(n) - 1}.obs_normalizer.count"]) == float(state["obs_normalizer.count"]) > 0
+    with pytest.raises(CheckpointMismatchError, match=r"shared_actor=False \(config True\)"):
+        train(_cfg(run, "train.iterations=3", f"train.resume={path}"))
+    third = load_checkpoint(train(_cfg(run, "train.iterations=3", "network.shared_actor=false",
+                                       f"train.resume={path}")))
+    assert third["iteration"] == 3
+    policy = load_learned_policy(path)
+    assert not policy.actor.shared
+    env_cfg = load_env_config("empty")
+    obs = {"own": torch.randn(2, 3, 6), "entities": torch.zeros(2, 3, 16, 4),
+           "entity_count": torch.zeros(2, 3).long()}
+    assert policy.act(obs).shape == (2, 3)
+    with pytest.raises(ConfigError, match="env.num_agents=4: .* separate actors for 3 agents"):
+        sensed_env(policy, load_env_config("empty", num_agents=4))
+    sensed_env(policy, env_cfg)  # the trained team size plays
+
+
+def test_a_shared_actor_starts_separate_ones(tmp_path: Path) -> None:
+    """train.init_from a shared checkpoint with network.shared_actor=false: every agent's actor starts as a copy of
+    the shared one (the same policy), which training then lets each agent specialise."""
+    source = train(_cfg(tmp_path / "source", "train.iterations=2"))
+    fresh = load_checkpoint(train(_cfg(tmp_path / "split", "train.iterations=0", "network.shared_actor=false",
+                                       f"train.init_from={source}")))
+    shared = load_checkpoint(source)["actor_state_dict"]
+    for key, t in shared.items():
+        assert torch.equal(fresh["actor_state_dict"][key], t), key
+        if not key.startswith("distribution"):
+            for k in (0, 1):
+                assert torch.equal(fresh["actor_state_dict"][f"peers.{k}.{key}"], t), key
+    # and back is refused in one line: separate actors cannot become one without choosing an agent
+    with pytest.raises(CheckpointMismatchError, match="shared_actor=False"):
+        train(_cfg(tmp_path / "back", "train.iterations=0", f"train.init_from={tmp_path / 'split' / 'last.pt'}"))

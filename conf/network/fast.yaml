@@ -9,6 +9,7 @@ critic_hidden_dims: [128, 128]
 activation: relu
 relative_velocity: true   # entity velocity minus own velocity (paper: as observed)
 approach_features: false  # + time of closest approach and miss distance per entity (docs/training.md)
+shared_actor: true        # one actor for every agent (parameter sharing, SPEC 7); false: one actor per agent
 frame: goal               # goal-aligned frame, exact for the 8 directions (models.canonical_own); paper: world
 max_entities: 8           # K nearest sensed entities (env default 16; dense worlds average ~10 in range)
 bf16: true                # bf16 autocast for the LSTM only; logits, log-probs, ratios, losses stay fp32

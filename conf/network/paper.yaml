@@ -8,6 +8,7 @@ critic_hidden_dims: [128, 128]
 activation: relu
 relative_velocity: false  # entity velocity as observed (absolute); true: minus own velocity
 approach_features: false  # + time of closest approach and miss distance per entity (docs/training.md)
+shared_actor: true        # one actor for every agent (parameter sharing, SPEC 7); false: one actor per agent
 frame: world              # world axes as observed; goal: goal-aligned 45-degree frame
 max_entities: null        # K; null = env.max_entities (16)
 bf16: false

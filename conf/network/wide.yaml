@@ -8,6 +8,7 @@ critic_hidden_dims: [128, 128]
 activation: relu
 relative_velocity: true
 approach_features: false
+shared_actor: true        # one actor for every agent (parameter sharing, SPEC 7); false: one actor per agent
 frame: goal
 max_entities: 8
 bf16: true

@@ -15,7 +15,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from formation.policies.models import EntityActor, canonical_own, goal_octant
+from formation.policies.learned import agent_index
+from formation.policies.models import EntityActor, goal_octant
 
 
 def nearest_action(vel: torch.Tensor, action_table: torch.Tensor) -> torch.Tensor:
@@ -44,7 +45,7 @@ def collect_demonstrations(
     pick = torch.randint(0, len(stages), (env.num_envs,), generator=gen)
     env.set_obstacle_counts(table[pick, 0], table[pick, 1])
     obs, _ = env.reset(seed=env.seed + 7919)  # the env's own (training) episode seeds, never evaluation's
-    own_l, ent_l, cnt_l, lab_l = [], [], [], []
+    own_l, ent_l, cnt_l, lab_l, agent_l = [], [], [], [], []
     successes = episodes = 0
     for _ in range(steps):
         vel = expert.act(obs)
@@ -55,6 +56,7 @@ def collect_demonstrations(
         ent_l.append(obs["entities"].reshape(own.shape[0], -1, 4).clone())
         cnt_l.append(obs["entity_count"].reshape(-1).clone())
         lab_l.append(to_local_actions(world.reshape(-1), q))
+        agent_l.append(agent_index(obs))
         obs, _, _, _, info = env.step(world)  # the expert's discretised action drives the world
         done = info["done"]
         if bool(done.any()):
@@ -65,6 +67,7 @@ def collect_demonstrations(
         "entities": torch.cat(ent_l),
         "entity_count": torch.cat(cnt_l),
         "action": torch.cat(lab_l),
+        "agent": torch.cat(agent_l),
         "expert_success": torch.tensor(successes / max(episodes, 1)),
         "expert_episodes": torch.tensor(episodes),
     }
@@ -82,7 +85,7 @@ def behaviour_clone(
     gen = torch.Generator().manual_seed(seed)
     n = data["action"].shape[0]
     actor.train()
-    actor.obs_normalizer.update(canonical_own(data["own"], actor.frame)[0])  # type: ignore[operator]
+    actor.normalize_rows(data["own"], data["agent"])
     opt = torch.optim.Adam(actor.parameters(), lr=lr)
     t0 = time.time()
     loss_v = acc = 0.0
@@ -91,7 +94,8 @@ def behaviour_clone(
         tot_loss = tot_acc = 0.0
         for i in range(0, n, batch_size):
             idx = perm[i : i + batch_size]
-            logits = actor.logits(data["own"][idx], data["entities"][idx], data["entity_count"][idx])
+            logits = actor.logits(data["own"][idx], data["entities"][idx], data["entity_count"][idx],
+                                  data["agent"][idx])
             target = data["action"][idx]
             loss = F.cross_entropy(logits, target)
             opt.zero_grad()

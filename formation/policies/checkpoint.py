@@ -21,11 +21,12 @@ SIZE_KEYS = (
     "frame",
     "relative_velocity",
     "approach_features",
+    "shared_actor",
 )
 # The sizes that a policy can grow in without changing what it computes (models.widen_actor_state).
 WIDTH_KEYS = ("encoder_hidden", "hidden_dims")
 # Keys added after checkpoints were shipped: a checkpoint without one was trained with this value.
-SIZE_DEFAULTS = {"approach_features": False}
+SIZE_DEFAULTS = {"approach_features": False, "shared_actor": True}
 
 
 class Interrupted(Exception):

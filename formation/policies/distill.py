@@ -44,7 +44,7 @@ from formation.policies.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from formation.policies.learned import REPO_ROOT, LearnedPolicy, agent_rows, load_learned_policy
+from formation.policies.learned import REPO_ROOT, LearnedPolicy, agent_index, agent_rows, load_learned_policy
 from formation.policies.models import EntityActor, build_actor, to_world_actions, widen_actor_state
 from formation.train import (
     WORLD_GROUPS,
@@ -56,7 +56,7 @@ from formation.train import (
     world_changes,
 )
 
-ROW_KEYS = ("own", "entities", "entity_count", "target", "bind")
+ROW_KEYS = ("own", "entities", "entity_count", "agent", "target", "bind")
 # what a resume does with the row window: re-collect the earlier rounds' rows (as if the run had not stopped), or
 # start without them and with a generator seeded from the round (before session 24 the only way)
 RESUME_WINDOWS = ("rebuild", "empty")
@@ -85,6 +85,7 @@ def teacher_targets(teacher: LearnedPolicy, obs: dict[str, torch.Tensor]) -> dic
         "own": own,
         "entities": entities,
         "entity_count": count,
+        "agent": agent_index(obs).to(torch.int8),  # separate actors fit each agent's rows to its own weights
         "target": torch.softmax(masked, -1),
         "bind": bind,
         "world": to_world_actions(masked.argmax(-1), q).view(b, n),
@@ -138,7 +139,8 @@ def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: floa
     if bf16 not in BF16_FITS:
         raise ValueError(f"bf16={bf16!r}: one of {', '.join(BF16_FITS)}")
     if acts_in is not None:
-        actor.encoder.bf16 = bf16 != "off"
+        for core in actor.cores():  # separate actors: every agent's encoder
+            core.encoder.bf16 = bf16 != "off"
     actor.train()
     t0 = time.time()
     sums: dict[str, float] = {}
@@ -146,7 +148,8 @@ def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: floa
         sums = dict.fromkeys(("loss", "agree", "safe", "bind_agree", "bind_safe"), 0.0)
         for idx in torch.randperm(n, generator=gen).split(batch_size):
             with torch.autocast(device_type=idx.device.type, dtype=torch.bfloat16, enabled=bf16 == "all"):
-                logits = actor.logits(data["own"][idx], data["entities"][idx], data["entity_count"][idx])
+                logits = actor.logits(data["own"][idx], data["entities"][idx], data["entity_count"][idx],
+                                      data["agent"][idx])
             target, bind = data["target"][idx], data["bind"][idx]
             w = 1.0 + bind_weight * bind.float()
             loss = (-(target * F.log_softmax(logits, -1)).sum(-1) * w).sum() / w.sum()
@@ -165,7 +168,8 @@ def fit(actor: EntityActor, data: dict[str, torch.Tensor], epochs: int, lr: floa
                 sums["bind_safe"] += float(safe[bind].sum())
     actor.eval()
     if acts_in is not None:
-        actor.encoder.bf16 = acts_in
+        for core in actor.cores():
+            core.encoder.bf16 = acts_in
     nb = max(int(data["bind"].sum()), 1)
     weight = n + bind_weight * int(data["bind"].sum())  # the loss is a weighted mean over rows
     return {"loss": sums["loss"] / weight, "agreement": sums["agree"] / n, "safe": sums["safe"] / n,

@@ -31,8 +31,15 @@ def agent_rows(obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Ten
             obs["entity_count"].reshape(b * n).long())
 
 
+def agent_index(obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    """Each row's agent index ``[B*N]`` in :func:`agent_rows`' order (``b * N + i`` is agent ``i``)."""
+    b, n = obs["own"].shape[:2]
+    return torch.arange(n, device=obs["own"].device).repeat(b)
+
+
 class LearnedPolicy(Policy):
-    """Decentralised learned policy: every agent runs the shared actor on its own observation.
+    """Decentralised learned policy: every agent runs the actor on its own observation (the shared one, or with
+    ``network.shared_actor=false`` its own, picked by its index in the team).
 
     ``act`` returns a LongTensor ``[B, N]`` of action indices: the argmax of the logits by default
     (``greedy=True``), or a sample from the categorical distribution. With ``edge_mask`` the moves that
@@ -64,7 +71,7 @@ class LearnedPolicy(Policy):
         """:meth:`decide` with the mask in world action order."""
         b, n = obs["own"].shape[:2]
         own_rows, ent_rows, count_rows = agent_rows(obs)
-        logits = self.actor.logits(own_rows, ent_rows, count_rows)
+        logits = self.actor.logits(own_rows, ent_rows, count_rows, agent_index(obs))
         _, q = canonical_own(own_rows, self.actor.frame)
         if self.edge_mask is None and self.shield is None:
             return logits, None, q
@@ -107,9 +114,12 @@ class LearnedPolicy(Policy):
         """The actor is memoryless across steps: nothing to reset."""
 
     def export(self, path: str | Path) -> Path:
-        """TorchScript file of the full greedy actor (encoder included): ``(own, entities, count) -> [M]``."""
+        """TorchScript file of the full greedy actor (encoder included): ``(own, entities, count) -> [M]``
+        (separate actors: ``(own, entities, count, agent)``)."""
         k = 4
-        example = (torch.zeros(2, 6), torch.zeros(2, k, 4), torch.tensor([0, 2]))
+        example: tuple[torch.Tensor, ...] = (torch.zeros(2, 6), torch.zeros(2, k, 4), torch.tensor([0, 2]))
+        if not self.actor.shared:
+            example = (*example, torch.tensor([0, 1]))
         with warnings.catch_warnings():  # nn.LSTM's shape checks warn under tracing; shapes stay dynamic
             warnings.simplefilter("ignore")
             module = torch.jit.trace(ExportedActor(self.actor).eval(), example)

@@ -1,7 +1,9 @@
 """rsl-rl model classes: categorical distribution, entity-encoder actor, centralised critic.
 
 Multi-agent layout (see ``rsl_env.py``): worlds x agents are flattened into rsl-rl's batch, so one
-actor is shared by all agents (parameter sharing) and every row is one agent.
+actor is shared by all agents (parameter sharing) and every row is one agent. With
+``network.shared_actor=false`` (SPEC 7's option) every agent has an actor of its own: the rows are routed
+by their ``agent_id`` to their agent's weights, so PPO's shuffled minibatches need no ordering.
 
 Action width: rollout storage keeps actions as ``[T, B, env.num_actions]``. The adapter reports
 ``num_actions = 1`` and the distribution samples one float-coded index per row (``[B, 1]``), so
@@ -12,6 +14,7 @@ would broadcast silently). The 40 logits come from ``num_categories``, not from 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn as nn
@@ -214,9 +217,17 @@ class EntityActor(MLPModel):
         bf16: bool = False,
         frame: str = "world",
         approach_features: bool = False,
+        shared: bool = True,
+        num_agents: int = 1,
     ) -> None:
         if frame not in ("world", "goal"):
             raise ValueError(f"network.frame={frame!r}: expected 'world' or 'goal'")
+        groups = list(obs_groups[obs_set])
+        if not shared:  # the rows' agent identity comes as a fourth group, read by _agent_index
+            if groups[3:] != ["agent_id"] or num_agents < 2:
+                raise ValueError(f"separate actors need obs groups [own, entities, entity_count, agent_id] and "
+                                 f"num_agents >= 2, got {groups} and num_agents={num_agents}")
+            obs_groups = {**obs_groups, obs_set: groups[:3]}
         self.frame = frame
         # plain attributes may be set before nn.Module.__init__; the encoder's width is needed
         # by MLPModel.__init__ (through _get_latent_dim) before the encoder module exists
@@ -236,6 +247,27 @@ class EntityActor(MLPModel):
         )
         self.bf16 = bf16
         self.raw_logits: torch.Tensor | None = None  # see masked_logits
+        # Separate actors: agent 0's normaliser, encoder and MLP are this module's own (so a shared actor's
+        # state dict is agent 0's as it stands), agents 1..N-1 have theirs in ``peers``, each built and
+        # initialised as an actor of its own.
+        self.peers = nn.ModuleList()
+        if not shared:
+            kwargs = dict(hidden_dims=hidden_dims, activation=activation, obs_normalization=obs_normalization,
+                          distribution_cfg=distribution_cfg, encoder=encoder, encoder_hidden=encoder_hidden,
+                          position_scale=position_scale, velocity_scale=velocity_scale,
+                          relative_velocity=relative_velocity, bf16=bf16, frame=frame,
+                          approach_features=approach_features)
+            for _ in range(num_agents - 1):
+                peer = EntityActor(obs, obs_groups, obs_set, output_dim, **kwargs)
+                self.peers.append(ActorCore(peer.obs_normalizer, peer.encoder, peer.mlp))
+
+    @property
+    def shared(self) -> bool:
+        return len(self.peers) == 0
+
+    def cores(self) -> list[nn.Module]:
+        """Each agent's (obs_normalizer, encoder, mlp) holder: this module alone when the actor is shared."""
+        return [self, *self.peers]
 
     def __getstate__(self) -> dict:
         # copies (the KL anchor's reference is a deepcopy) leave out the last logits, which may carry a graph
@@ -259,17 +291,45 @@ class EntityActor(MLPModel):
         return self.obs_dim + self._encoder_dim
 
     def latent_from_tensors(
-        self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor
+        self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor, core: nn.Module | None = None
     ) -> torch.Tensor:
+        core = self if core is None else core
         feats, q = canonical_own(own, self.frame)
-        enc = self.encoder(canonical_entities(entities, q), count, feats[..., 2:4])
-        return torch.cat([self.obs_normalizer(feats), enc], dim=-1)
+        enc = core.encoder(canonical_entities(entities, q), count, feats[..., 2:4])
+        return torch.cat([core.obs_normalizer(feats), enc], dim=-1)
 
     def get_latent(
         self, obs: TensorDict, masks: torch.Tensor | None = None, hidden_state: HiddenState = None
     ) -> torch.Tensor:
+        if not self.shared:
+            raise RuntimeError("separate actors have one latent per agent: use masked_logits or logits")
         g = self.obs_groups
         return self.latent_from_tensors(obs[g[0]], obs[g[1]], obs[g[2]])
+
+    def _agent_index(self, obs: TensorDict) -> torch.Tensor:
+        return obs["agent_id"].argmax(dim=-1)
+
+    def _routed(self, agent: torch.Tensor | None, rows: int,
+                run: Callable[[nn.Module, torch.Tensor | None], torch.Tensor]) -> torch.Tensor:
+        """``run(core, index)`` for each agent's rows (``index`` None: all rows, the shared actor), put back in
+        row order."""
+        if self.shared:
+            return run(self, None)
+        if agent is None:
+            raise ValueError("separate actors (network.shared_actor=false) need each row's agent index")
+        agent = agent.reshape(-1).long()
+        if agent.numel() != rows or bool(((agent < 0) | (agent >= len(self.cores()))).any()):
+            raise ValueError(f"agent indices must be one per row in 0..{len(self.cores()) - 1}, got "
+                             f"{agent.numel()} for {rows} rows with values {sorted(set(agent.tolist()))[:8]}")
+        out: torch.Tensor | None = None
+        for k, core in enumerate(self.cores()):
+            index = (agent == k).nonzero().squeeze(-1)
+            part = run(core, index)
+            if out is None:
+                out = part.new_zeros(rows, *part.shape[1:])
+            out = out.index_copy(0, index, part)
+        assert out is not None
+        return out
 
     def forward(
         self,
@@ -293,19 +353,38 @@ class EntityActor(MLPModel):
         """The 40 logits of each row, unavailable actions (if the observation marks them) at MASKED_LOGIT.
         The logits before the mask stay in ``raw_logits`` (the last call's, with their graph): the shield loss of
         a policy trained behind its masks reads them (formation.policies.ppo.ActorAuxLoss)."""
-        logits = self.mlp(self.get_latent(obs))
+        g = self.obs_groups
+        logits = self.logits(obs[g[0]], obs[g[1]], obs[g[2]], None if self.shared else self._agent_index(obs))
         self.raw_logits = logits
         if "unavailable" in obs.keys():
             logits = logits.masked_fill(obs["unavailable"], MASKED_LOGIT)
         return logits
 
-    def logits(self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
-        """Raw 40 logits for rows of (own ``[M, 6]``, entities ``[M, K, 4]``, count ``[M]``)."""
-        return self.mlp(self.latent_from_tensors(own, entities, count)).float()
+    def logits(self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor,
+               agent: torch.Tensor | None = None) -> torch.Tensor:
+        """Raw 40 logits for rows of (own ``[M, 6]``, entities ``[M, K, 4]``, count ``[M]``); separate actors
+        also need each row's agent index ``agent`` ``[M]`` (a shared actor ignores it)."""
+        def run(core: nn.Module, i: torch.Tensor | None) -> torch.Tensor:
+            rows = (own, entities, count) if i is None else (own[i], entities[i], count[i])
+            return core.mlp(self.latent_from_tensors(*rows, core=core)).float()
+
+        return self._routed(agent, own.shape[0], run)
 
     def update_normalization(self, obs: TensorDict) -> None:
-        if self.obs_normalization:
-            self.obs_normalizer.update(canonical_own(obs[self.obs_groups[0]], self.frame)[0])  # type: ignore[operator]
+        self.normalize_rows(obs[self.obs_groups[0]], None if self.shared else self._agent_index(obs))
+
+    def normalize_rows(self, own: torch.Tensor, agent: torch.Tensor | None = None) -> None:
+        """Move the own-feature normaliser(s) with rows of ``own`` (separate actors: each agent's with its rows)."""
+        if not self.obs_normalization:
+            return
+        feats = canonical_own(own, self.frame)[0]
+        if self.shared:
+            self.obs_normalizer.update(feats)  # type: ignore[operator]
+            return
+        if agent is None:
+            raise ValueError("separate actors (network.shared_actor=false) need each row's agent index")
+        for k, core in enumerate(self.cores()):
+            core.obs_normalizer.update(feats[agent.reshape(-1) == k])  # type: ignore[operator]
 
     def as_jit(self) -> nn.Module:
         return ExportedActor(self)
@@ -314,31 +393,64 @@ class EntityActor(MLPModel):
         return ExportedActor(self)
 
 
+class ActorCore(nn.Module):
+    """One agent's weights of a separate-actor :class:`EntityActor` (the parts it computes its logits with)."""
+
+    def __init__(self, obs_normalizer: nn.Module, encoder: nn.Module, mlp: nn.Module) -> None:
+        super().__init__()
+        self.obs_normalizer, self.encoder, self.mlp = obs_normalizer, encoder, mlp
+
+
 class ExportedActor(nn.Module):
-    """Self-contained greedy actor ``(own [M,6], entities [M,K,4], count [M]) -> world action [M]``.
+    """Self-contained greedy actor ``(own [M,6], entities [M,K,4], count [M]) -> world action [M]``; separate
+    actors take each row's agent index ``agent`` ``[M]`` as a fourth input.
 
     Unlike rsl-rl's built-in export (which copies only the MLP), this carries the encoder too.
-    Padding is not trimmed (static shapes), which gives identical outputs by construction.
+    Padding is not trimmed (static shapes), which gives identical outputs by construction. Separate actors
+    run every agent's network on every row and keep each row's own agent's logits: a graph without
+    data-dependent shapes (ONNX, TorchScript), at N times the cost of one network.
     """
 
     def __init__(self, actor: EntityActor) -> None:
         super().__init__()
         import copy
 
-        self.obs_normalizer = copy.deepcopy(actor.obs_normalizer)
-        self.encoder = copy.deepcopy(actor.encoder)
-        if hasattr(self.encoder, "trim_padding"):
-            self.encoder.trim_padding = False
-        if hasattr(self.encoder, "bf16"):
-            self.encoder.bf16 = False
-        self.mlp = copy.deepcopy(actor.mlp)
+        def frozen(core: nn.Module) -> ActorCore:
+            encoder = copy.deepcopy(core.encoder)
+            if hasattr(encoder, "trim_padding"):
+                encoder.trim_padding = False
+            if hasattr(encoder, "bf16"):
+                encoder.bf16 = False
+            return ActorCore(copy.deepcopy(core.obs_normalizer), encoder, copy.deepcopy(core.mlp))
+
+        first = frozen(actor)
+        self.obs_normalizer, self.encoder, self.mlp = first.obs_normalizer, first.encoder, first.mlp
+        self.peers = nn.ModuleList(frozen(p) for p in actor.peers)
         self.frame = actor.frame
 
-    def forward(self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+    @property
+    def shared(self) -> bool:
+        return len(self.peers) == 0
+
+    def local_logits(self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor,
+                     agent: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The logits in the policy's own action order, and the goal octant ``q`` (None: world frame)."""
         feats, q = canonical_own(own, self.frame)
-        enc = self.encoder(canonical_entities(entities, q), count, feats[..., 2:4])
-        logits = self.mlp(torch.cat([self.obs_normalizer(feats), enc], dim=-1))
-        return to_world_actions(logits.argmax(dim=-1), q)
+        ents = canonical_entities(entities, q)
+        out = []
+        for core in (self, *self.peers):
+            enc = core.encoder(ents, count, feats[..., 2:4])
+            out.append(core.mlp(torch.cat([core.obs_normalizer(feats), enc], dim=-1)).float())
+        if len(out) == 1:
+            return out[0], q
+        assert agent is not None, "separate actors need each row's agent index"
+        index = agent.long().reshape(1, -1, 1).expand(1, own.shape[0], out[0].shape[-1])
+        return torch.stack(out).gather(0, index).squeeze(0), q
+
+    def forward(self, own: torch.Tensor, entities: torch.Tensor, count: torch.Tensor,
+                agent: torch.Tensor | None = None) -> torch.Tensor:
+        local, q = self.local_logits(own, entities, count, agent)
+        return to_world_actions(local.argmax(dim=-1), q)
 
 
 class CentralCritic(MLPModel):
@@ -409,7 +521,12 @@ class CentralCritic(MLPModel):
 
 def network_spec(network: dict, num_agents: int, max_entities: int) -> dict:
     """The sizes that make a checkpoint loadable (stored in it and compared on load)."""
+    shared = network.get("shared_actor", True)
+    if not isinstance(shared, bool):
+        raise ValueError(f"network.shared_actor={shared!r}: expected true (one actor for all agents) or false "
+                         "(one actor per agent)")
     return {
+        "shared_actor": shared,
         "encoder": str(network["encoder"]),
         "encoder_hidden": int(network["encoder_hidden"]),
         "hidden_dims": [int(h) for h in network["hidden_dims"]],
@@ -442,10 +559,19 @@ ACTOR_GROUPS = ["own", "entities", "entity_count"]
 CRITIC_GROUPS = ["state", "agent_id"]
 
 
-def actor_cfg(network: dict, bf16: bool | None = None) -> dict:
-    """rsl-rl ``actor`` config dict for a network spec."""
+def actor_groups(network: dict) -> list[str]:
+    """The actor's observation groups: separate actors also read the row's agent identity."""
+    return ACTOR_GROUPS + ([] if network.get("shared_actor", True) else ["agent_id"])
+
+
+def actor_cfg(network: dict, bf16: bool | None = None, num_agents: int | None = None) -> dict:
+    """rsl-rl ``actor`` config dict for a network spec (separate actors: ``num_agents`` of them, by default the
+    spec's own ``num_agents``)."""
+    shared = bool(network.get("shared_actor", True))
     return {
         "class_name": "formation.policies.models:EntityActor",
+        "shared": shared,
+        "num_agents": int(num_agents or network.get("num_agents") or 1),
         "hidden_dims": list(network["hidden_dims"]),
         "activation": network.get("activation", "relu"),
         "obs_normalization": True,
@@ -477,7 +603,16 @@ def build_actor(spec: dict, bf16: bool = False) -> EntityActor:
     obs = dummy_obs(spec["num_agents"], spec["max_entities"])
     cfg = actor_cfg(spec, bf16=bf16)
     cfg.pop("class_name")
-    return EntityActor(obs, {"actor": ACTOR_GROUPS}, "actor", 1, **cfg)
+    return EntityActor(obs, {"actor": actor_groups(spec)}, "actor", 1, **cfg)
+
+
+def separate_actor_state(state: dict[str, torch.Tensor], actor: EntityActor) -> dict[str, torch.Tensor]:
+    """A shared actor's state dict copied into every agent's weights of the separate-actor ``actor``: the
+    same policy for every agent to start from, which training then lets each agent specialise."""
+    parts = ("obs_normalizer.", "encoder.", "mlp.")
+    peers = {f"peers.{k}.{key}": value.clone() for k in range(len(actor.peers)) for key, value in state.items()
+             if key.startswith(parts)}
+    return {**state, **peers}
 
 
 def widen_actor_state(state: dict[str, torch.Tensor], actor: EntityActor) -> dict[str, torch.Tensor]:
@@ -503,7 +638,7 @@ def widen_actor_state(state: dict[str, torch.Tensor], actor: EntityActor) -> dic
         elif key.endswith("features.scale"):
             out[key] = want
         elif have.dim() == want.dim() and all(h <= w for h, w in zip(have.shape, want.shape, strict=True)):
-            gates = 4 if key.startswith("encoder.lstm.") else 1  # nn.LSTM stacks the i, f, g, o blocks
+            gates = 4 if ".encoder.lstm." in f".{key}" else 1  # nn.LSTM stacks the i, f, g, o blocks
             if have.shape[0] % gates or want.shape[0] % gates:
                 raise ValueError(f"cannot widen {key}: {tuple(have.shape)} -> {tuple(want.shape)}")
             old = have.reshape(gates, have.shape[0] // gates, *have.shape[1:])
