@@ -608,11 +608,13 @@ class ReplayViewer:
             state = f"ended: {rec.outcome}"
         else:
             state = "running"
-        self.state_txt.value = state
-        self.outcome_txt.value = f"{rec.outcome} at t={float(rec.meta['time_s']):.2f} s"
-        self.ferr_txt.value = f"{float(rec.formation_error[t]):.3f}"
-        self.clear_txt.value = f"{float(rec.min_clearance[t]):.3f} m"
-        self.collision_txt.value = describe_collision(rec)
+        # with several recordings these rows are the primary one's (the table below has every method's): say so
+        who = f"{self._labels()[0]}: " if len(self.scenes) > 1 else ""
+        self.state_txt.value = who + state
+        self.outcome_txt.value = f"{who}{rec.outcome} at t={float(rec.meta['time_s']):.2f} s"
+        self.ferr_txt.value = f"{who}{float(rec.formation_error[t]):.3f}"
+        self.clear_txt.value = f"{who}{float(rec.min_clearance[t]):.3f} m"
+        self.collision_txt.value = who + describe_collision(rec)
         if len(self.scenes) > 1:
             rows = ["| method | outcome | form. err | min clear. |", "|---|---|---|---|"]
             for sc, lbl in zip(self.scenes, self._labels(), strict=False):

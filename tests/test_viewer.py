@@ -812,7 +812,8 @@ def test_more_keyframes_than_the_slider_had_and_the_longest_recordings_clock(tmp
         v = ReplayViewer(server, index_recordings(find_recordings(tmp_path)), initial_mode="overlay", keyframes=13)
         assert v.keyframes_slider.value == 13
         v.set_step(25)
-        assert "(step 25)" in v.time_txt.value and v.state_txt.value.startswith("ended")  # a ended, b runs on
+        assert "(step 25)" in v.time_txt.value and v.state_txt.value.startswith("a: ended")  # a ended, b runs on
+        assert v.outcome_txt.value.startswith("a: ") and v.ferr_txt.value.startswith("a: ")  # whose rows they are
         v.close()
     finally:
         server.stop()
