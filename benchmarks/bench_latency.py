@@ -71,14 +71,20 @@ def bench_network(name: str, checkpoint: str | None, iters: int, warmup: int, ou
         ent = random_observations(batch, k, torch.Generator().manual_seed(9))[1]
         ent = torch.where(ent == 0, torch.full_like(ent, 0.5), ent)
         feeds = {"own": own.numpy(), "entities": ent.numpy(), "entity_count": count.numpy()}
+        agent = torch.arange(batch) % len(actor.cores())  # separate actors (network.shared_actor=false) take it
+        extra = () if actor.shared else (agent,)
+        if extra:
+            feeds["agent"] = agent.numpy()
 
-        def eager(own: torch.Tensor = own, ent: torch.Tensor = ent, count: torch.Tensor = count) -> object:
+        def eager(own: torch.Tensor = own, ent: torch.Tensor = ent, count: torch.Tensor = count,
+                  agent: torch.Tensor = agent) -> object:
             with torch.inference_mode():
-                return actor.logits(own, ent, count).argmax(-1)
+                return actor.logits(own, ent, count, agent).argmax(-1)
 
-        def script(own: torch.Tensor = own, ent: torch.Tensor = ent, count: torch.Tensor = count) -> object:
+        def script(own: torch.Tensor = own, ent: torch.Tensor = ent, count: torch.Tensor = count,
+                   extra: tuple = extra) -> object:
             with torch.inference_mode():
-                return scripted(own, ent, count)
+                return scripted(own, ent, count, *extra)
 
         def ort(feeds: dict = feeds) -> object:
             return session.run(None, feeds)

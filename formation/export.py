@@ -3,7 +3,8 @@
 ``python run.py mode=export method=ours`` writes into the Hydra run folder:
 
 * ``policy.onnx``: opset 18, inputs ``own`` f32 ``[B, 6]``, ``entities`` f32 ``[B, K, 4]``,
-  ``entity_count`` i64 ``[B]``; outputs ``logits`` f32 ``[B, 40]`` and ``action`` i64 ``[B]`` (the
+  ``entity_count`` i64 ``[B]`` (separate actors, ``network.shared_actor=false``: also ``agent`` i64 ``[B]``, each
+  row's formation index); outputs ``logits`` f32 ``[B, 40]`` and ``action`` i64 ``[B]`` (the
   greedy action, argmax of the logits). B and K are dynamic.
 * ``policy.pt``: the same module as TorchScript (``torch.jit.load``), same inputs and outputs.
 * ``policy.json``: what a robot program needs besides the weights: the observation's parameters

@@ -713,8 +713,10 @@ def _check_anchor(tc: Any, ckpt: dict | None, resume: str | None, init: dict | N
         return coef, None
     if path:
         anchor = load_checkpoint(path)
-        check_network(anchor, spec, path)
-        return coef, anchor["actor_state_dict"]
+        split = not spec["shared_actor"] and anchor.get("network", {}).get("shared_actor", True)
+        check_network(anchor, {**spec, "shared_actor": True} if split else spec, path)
+        state = anchor["actor_state_dict"]
+        return coef, separate_actor_state(state, build_actor(spec)) if split else state
     if init is None:
         raise ConfigError(f"train.anchor_kl={coef:g} needs a policy to stay near: give train.init_from or "
                           "train.anchor_checkpoint")

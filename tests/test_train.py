@@ -685,7 +685,8 @@ def test_separate_actors_train_resume_and_evaluate(tmp_path: Path) -> None:
         assert not torch.equal(state[f"peers.0.{key}"], state[f"peers.1.{key}"])
     for n in ("1", "2"):  # every agent's normaliser saw its own rows
         assert float(state[f"peers.{int(n) - 1}.obs_normalizer.count"]) == float(state["obs_normalizer.count"]) > 0
-    with pytest.raises(CheckpointMismatchError, match=r"shared_actor=False \(config True\)"):
+    with pytest.raises(CheckpointMismatchError, match=r"shared_actor=False \(config True\); use network.shared_actor="
+                                                      r"false$"):
         train(_cfg(run, "train.iterations=3", f"train.resume={path}"))
     third = load_checkpoint(train(_cfg(run, "train.iterations=3", "network.shared_actor=false",
                                        f"train.resume={path}")))
@@ -699,6 +700,14 @@ def test_separate_actors_train_resume_and_evaluate(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="env.num_agents=4: .* separate actors for 3 agents"):
         sensed_env(policy, load_env_config("empty", num_agents=4))
     sensed_env(policy, env_cfg)  # the trained team size plays
+    from formation.policies.distill import distill  # and a distillation with it as the teacher, before any round
+
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        dcfg = compose("config", overrides=["mode=distill", "method=ours", "threads=1", "env.num_agents=2",
+                                            f"distill.teacher_checkpoint={path}", "distill.rounds=1"])
+    with pytest.raises(ConfigError, match="separate actors for 3 agents"):
+        distill(dcfg, tmp_path / "distilled")
+    assert not (tmp_path / "distilled" / "last.pt").exists()
 
 
 def test_a_shared_actor_starts_separate_ones(tmp_path: Path) -> None:
@@ -713,6 +722,13 @@ def test_a_shared_actor_starts_separate_ones(tmp_path: Path) -> None:
         if not key.startswith("distribution"):
             for k in (0, 1):
                 assert torch.equal(fresh["actor_state_dict"][f"peers.{k}.{key}"], t), key
+    # a shared anchor for the separate actors: every agent is kept near the same policy
+    anchored = load_checkpoint(train(_cfg(tmp_path / "anchored", "train.iterations=0", "network.shared_actor=false",
+                                          f"train.init_from={source}", "train.anchor_kl=0.1",
+                                          f"train.anchor_checkpoint={source}")))
+    for key, t in shared.items():
+        if not key.startswith("distribution"):
+            assert torch.equal(anchored["anchor_actor_state_dict"][f"peers.1.{key}"], t), key
     # and back is refused in one line: separate actors cannot become one without choosing an agent
     with pytest.raises(CheckpointMismatchError, match="shared_actor=False"):
         train(_cfg(tmp_path / "back", "train.iterations=0", f"train.init_from={tmp_path / 'split' / 'last.pt'}"))

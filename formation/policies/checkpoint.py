@@ -100,7 +100,8 @@ def check_network(
         fix = [f"env.num_agents={saved.get('num_agents')!r}"] if "num_agents" in differ else []
         fix += [f"a method with encoder {saved.get('encoder')!r} (ours and its variants: lstm; mappo: nearest)"] \
             if "encoder" in differ else []
-        fix += ["the matching network= config"] if set(differ) - {"num_agents", "encoder"} else []
+        fix += [f"network.shared_actor={str(saved.get('shared_actor')).lower()}"] if "shared_actor" in differ else []
+        fix += ["the matching network= config"] if set(differ) - {"num_agents", "encoder", "shared_actor"} else []
         raise CheckpointMismatchError(
             f"checkpoint {path} has a different network: " + ", ".join(diff) + "; use " + " and ".join(fix)
         )
