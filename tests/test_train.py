@@ -732,3 +732,17 @@ def test_a_shared_actor_starts_separate_ones(tmp_path: Path) -> None:
     # and back is refused in one line: separate actors cannot become one without choosing an agent
     with pytest.raises(CheckpointMismatchError, match="shared_actor=False"):
         train(_cfg(tmp_path / "back", "train.iterations=0", f"train.init_from={tmp_path / 'split' / 'last.pt'}"))
+
+
+def test_the_shared_actor_sweep_trains_both_kinds(tmp_path: Path) -> None:
+    """sweeps/sweep/shared_actor.yaml: one folder per (shared_actor, seed), each checkpoint of its kind."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "run.py", "-m", "+sweep=shared_actor", "train.iterations=1",
+                           "network.num_envs=16", "network.num_steps=8", "train.seed=31",
+                           f"hydra.sweep.dir={tmp_path}"], cwd=root, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-800:]
+    kinds = {p.parent.name: load_checkpoint(p)["network"]["shared_actor"] for p in tmp_path.glob("*/last.pt")}
+    assert kinds == {"0_sharedTrue_seed31": True, "1_sharedFalse_seed31": False}, kinds
