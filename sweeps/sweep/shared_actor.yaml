@@ -1,7 +1,7 @@
 # @package _global_
 # Parameter sharing (one actor for all agents, SPEC 7's default) against separate actors per agent, two
 # training seeds each: 2 x 2 = 4 training runs of `ours` from scratch, one folder each (docs/training.md,
-# "Session 31", ran this for 200 iterations).
+# "Session 31", ran the same four trainings one by one for 200 iterations).
 #   python run.py -m +sweep=shared_actor [hydra/launcher=parallel] [train.iterations=200]
 # Evaluate each folder's checkpoint on the same episodes, then compare them in one table:
 #   python run.py method=ours scenario=sparse eval.checkpoint=multirun/shared_actor/<stamp>/<job>/last.pt \
