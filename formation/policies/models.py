@@ -408,7 +408,8 @@ class ExportedActor(nn.Module):
     Unlike rsl-rl's built-in export (which copies only the MLP), this carries the encoder too.
     Padding is not trimmed (static shapes), which gives identical outputs by construction. Separate actors
     run every agent's network on every row and keep each row's own agent's logits: a graph without
-    data-dependent shapes (ONNX, TorchScript), at N times the cost of one network.
+    data-dependent shapes (ONNX, TorchScript), at N times one network's arithmetic (1.65 times its latency
+    with onnxruntime at batch 1, docs/deployment.md).
     """
 
     def __init__(self, actor: EntityActor) -> None:
