@@ -239,12 +239,13 @@ def test_every_size_key_of_another_network_is_refused_naming_it() -> None:
     from formation.policies.checkpoint import SIZE_KEYS, CheckpointMismatchError, check_network
 
     spec = {"encoder": "lstm", "encoder_hidden": 64, "hidden_dims": [128, 128, 128], "critic_hidden_dims": [128, 128],
-            "num_agents": 3, "max_entities": 8, "frame": "goal", "relative_velocity": True, "approach_features": False}
+            "num_agents": 3, "max_entities": 8, "frame": "goal", "relative_velocity": True, "approach_features": False,
+            "shared_actor": True}
     assert set(spec) == set(SIZE_KEYS)
     check_network({"network": spec}, spec)
     other = {"encoder": "nearest", "encoder_hidden": 32, "hidden_dims": [64], "critic_hidden_dims": [64],
              "num_agents": 5, "max_entities": 16, "frame": "world", "relative_velocity": False,
-             "approach_features": True}
+             "approach_features": True, "shared_actor": False}
     for key in SIZE_KEYS:
         with pytest.raises(CheckpointMismatchError, match=f"has a different network: {key}="):
             check_network({"network": {**spec, key: other[key]}}, spec)
