@@ -609,7 +609,8 @@ class ReplayViewer:
         else:
             state = "running"
         # with several recordings these rows are the primary one's (the table below has every method's): say so
-        who = f"{self._labels()[0]}: " if len(self.scenes) > 1 else ""
+        labels = self._labels() if len(self.scenes) > 1 else []
+        who = f"{labels[0]}: " if labels else ""
         self.state_txt.value = who + state
         self.outcome_txt.value = f"{who}{rec.outcome} at t={float(rec.meta['time_s']):.2f} s"
         self.ferr_txt.value = f"{who}{float(rec.formation_error[t]):.3f}"
@@ -617,7 +618,7 @@ class ReplayViewer:
         self.collision_txt.value = who + describe_collision(rec)
         if len(self.scenes) > 1:
             rows = ["| method | outcome | form. err | min clear. |", "|---|---|---|---|"]
-            for sc, lbl in zip(self.scenes, self._labels(), strict=False):
+            for sc, lbl in zip(self.scenes, labels, strict=False):
                 r = sc.rec
                 tt = min(step, r.num_steps)
                 flag = " (collided)" if sc.collision_active(tt) else ""

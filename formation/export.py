@@ -159,9 +159,9 @@ def load_actor(cfg: DictConfig, env_cfg: EnvConfig) -> tuple[EntityActor, dict[s
         policy = load_learned_policy(cfg, env_cfg)
     except FileNotFoundError as err:
         raise FileNotFoundError(f"{err}; or pass export.random_init=true to export an untrained network") from err
-    from formation.methods import note_team_size
+    from formation.methods import check_team_size
 
-    note_team_size(policy, env_cfg)  # policy.json's env block is this run's world, its network block the training's
+    check_team_size(policy, env_cfg)  # policy.json's env block is this run's world, its network block the training's
     path = Path(policy.checkpoint)  # the file load_learned_policy chose (eval, per-scenario or shipped)
     if not path.is_absolute():
         path = REPO_ROOT / path

@@ -154,9 +154,10 @@ def new_run() -> None:
     _NOTED.clear()
 
 
-def note_team_size(policy: Policy, env_cfg: EnvConfig) -> None:
+def check_team_size(policy: Policy, env_cfg: EnvConfig) -> None:
     """A note, once per run, when a learned policy plays another team size than it was trained with: its actor
-    is per agent, so it runs, but the result is a generalisation test, not the trained setting."""
+    is per agent, so it runs, but the result is a generalisation test, not the trained setting. Separate actors
+    (one per agent index) play their trained team size only: another is a ConfigError."""
     n = getattr(policy, "trained_agents", None)
     actor = getattr(policy, "actor", None)
     if n is not None and n != env_cfg.num_agents and actor is not None and not getattr(actor, "shared", True):
@@ -170,8 +171,8 @@ def note_team_size(policy: Policy, env_cfg: EnvConfig) -> None:
 
 def sensed_env(policy: Policy, env_cfg: EnvConfig) -> EnvConfig:
     """env_for_method, keeping a K the command line set (``env.max_entities=<k>``), with a note once per run
-    (and :func:`note_team_size`'s)."""
-    note_team_size(policy, env_cfg)
+    (and :func:`check_team_size`'s)."""
+    check_team_size(policy, env_cfg)
     keep = command_line_sets("env.max_entities")
     k = getattr(policy, "max_entities", None)
     key = ("slots", policy.name, k, env_cfg.max_entities)

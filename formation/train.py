@@ -48,7 +48,6 @@ from formation.policies.models import (
     CRITIC_GROUPS,
     actor_cfg,
     actor_groups,
-    build_actor,
     critic_cfg,
     network_spec,
     separate_actor_state,
@@ -560,11 +559,10 @@ def train(cfg: DictConfig) -> Path:
         # Fine-tuning (e.g. the field policy for the arena): the weights, value normalisation included, carry
         # over; optimiser, iteration count, curriculum and wall clock start fresh.
         actor_state = st["init"]["actor_state_dict"]
-        if st["widen"]:
-            actor_state = widen_actor_state(
-                actor_state, build_actor({**spec, "shared_actor": True}) if st["separate"] else alg._raw_actor)
         if st["separate"]:
-            actor_state = separate_actor_state(actor_state, alg._raw_actor)
+            actor_state = separate_actor_state(actor_state, spec["num_agents"])
+        if st["widen"]:  # every agent's copy, peers included
+            actor_state = widen_actor_state(actor_state, alg._raw_actor)
         alg._raw_actor.load_state_dict(actor_state)
         alg._raw_critic.load_state_dict(st["init"]["critic_state_dict"])
         print(f"initialised from {tc['init_from']} (its iteration {int(st['init']['iteration'])})")
@@ -716,7 +714,7 @@ def _check_anchor(tc: Any, ckpt: dict | None, resume: str | None, init: dict | N
         split = not spec["shared_actor"] and anchor.get("network", {}).get("shared_actor", True)
         check_network(anchor, {**spec, "shared_actor": True} if split else spec, path)
         state = anchor["actor_state_dict"]
-        return coef, separate_actor_state(state, build_actor(spec)) if split else state
+        return coef, separate_actor_state(state, spec["num_agents"]) if split else state
     if init is None:
         raise ConfigError(f"train.anchor_kl={coef:g} needs a policy to stay near: give train.init_from or "
                           "train.anchor_checkpoint")

@@ -592,7 +592,7 @@ def test_fit_trains_separate_actors_each_on_its_agents_rows() -> None:
     assert sorted(data["agent"].unique().tolist()) == [0, 1, 2]
     spec = {**teacher_spec(teacher), "shared_actor": False}
     student = build_actor(spec)
-    student.load_state_dict(separate_actor_state(teacher.actor.state_dict(), student))
+    student.load_state_dict(separate_actor_state(teacher.actor.state_dict(), 3))
     only = {k: v[data["agent"] == 1] for k, v in data.items()}  # agent 1's rows alone
     before = copy.deepcopy(student.state_dict())
     fit(student, only, epochs=1, lr=1e-3, bind_weight=10.0, bf16="lstm")

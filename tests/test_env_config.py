@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 from formation import group_file, load_env_config
 from formation.env import ConfigError
 from formation.env.config import build_env_config
-from formation.methods import new_run, note_team_size
+from formation.methods import check_team_size, new_run
 from formation.policies.base import Policy
 
 
@@ -97,10 +97,10 @@ def test_a_learned_policy_on_another_team_size_is_noted_once(capsys: pytest.Capt
     new_run()
     four = load_env_config("sparse", num_agents=4)
     for _ in range(2):
-        note_team_size(Trained(), four)
+        check_team_size(Trained(), four)
     err = capsys.readouterr().err
     assert err.count("note: env.num_agents=4: ours was trained with 3 agents") == 1
-    note_team_size(Trained(), load_env_config("sparse"))
+    check_team_size(Trained(), load_env_config("sparse"))
     assert capsys.readouterr().err == ""
 
 

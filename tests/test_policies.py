@@ -850,7 +850,7 @@ def test_a_shared_actor_copied_into_separate_ones_is_the_same_policy_for_every_a
     norm = shared.obs_normalizer
     norm.update(torch.randn(500, 6) * 4 + 1)  # non-trivial statistics travel too
     separate = build_actor(SEPARATE)
-    separate.load_state_dict(separate_actor_state(shared.state_dict(), separate))
+    separate.load_state_dict(separate_actor_state(shared.state_dict(), 3))
     own, ent, count, agent = _rows(24, seed=3)
     assert torch.allclose(separate.logits(own, ent, count, agent), shared.logits(own, ent, count), atol=1e-6)
     # copies, not the same tensors: training one agent leaves the others

@@ -35,7 +35,7 @@ from tqdm import tqdm
 from formation.env import ConfigError, FormationEnv, build_env_config, config_number
 from formation.env.config import run_command
 from formation.env.masks import TERMINAL_SETTINGS
-from formation.methods import compose_with, env_for_method, move_hydra_folder_into, note_team_size
+from formation.methods import check_team_size, compose_with, env_for_method, move_hydra_folder_into
 from formation.policies.checkpoint import (
     SIZE_KEYS,
     WIDTH_KEYS,
@@ -279,7 +279,7 @@ def _load_teacher(cfg: DictConfig, dc: dict, method: dict, env_cfg: Any) -> tupl
         if not changes:
             raise
         raise ConfigError(f"distill.teacher_method={changes}: {err}") from None
-    note_team_size(teacher, env_cfg)  # separate actors play their trained team size only (one line, before a round)
+    check_team_size(teacher, env_cfg)  # separate actors play their trained team size only (one line, before a round)
     base = load_checkpoint(REPO_ROOT / teacher.checkpoint)  # absolute paths stay as they are
     if method.get("encoder") and method["encoder"] != base["network"]["encoder"]:
         raise ConfigError(f"method={method['name']} has the {method['encoder']} encoder, distill.teacher="

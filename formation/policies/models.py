@@ -309,21 +309,24 @@ class EntityActor(MLPModel):
     def _agent_index(self, obs: TensorDict) -> torch.Tensor:
         return obs["agent_id"].argmax(dim=-1)
 
-    def _routed(self, agent: torch.Tensor | None, rows: int,
-                run: Callable[[nn.Module, torch.Tensor | None], torch.Tensor]) -> torch.Tensor:
-        """``run(core, index)`` for each agent's rows (``index`` None: all rows, the shared actor), put back in
-        row order."""
-        if self.shared:
-            return run(self, None)
+    def _split(self, agent: torch.Tensor | None, rows: int) -> list[tuple[nn.Module, torch.Tensor]]:
+        """Each agent's weights with the indices of its rows (separate actors), the agent indices checked."""
         if agent is None:
             raise ValueError("separate actors (network.shared_actor=false) need each row's agent index")
         agent = agent.reshape(-1).long()
         if agent.numel() != rows or bool(((agent < 0) | (agent >= len(self.cores()))).any()):
             raise ValueError(f"agent indices must be one per row in 0..{len(self.cores()) - 1}, got "
                              f"{agent.numel()} for {rows} rows with values {sorted(set(agent.tolist()))[:8]}")
+        return [(core, (agent == k).nonzero().squeeze(-1)) for k, core in enumerate(self.cores())]
+
+    def _routed(self, agent: torch.Tensor | None, rows: int,
+                run: Callable[[nn.Module, torch.Tensor | None], torch.Tensor]) -> torch.Tensor:
+        """``run(core, index)`` for each agent's rows (``index`` None: all rows, the shared actor), put back in
+        row order."""
+        if self.shared:
+            return run(self, None)
         out: torch.Tensor | None = None
-        for k, core in enumerate(self.cores()):
-            index = (agent == k).nonzero().squeeze(-1)
+        for core, index in self._split(agent, rows):
             part = run(core, index)
             if out is None:
                 out = part.new_zeros(rows, *part.shape[1:])
@@ -381,10 +384,8 @@ class EntityActor(MLPModel):
         if self.shared:
             self.obs_normalizer.update(feats)  # type: ignore[operator]
             return
-        if agent is None:
-            raise ValueError("separate actors (network.shared_actor=false) need each row's agent index")
-        for k, core in enumerate(self.cores()):
-            core.obs_normalizer.update(feats[agent.reshape(-1) == k])  # type: ignore[operator]
+        for core, index in self._split(agent, feats.shape[0]):
+            core.obs_normalizer.update(feats[index])  # type: ignore[operator]
 
     def as_jit(self) -> nn.Module:
         return ExportedActor(self)
@@ -607,11 +608,11 @@ def build_actor(spec: dict, bf16: bool = False) -> EntityActor:
     return EntityActor(obs, {"actor": actor_groups(spec)}, "actor", 1, **cfg)
 
 
-def separate_actor_state(state: dict[str, torch.Tensor], actor: EntityActor) -> dict[str, torch.Tensor]:
-    """A shared actor's state dict copied into every agent's weights of the separate-actor ``actor``: the
-    same policy for every agent to start from, which training then lets each agent specialise."""
+def separate_actor_state(state: dict[str, torch.Tensor], num_agents: int) -> dict[str, torch.Tensor]:
+    """A shared actor's state dict copied into every agent's weights of a separate-actor actor for ``num_agents``
+    agents: the same policy for every agent to start from, which training then lets each agent specialise."""
     parts = ("obs_normalizer.", "encoder.", "mlp.")
-    peers = {f"peers.{k}.{key}": value.clone() for k in range(len(actor.peers)) for key, value in state.items()
+    peers = {f"peers.{k}.{key}": value.clone() for k in range(num_agents - 1) for key, value in state.items()
              if key.startswith(parts)}
     return {**state, **peers}
 
