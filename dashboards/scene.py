@@ -44,7 +44,7 @@ def _swatch(rgb: RGB) -> str:
 # what each colour is (the viewer's Legend folder): nothing on the canvas says it
 LEGEND_HTML = "<div style='font-size: 0.85em; line-height: 1.5'>" + "<br>".join([
     f"{''.join(_swatch(c) for c in AGENT_COLORS[:3])} agents a0, a1, a2, ... (discs), their goal slots (rings), "
-    "paths",
+    "paths; overlaid (Compare: overlay), these colours are the methods instead, each one's chip in the Status table",
     f"{_swatch(FORMATION_COLOR)} the formation now &nbsp; {_swatch(KEYFRAME_COLOR)} the formation at the keyframes",
     f"{_swatch(DYNAMIC_COLOR)} moving obstacles &nbsp; {_swatch(TRACK_COLOR)} their tracks",
     f"{_swatch(STATIC_COLOR)} static obstacles",

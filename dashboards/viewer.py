@@ -622,8 +622,10 @@ class ReplayViewer:
                 r = sc.rec
                 tt = min(step, r.num_steps)
                 flag = " (collided)" if sc.collision_active(tt) else ""
+                # overlaid, a method is known only by its colour: viser draws a chip beside `#rrggbb` code
+                chip = "`#{:02x}{:02x}{:02x}` ".format(*sc.color) if sc.color is not None else ""
                 rows.append(
-                    f"| {lbl} | {r.outcome}{flag} | {r.formation_error[tt]:.3f} | {r.min_clearance[tt]:.3f} m |"
+                    f"| {chip}{lbl} | {r.outcome}{flag} | {r.formation_error[tt]:.3f} | {r.min_clearance[tt]:.3f} m |"
                 )
             self.compare_md.content = "\n".join(rows)
         else:

@@ -598,12 +598,15 @@ def test_compare_methods_side_by_side_and_overlay(viewer: ReplayViewer, tab: Any
     assert viewer.scenes[1].origin[0] == pytest.approx(22.0)
     viewer.set_step(20)
     _wait_positions(page, {**_agent_xyz(viewer, 20, 0), **_agent_xyz(viewer, 20, 1)})
+    assert "| alpha |" in viewer.compare_md.content and "`#" not in viewer.compare_md.content  # titled fields
     viewer.select(KEY0, "alpha", "overlay")
     assert [s.rec.method for s in viewer.scenes] == ["alpha", "beta", "gamma"]
     assert all(s.origin[0] == 0 for s in viewer.scenes)
     assert viewer.scenes[1].obstacles  # beta's obstacle 0 differs (its collision): drawn too
     assert not viewer.scenes[2].obstacles  # same seed, same obstacles: drawn once
-    assert "beta" in viewer.compare_md.content
+    # overlaid, colour is all that tells the methods apart: the table gives each method's colour chip
+    assert viewer.scenes[1].color != viewer.scenes[0].color
+    assert "| `#{:02x}{:02x}{:02x}` beta |".format(*viewer.scenes[1].color) in viewer.compare_md.content
     viewer.set_step(20)
     _wait_positions(page, {**_agent_xyz(viewer, 20, 0), **_agent_xyz(viewer, 20, 1)})
     viewer.select(KEY0, "alpha", "single")
