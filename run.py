@@ -109,7 +109,9 @@ def _run(cfg: DictConfig) -> None:
                                  "max_entities": env_cfg.max_entities,  # the K nearest entities it saw
                                  "num_agents": env_cfg.num_agents,
                                  **({"checkpoint_made_by": policy.made_by} if getattr(policy, "made_by", None)
-                                    else {})})
+                                    else {}),
+                                 **{k: getattr(policy, k) for k in ("checkpoint_iteration", "checkpoint_sha256")
+                                    if getattr(policy, k, None) is not None}})
         lo, hi = s["success_ci95"]
         t = "-" if s["mean_time_s"] is None else f"{s['mean_time_s']:.1f} s"
         print(f"{s['method']} on {s['scenario']} ({s['episodes']} episodes, seed {s['seed']}): "

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +26,8 @@ from formation.env.geometry import formation_error, normalized_laplacian
 from formation.policies.base import Policy
 from formation.report import outcome_rates
 
+# what write_results names a recording: <method>_<scenario>_seed<s>_ep<kkkk>.npz
+RECORDING_NAME = re.compile(r".+_seed\d+_ep\d{4,}\.npz")
 METRIC_KEYS = ("success", "collision", "timeout", "out_of_bounds", "time_s", "formation_error",
                "distance_error_m", "path_length_m", "min_separation_m")
 
@@ -113,8 +117,12 @@ def evaluate(policy: Policy, env_cfg: EnvConfig, episodes: int = 100, seed: int 
     wall = time.perf_counter() - t0
     df = pd.DataFrame.from_dict(rows, orient="index").sort_index()
     df.index.name = "episode"
-    for key in ("success", "collision", "timeout", "out_of_bounds"):
-        df[key] = df[key].astype(bool)
+    # the flags follow the outcome, one per episode as results.json's rates count them: the env's events can name a
+    # collision and leaving the field in one step (cause: the collision), which counted the episode in both columns
+    df["success"] = df["cause"] == "success"
+    df["collision"] = df["cause"].str.startswith("collision_")
+    df["timeout"] = df["cause"] == "timeout"
+    df["out_of_bounds"] = df["cause"] == "out_of_bounds"
     df.loc[~df["success"], "time_s"] = math.nan  # time to goal is defined for successes only
     recordings = {k: _assemble(frames[k], meta_start[k], static, env_cfg, rows[k]) for k in sorted(frames)
                   if k in rows}
@@ -191,15 +199,22 @@ def write_results(result: EvalResult, out_dir: Path, method: str, scenario: str,
     ``method`` is the run's name in the tables (run.py passes eval.label when given); ``extra`` is
     provenance stored as given (run.py: the method config's own name and the command-line overrides)."""
     from dashboards.recording import write_recording
+    from formation.policies.checkpoint import write_atomically
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    summary = summarize(result.episodes, method, scenario, seed) | {"wall_time_s": round(result.wall_time_s, 3)}
+    # finished_at orders two runs of one cell in the report; a copy (cp, git) keeps it, unlike the file's time
+    summary = summarize(result.episodes, method, scenario, seed) | {
+        "wall_time_s": round(result.wall_time_s, 3),
+        "finished_at": datetime.now(UTC).isoformat(timespec="microseconds")}
     if checkpoint:
         summary["checkpoint"] = checkpoint
     summary |= extra or {}
-    (out_dir / "results.json").write_text(json.dumps(summary, indent=2))
-    result.episodes.to_csv(out_dir / "episodes.csv")
+    # results.json goes last (and atomically): a run into a folder that holds an earlier one first drops that
+    # one's results.json, so a write that stops halfway leaves no results.json beside a mix of old and new files
+    (out_dir / "results.json").unlink(missing_ok=True)
+    write_atomically(out_dir / "episodes.csv", lambda tmp: result.episodes.to_csv(tmp))
     rec_dir = out_dir / "episodes"
+    written: set[str] = set()
     for k, rec in result.recordings.items():
         meta = {"method": method, "scenario": scenario, "seed": seed, "episode": k, "dt": cfg.dt,
                 "agent_radius": cfg.agent_radius, "obstacle_radius": cfg.obstacle_radius, "bound": cfg.bound,
@@ -207,11 +222,19 @@ def write_results(result: EvalResult, out_dir: Path, method: str, scenario: str,
                 "time_s": rec["time_s"], "collision": rec["collision"]}
         arrays = {key: rec[key] for key in ("agent_pos", "agent_vel", "obstacle_pos", "obstacle_vel",
                                             "obstacle_static", "goals", "formation_error", "min_clearance")}
-        write_recording(rec_dir / f"{method}_{scenario}_seed{seed}_ep{k:04d}.npz", meta=meta, **arrays)
+        written.add(write_recording(rec_dir / f"{method}_{scenario}_seed{seed}_ep{k:04d}.npz", meta=meta,
+                                    **arrays).name)
+    # an earlier run's recordings and figure in this folder are not this run's episodes (the viewer would show them)
+    if rec_dir.is_dir():
+        for old in rec_dir.glob("*.npz"):
+            if old.name not in written and RECORDING_NAME.fullmatch(old.name):
+                old.unlink()
+    (out_dir / "trajectory.png").unlink(missing_ok=True)
     if figure and result.recordings:
         from formation.figures import trajectory_figure
 
         k = min(result.recordings)
         trajectory_figure(result.recordings[k], cfg, out_dir / "trajectory.png",
                           title=f"{method} on {scenario}, episode {k}: {result.recordings[k]['outcome']}")
+    write_atomically(out_dir / "results.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
     return summary

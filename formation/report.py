@@ -21,9 +21,9 @@ together, per set of overrides). Runs whose command-line overrides change the ep
 e.g. a sweep over ``env.num_agents=3,4,5``) are cells of their own, their rows named by those overrides
 ("ORCA-F (env.num_agents=4)"; results.csv: the ``episode_overrides`` column), and only cells without them are
 compared to the paper.
-Two results for the same cell: the newest results.json (modification time) is kept and
-the others are named in a note. Bad input (no results.json, an unreadable or incomplete one) is one line
-on stderr naming the file, and exit code 2.
+Two results for the same cell: the newest run (results.json's ``finished_at``; the file's modification time for
+files without it) is kept and the others are named in a note. Bad input (no results.json, an unreadable or
+incomplete one) is one line on stderr naming the file, and exit code 2.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ import re
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +63,8 @@ PAPER: dict[tuple[str, str], tuple[float, float | None]] = {
 }
 
 RATE_KEYS = ("success_rate", "collision_rate", "timeout_rate")
+# every outcome but success: formation.env.world.CAUSES[1:] (the report imports no torch; a test keeps them equal)
+FAILURES = ("collision_agent", "collision_dynamic", "collision_static", "out_of_bounds", "timeout")
 REQUIRED = ("method", "scenario", "episodes", "seed", *RATE_KEYS, "success_ci95", "mean_time_s",
             "formation_error")
 OPTIONAL_NUMBERS = ("out_of_bounds_rate", "distance_error_m", "path_length_m", "min_separation_m",
@@ -150,6 +153,8 @@ def load_result(path: Path) -> dict[str, Any]:
     ok = isinstance(ci, list) and len(ci) == 2 and all(_number(c) for c in ci)
     if not (ok and 0 <= ci[0] <= ci[1] <= 1):
         raise bad("success_ci95", "[low, high] with 0 <= low <= high <= 1")
+    if not ci[0] - 1e-9 <= rec["success_rate"] <= ci[1] + 1e-9:  # (the chart's error bars would be negative)
+        raise bad("success_ci95", f"an interval around success_rate={rec['success_rate']!r}")
     if rec["mean_time_s"] is not None and not _number(rec["mean_time_s"]):
         raise bad("mean_time_s", "a number or null")
     if not _number(rec["formation_error"]):
@@ -166,6 +171,12 @@ def load_result(path: Path) -> dict[str, Any]:
         if not (counts and all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts)
                 and sum(counts) <= rec["episodes"]):
             raise bad("failure_causes", "episode counts per outcome (integers >= 0, summing to <= episodes)")
+        unknown = sorted(set(causes) - set(FAILURES))
+        if unknown:  # a count under another name would drop out of the rates below without a word
+            raise bad("failure_causes", f"counts of the outcomes {', '.join(FAILURES)} (unknown: {', '.join(unknown)})")
+        if abs(rec["success_rate"] * rec["episodes"] + sum(counts) - rec["episodes"]) > 1e-6 * rec["episodes"]:
+            raise bad("failure_causes", f"the failures of the {rec['episodes']} episodes beside success_rate="
+                                        f"{rec['success_rate']!r} (successes and failures do not add up to episodes)")
         # results.json files written before session 28 counted an episode that collided and left the field in the
         # same step in both rates (their sum could pass 1)
         rec.update(outcome_rates(causes, rec["episodes"]))
@@ -194,6 +205,15 @@ def _natural(text: str) -> list[tuple[int, float, str]]:
             for i, part in enumerate(re.split(r"(-?\d+(?:\.\d+)?(?:e-?\d+)?)", text))]
 
 
+def _finished_at(path: Path, rec: Mapping[str, Any]) -> float:
+    """When the run that wrote ``rec`` finished: its results.json's ``finished_at``, which a copy keeps (cp and git
+    do not keep modification times), else (files written before session 32) the file's modification time."""
+    try:
+        return datetime.fromisoformat(str(rec["finished_at"])).timestamp()
+    except (KeyError, ValueError):
+        return path.stat().st_mtime
+
+
 def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
     """All results below folder, one row per (scenario, method, seed, episode overrides) cell in paper order
     (column ``episode_overrides``: :func:`episode_overrides` joined by spaces, "" for none), and notes."""
@@ -201,7 +221,7 @@ def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
     for path in find_results(folder):
         rec = load_result(path)
         key = (rec["scenario"], rec["method"], rec["seed"], " ".join(episode_overrides(rec)))
-        cells.setdefault(key, []).append((path.stat().st_mtime_ns, path, rec))
+        cells.setdefault(key, []).append((_finished_at(path, rec), path, rec))
     notes: list[str] = []
     rows = []
     other_worlds: dict[str, list[str]] = {}  # overrides -> the cells that ran with them
@@ -334,8 +354,10 @@ def markdown(table: pd.DataFrame, notes: Sequence[str] = (), compare_to_paper: b
     return "\n".join(parts)
 
 
-def _episodes(folder: Path, source: str) -> pd.Series:
-    """Success per episode id from the episodes.csv beside a results.json."""
+def _episodes(folder: Path, cell: Mapping[str, Any]) -> pd.Series:
+    """Success per episode id from the episodes.csv beside a cell's results.json, which must count as many
+    successes (the table beside the paired test shows results.json's)."""
+    source = cell["source"]
     path = (folder / source).parent / "episodes.csv"
     try:
         eps = pd.read_csv(path)
@@ -349,6 +371,10 @@ def _episodes(folder: Path, source: str) -> pd.Series:
         raise ReportError(f"{path}: not an episodes.csv with episode and success columns ({why})") from None
     if success.dtype != bool:
         raise ReportError(f"{path}: the success column holds {success.dtype}, not True/False")
+    said = round(float(cell["success_rate"]) * int(cell["episodes"]))
+    if len(success) == int(cell["episodes"]) and int(success.sum()) != said:
+        raise ReportError(f"{path}: {int(success.sum())} successes, but {folder / source} says {said} of "
+                          f"{int(cell['episodes'])} (files of two runs?)")
     return success
 
 
@@ -399,7 +425,7 @@ def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFr
                     notes.append(f"paired {a},{b} in {scenario}: not the same episodes ({_cell(seed, own)}: "
                                  f"{ca['episodes']} against {cb['episodes']}), skipped")
                     continue
-                sa, sb = _episodes(folder, ca["source"]), _episodes(folder, cb["source"])
+                sa, sb = _episodes(folder, ca), _episodes(folder, cb)
                 if not sa.index.equals(sb.index) or len(sa) != int(ca["episodes"]):
                     short = [f"{folder / Path(c['source']).parent / 'episodes.csv'} has {len(e)}"
                              for c, e in ((ca, sa), (cb, sb)) if len(e) != int(ca["episodes"])]

@@ -3,6 +3,8 @@ audit found missing in session 26)."""
 
 from __future__ import annotations
 
+import hashlib
+import os
 from pathlib import Path
 
 import pytest
@@ -141,6 +143,9 @@ def test_an_explicit_env_max_entities_is_honoured_for_a_learned_method(tmp_path:
     assert seen == {"asked": 4, "default": 8}
     made_by = json.loads((tmp_path / "default" / "results.json").read_text())["checkpoint_made_by"]
     assert made_by == torch.load(SHIPPED, weights_only=True)["command"]  # the weights' provenance travels along
+    written = json.loads((tmp_path / "default" / "results.json").read_text())
+    assert written["checkpoint_sha256"] == hashlib.sha256(SHIPPED.read_bytes()).hexdigest()  # which bytes, too
+    assert written["checkpoint_iteration"] == torch.load(SHIPPED, weights_only=True)["iteration"]
     assert "note: env.max_entities=4: ours was trained on the 8 nearest entities and sees 4 here" in said["asked"]
     assert "note:" not in said["default"]
     # every job of a -m sweep says it (one process runs them all; the second job said nothing)
@@ -231,6 +236,24 @@ def test_a_failed_checkpoint_write_keeps_the_old_file_and_no_temporary(tmp_path:
         checkpoint.save_checkpoint(path, {"iteration": 2})
     assert checkpoint.load_checkpoint(path)["iteration"] == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]
+
+
+def test_a_kill_9_mid_write_leaves_no_temporary_for_good(tmp_path: Path) -> None:
+    """A kill -9 skips write_atomically's cleanup: its temporary (named by the dead pid) goes at the next write
+    of that file; a live writer's temporary stays."""
+    import subprocess
+    import sys
+
+    from formation.policies import checkpoint
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / f".last.pt.tmp{int(dead.stdout)}"
+    stale.write_bytes(b"half a checkpoint")
+    live = tmp_path / f".last.pt.tmp{os.getppid()}"  # the process that started pytest is alive
+    live.write_bytes(b"being written")
+    checkpoint.save_checkpoint(tmp_path / "last.pt", {"iteration": 3})
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["last.pt", live.name])
+    assert checkpoint.load_checkpoint(tmp_path / "last.pt")["iteration"] == 3
 
 
 def test_every_size_key_of_another_network_is_refused_naming_it() -> None:

@@ -4,10 +4,12 @@ determinism (same seed, any num_envs)."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -282,7 +284,7 @@ def test_same_seed_same_results(tmp_path: Path):
     a = _write(tmp_path / "a", seed=3, num_envs=5)
     b = _write(tmp_path / "b", seed=3, num_envs=5)
     assert "wall_time_s" in a
-    a.pop("wall_time_s"), b.pop("wall_time_s")
+    a.pop("wall_time_s"), b.pop("wall_time_s"), a.pop("finished_at"), b.pop("finished_at")
     assert a == b
     assert (tmp_path / "a" / "episodes.csv").read_bytes() == (tmp_path / "b" / "episodes.csv").read_bytes()
     _assert_same_recordings(tmp_path / "a", tmp_path / "b")
@@ -354,3 +356,80 @@ def test_a_sampling_policy_repeats_with_the_seed() -> None:
     cols = ["time_s", "formation_error", "path_length_m"]
     pd.testing.assert_frame_equal(runs["a"], runs["b"])
     assert not runs["a"][cols].equals(runs["greedy"][cols])  # it does sample
+
+
+# -- one folder, one run: what the files say (session 32's audit) --
+def _run_into(folder: Path, record: int, figure: bool = True) -> dict:
+    res = evaluate(StraightPolicy(SPARSE.max_speed), SPARSE, episodes=6, seed=0, num_envs=6, record=record,
+                   progress=False)
+    return write_results(res, folder, "straight", "sparse", 0, SPARSE, figure=figure)
+
+
+def test_a_rerun_into_the_same_folder_leaves_none_of_the_earlier_runs_recordings(tmp_path: Path) -> None:
+    _run_into(tmp_path, record=4)
+    assert len(list((tmp_path / "episodes").glob("*.npz"))) == 4 and (tmp_path / "trajectory.png").is_file()
+    _run_into(tmp_path, record=2, figure=False)
+    # the viewer shows every .npz of the folder: the first run's episodes 2 and 3 are not this run's
+    assert sorted(p.name for p in (tmp_path / "episodes").glob("*.npz")) == [
+        "straight_sparse_seed0_ep0000.npz", "straight_sparse_seed0_ep0001.npz"]
+    assert not (tmp_path / "trajectory.png").exists()
+
+
+def test_results_json_is_written_last(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run that stops while it writes (a kill, a full disk) leaves no results.json that looks complete."""
+    _run_into(tmp_path, record=2)
+    import dashboards.recording as recording
+
+    def fail(*args: Any, **kwargs: Any) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(recording, "write_recording", fail)
+    with pytest.raises(OSError, match="disk full"):
+        _run_into(tmp_path, record=2)
+    assert not (tmp_path / "results.json").exists()
+    assert not list(tmp_path.glob(".*tmp*"))
+
+
+class BothEvents(FormationEnv):
+    """The env, with every collision that ends an episode also leaving the field in that step (both events)."""
+
+    def step(self, actions):  # noqa: ANN001, ANN201
+        out = super().step(actions)
+        info = out[-1]
+        if "episode" in info:
+            ep = info["episode"]
+            ep["out_of_bounds"] = ep["out_of_bounds"] | ep["collision"]
+        return out
+
+
+def test_the_episode_flags_count_each_episode_once() -> None:
+    dense = load_env_config("dense")
+    env = BothEvents(dense, num_envs=8, seed=0)
+    df = evaluate(StraightPolicy(dense.max_speed), dense, episodes=8, seed=0, num_envs=8, env=env,
+                  progress=False).episodes
+    assert df["collision"].any()  # straight runs into the obstacles
+    flags = df[["success", "collision", "timeout", "out_of_bounds"]].astype(int)
+    assert (flags.sum(axis=1) == 1).all()  # one outcome per episode, as results.json's rates count them
+    s = summarize(df, "straight", "dense", 0)
+    assert df["out_of_bounds"].mean() == s["out_of_bounds_rate"]
+    assert df["collision"].mean() == s["collision_rate"]
+
+
+def test_results_json_names_the_weights_it_evaluated(tmp_path: Path) -> None:
+    """last.pt is rewritten while a run trains on: results.json keeps which iteration, and which bytes, it read."""
+    import shutil
+
+    from formation.policies.learned import load_learned_policy
+
+    ckpt = tmp_path / "last.pt"
+    shutil.copy(Path(__file__).resolve().parents[1] / "formation/policies/shipped/ours.pt", ckpt)
+    policy = load_learned_policy(ckpt)
+    assert policy.checkpoint_sha256 == hashlib.sha256(ckpt.read_bytes()).hexdigest()
+    assert policy.checkpoint_iteration == int(torch.load(ckpt, weights_only=True)["iteration"])
+
+
+def test_episodes_csv_reads_back_as_written(tmp_path: Path) -> None:
+    _run_into(tmp_path, record=0, figure=False)
+    df = pd.read_csv(tmp_path / "episodes.csv")
+    assert list(df.columns[:5]) == ["episode", "success", "collision", "timeout", "out_of_bounds"]
+    assert df["success"].dtype == bool and list(df["episode"]) == list(range(6))

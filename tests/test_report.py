@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import pytest
@@ -371,6 +372,32 @@ def test_paired_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixt
     assert len(err) == 1 and err[0].startswith("error:") and expected in err[0], err
 
 
+def test_paired_refuses_an_episodes_csv_that_contradicts_its_results_json(tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture[str]):
+    """The table beside the paired test shows results.json's rate: an episodes.csv of another run (15 successes
+    beside a results.json of 16) would test other episodes than the table shows."""
+    for name, method, k in (("0_ours_dense", "ours", 16), ("1_orca_f_dense", "orca_f", 10)):
+        put(tmp_path / name, method, "dense", k, n=20)
+        pd.DataFrame({"episode": range(20), "success": [i < k for i in range(20)]}).to_csv(
+            tmp_path / name / "episodes.csv", index=False)
+    assert main([str(tmp_path), "--paired", "ours,orca_f"]) == 0
+    pd.DataFrame({"episode": range(20), "success": [i < 15 for i in range(20)]}).to_csv(
+        tmp_path / "0_ours_dense" / "episodes.csv", index=False)
+    capsys.readouterr()
+    assert main([str(tmp_path), "--paired", "ours,orca_f"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: {tmp_path / '0_ours_dense' / 'episodes.csv'}: 15 successes, but "
+                   f"{tmp_path / '0_ours_dense' / 'results.json'} says 16 of 20 (files of two runs?)"]
+
+
+def test_duplicates_follow_finished_at_where_results_json_has_it(tmp_path: Path):
+    """cp and git do not keep modification times: a run's own finished_at orders two runs of one cell."""
+    put(tmp_path / "a", "ours", "dense", 50, finished_at="2026-12-01T10:00:00.000000+00:00")
+    late = put(tmp_path / "b", "ours", "dense", 90, finished_at="2026-12-02T10:00:00.000000+00:00")
+    os.utime(late, (1_000_000, 1_000_000))  # b's file looks older (a copy), but its run finished later
+    assert report(tmp_path).table.iloc[0]["success_rate"] == 0.9
+
+
 @pytest.mark.filterwarnings("ignore:'formation.report' found in sys.modules:RuntimeWarning")
 def test_module_entry_point_exit_code(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                      monkeypatch: pytest.MonkeyPatch):
@@ -439,7 +466,7 @@ def test_sweep_file_multirun_then_report(multiruns: dict[str, Path]):
     # The same episodes whatever the launcher: straight on sparse from both multiruns agrees exactly.
     a = json.loads((folder / "0_straight_sparse" / "results.json").read_text())
     b = json.loads((multiruns["submitit"] / "0_straight_sparse" / "results.json").read_text())
-    a.pop("wall_time_s"), b.pop("wall_time_s")
+    a.pop("wall_time_s"), b.pop("wall_time_s"), a.pop("finished_at"), b.pop("finished_at")
     # each run's own overrides (Hydra's task overrides of the job: the sweep's values, launcher settings not)
     assert a.pop("overrides") == ["method=straight", "scenario=sparse", "+sweep=table2", *COMMON,
                                   "eval.figure=False"]
@@ -529,3 +556,45 @@ def test_overrides_sort_by_their_numbers_and_are_noted_once_per_world(tmp_path: 
     assert "ran with env.num_agents=10" in worlds[1]
     bar_chart(table, tmp_path / "chart.png")
     assert [b for b in bars if b.startswith("ORCA-F")] == ["ORCA-F (env.num_agents=3)", "ORCA-F (env.num_agents=10)"]
+
+
+# -- numbers that contradict each other are refused (session 32's audit) --
+def _put(folder: Path, **change: Any) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    rec = {"method": "orca_f", "scenario": "dense", "episodes": 10, "seed": 0, "success_rate": 0.5,
+           "success_ci95": list(wilson_interval(5, 10)), "collision_rate": 0.3, "timeout_rate": 0.2,
+           "out_of_bounds_rate": 0.0, "mean_time_s": 30.0, "formation_error": 0.2,
+           "failure_causes": {"collision_agent": 0, "collision_dynamic": 3, "collision_static": 0,
+                              "out_of_bounds": 0, "timeout": 2}} | change
+    (folder / "results.json").write_text(json.dumps(rec))
+    return folder / "results.json"
+
+
+@pytest.mark.parametrize(("change", "expected"), [
+    ({"success_rate": 0.6, "success_ci95": list(wilson_interval(6, 10))}, "do not add up"),  # 6 + 5 of 10
+    ({"episodes": 100}, "do not add up"),  # 5 % of failures and 50 % of successes
+    ({"failure_causes": {"collision_agent": 0, "collision_dynamic": 3, "collision_static": 0, "out_of_bounds": 0,
+                         "timeouts": 2}}, "unknown: timeouts"),  # the timeouts would read 0 %
+    ({"success_ci95": [0.0, 0.1]}, "an interval around success_rate=0.5"),  # the chart crashed with a traceback
+])
+def test_contradicting_numbers_are_one_line_naming_the_file(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                             change: dict, expected: str) -> None:
+    _put(tmp_path / "good")
+    bad = _put(tmp_path / "bad", **change)
+    assert main([str(tmp_path)]) == 2
+    out = capsys.readouterr()
+    lines = out.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {bad}") and expected in lines[0], out.err
+    assert not (tmp_path / "results.md").exists() and not (tmp_path / "results.csv").exists()
+
+
+def test_a_consistent_results_json_still_reads(tmp_path: Path) -> None:
+    _put(tmp_path / "good")
+    assert main([str(tmp_path)]) == 0
+
+
+def test_the_failure_outcomes_are_the_envs() -> None:
+    from formation.env.world import CAUSES
+    from formation.report import FAILURES
+
+    assert FAILURES == CAUSES[1:]

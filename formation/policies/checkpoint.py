@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import io
 import os
 import warnings
 from collections.abc import Callable
@@ -48,6 +50,10 @@ def write_atomically(path: str | Path, write: Callable[[Path], object]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    for stale in path.parent.glob(f".{path.name}.tmp*"):  # a kill -9 mid-write skips the cleanup below
+        pid = stale.name.rpartition(".tmp")[2]
+        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+            stale.unlink(missing_ok=True)
     try:
         write(tmp)
         os.replace(tmp, path)
@@ -57,6 +63,16 @@ def write_atomically(path: str | Path, write: Callable[[Path], object]) -> Path:
     return path
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process: alive
+        return True
+    return True
+
+
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     """Write ``payload`` to ``path`` atomically (:func:`write_atomically`)."""
     return write_atomically(path, lambda tmp: torch.save({"format": FORMAT, **payload}, tmp))
@@ -64,13 +80,20 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
 
 def load_checkpoint(path: str | Path, map_location: str = "cpu") -> dict[str, Any]:
     """Load a checkpoint with ``weights_only=True`` (tensors and plain containers only)."""
+    return read_checkpoint(path, map_location)[0]
+
+
+def read_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[dict[str, Any], str]:
+    """:func:`load_checkpoint` and the SHA-256 of the very bytes it loaded (read once: a training run that replaces
+    ``last.pt`` meanwhile cannot give the digest of other weights), for results.json's provenance."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
+    data = path.read_bytes()
     try:
         with warnings.catch_warnings():  # torch warns before it fails on a TorchScript archive
             warnings.simplefilter("ignore")
-            ckpt = torch.load(path, map_location=map_location, weights_only=True)
+            ckpt = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unreadable file: truncated, an export, text, another pickle
         # torch's own message suggests weights_only=False for some of these, which would run the file's code: not
         # passed on
@@ -83,7 +106,7 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> dict[str, An
                          f"it, {why}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise ValueError(f"{path} is not a formation training checkpoint (format {FORMAT})")
-    return ckpt
+    return ckpt, hashlib.sha256(data).hexdigest()
 
 
 def check_network(

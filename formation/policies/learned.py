@@ -12,7 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from formation.env.masks import TERMINAL_SETTINGS, CollisionShield, EdgeMask, TerminalApproach, unavailable_moves
 from formation.policies.base import Policy
-from formation.policies.checkpoint import check_network, load_checkpoint
+from formation.policies.checkpoint import check_network, read_checkpoint
 from formation.policies.models import (
     EntityActor,
     ExportedActor,
@@ -211,7 +211,7 @@ def load_learned_policy(
         name = str(cfg.method.name)
     else:
         path = Path(source)
-    ckpt = load_checkpoint(path, map_location=device)
+    ckpt, digest = read_checkpoint(path, map_location=device)
     spec = dict(ckpt["network"])
     if expect:
         check_network(ckpt, {**spec, **expect}, path, keys=tuple(expect))
@@ -229,6 +229,10 @@ def load_learned_policy(
     made = ckpt.get("distill") if (ckpt.get("distill") or {}).get("command") else ckpt
     made_by = [c for c in (made.get("command"), *made.get("resume_commands", [])) if c]
     policy.made_by = " ; then ".join(map(str, made_by)) or None
+    # which weights these are: last.pt is rewritten while a run trains on, and a resume after a hard kill replays
+    # iterations, so the path alone does not name them
+    policy.checkpoint_sha256 = digest
+    policy.checkpoint_iteration = int(ckpt["iteration"]) if isinstance(ckpt.get("iteration"), int) else None
     try:  # provenance for results.json and the robustness tables
         policy.checkpoint = str(Path(path).resolve().relative_to(REPO_ROOT))
     except ValueError:  # outside the repository: absolute, since a relative path would be read from its root
