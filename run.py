@@ -20,6 +20,12 @@ from formation.env import ConfigError, build_env_config, config_number
 CHECKED_HERE = ("mode", "seed", "device", "threads", "viewer", "export", "eval", "train", "distill", "robustness")
 
 
+# the config groups a mode never reads: set on its command line, they would change nothing
+UNREAD_GROUPS = {"eval": ("reward", "train", "network", "distill", "robustness", "export"),
+                 "robustness": ("reward", "train", "network", "distill", "export"),
+                 "export": ("reward", "train", "distill", "robustness")}
+
+
 class SweepJobFailed(CompactHydraException):
     """A job of a -m sweep that failed on bad input: Hydra runs the sweep's other jobs, then stops with this
     one line (a sys.exit in a job ended the whole sweep there)."""
@@ -67,6 +73,12 @@ def check_run(cfg: DictConfig) -> None:
     for name in ("device", "train.device"):
         if OmegaConf.select(cfg, name) is not None:
             check_device(name, OmegaConf.select(cfg, name))
+    unread = sorted(k for k in command_line_keys() if k.split(".", 1)[0] in UNREAD_GROUPS.get(str(cfg.mode), ()))
+    if unread:  # reward.avoid_weight=25 on an evaluation ran as if it were not there
+        print(f"note: {', '.join(unread)}: mode={cfg.mode} does not read "
+              f"{', '.join(g + '.*' for g in UNREAD_GROUPS[str(cfg.mode)])} (rewards, networks and training settings "
+              "shape a policy in mode=train or mode=distill; a checkpoint carries its network), so this run ignores "
+              "them", file=sys.stderr)
     if cfg.viewer.live and cfg.mode not in ("eval", "train"):
         print(f"note: viewer.live=true: mode={cfg.mode} has no live view (eval and train have)", file=sys.stderr)
 

@@ -148,6 +148,9 @@ def load_actor(cfg: DictConfig, env_cfg: EnvConfig) -> tuple[EntityActor, dict[s
     """
     if str(OmegaConf.select(cfg, "method.kind", default="")) != "learned":
         raise ConfigError(f"mode=export applies to learned methods (ours, mappo), not method={cfg.method.name}")
+    from formation.policies.models import check_action_space
+
+    check_action_space(env_cfg, f"method={cfg.method.name}'s actor")  # policy.json would decode its 40 logits wrongly
     if bool(OmegaConf.select(cfg, "export.random_init", default=False)):
         spec = spec_from_config(cfg, env_cfg)
         seed = int(OmegaConf.select(cfg, "seed", default=0))

@@ -70,7 +70,8 @@ REQUIRED = ("method", "scenario", "episodes", "seed", *RATE_KEYS, "success_ci95"
 OPTIONAL_NUMBERS = ("out_of_bounds_rate", "distance_error_m", "path_length_m", "min_separation_m",
                     "wall_time_s")
 
-CSV_COLUMNS = ("scenario", "method", "episode_overrides", "episodes", "seed", "success_rate", "success_ci_low",
+CSV_COLUMNS = ("scenario", "method", "episode_overrides", "variant_overrides", "episodes", "seed", "success_rate",
+               "success_ci_low",
                "success_ci_high", "mean_time_s", "formation_error", "collision_rate", "timeout_rate",
                "out_of_bounds_rate", "distance_error_m", "path_length_m", "min_separation_m", "source")
 
@@ -89,6 +90,23 @@ def episode_overrides(rec: dict[str, Any]) -> tuple[str, ...]:
         key, _, _ = override.lstrip("+~").partition("=")
         group, _, name = key.partition(".")
         if name and (group == "scenario" or (group == "env" and name.split(".")[0] not in SAME_EPISODES)):
+            out.append(override.lstrip("+~"))
+    return tuple(sorted(out))
+
+
+def variant_overrides(rec: dict[str, Any]) -> tuple[str, ...]:
+    """The command-line overrides of a results.json that change how its method acts but not the episodes: the
+    method's settings, another checkpoint, sampling, the sensing and execution settings of SAME_EPISODES, the robot
+    (sorted). Runs that differ in them are different rows (a sweep env.sensing_radius=2,6 kept only the newest).
+    A run given ``eval.label`` has none: the label names the variant."""
+    out = []
+    if any(o.lstrip("+~").partition("=")[0] == "eval.label" for o in rec.get("overrides") or []):
+        return ()
+    for override in rec.get("overrides") or []:
+        key, _, _ = override.lstrip("+~").partition("=")
+        group, _, name = key.partition(".")
+        if name and (group in ("method", "robot") or key in ("eval.checkpoint", "eval.greedy")
+                     or (group == "env" and name.split(".")[0] in SAME_EPISODES)):
             out.append(override.lstrip("+~"))
     return tuple(sorted(out))
 
@@ -217,26 +235,29 @@ def _finished_at(path: Path, rec: Mapping[str, Any]) -> float:
 def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
     """All results below folder, one row per (scenario, method, seed, episode overrides) cell in paper order
     (column ``episode_overrides``: :func:`episode_overrides` joined by spaces, "" for none), and notes."""
-    cells: dict[tuple[str, str, int, str], list[tuple[int, Path, dict[str, Any]]]] = {}
+    cells: dict[tuple[str, str, int, str, str], list[tuple[float, Path, dict[str, Any]]]] = {}
     for path in find_results(folder):
         rec = load_result(path)
-        key = (rec["scenario"], rec["method"], rec["seed"], " ".join(episode_overrides(rec)))
+        key = (rec["scenario"], rec["method"], rec["seed"], " ".join(episode_overrides(rec)),
+               " ".join(variant_overrides(rec)))
         cells.setdefault(key, []).append((_finished_at(path, rec), path, rec))
     notes: list[str] = []
     rows = []
     other_worlds: dict[str, list[str]] = {}  # overrides -> the cells that ran with them
-    for (scenario, method, seed, own), found in cells.items():
+    for (scenario, method, seed, own, variant), found in cells.items():
         found.sort(key=lambda t: (t[0], str(t[1])))
         _, path, rec = found[-1]
         if len(found) > 1:
             older = ", ".join(str(p.relative_to(folder)) for _, p, _ in found[:-1])
-            notes.append(f"duplicate cell ({method}, {scenario}, seed {seed}{', ' + own if own else ''}): kept the "
+            notes.append(f"duplicate cell ({method}, {scenario}, seed {seed}"
+                         f"{''.join(', ' + o for o in (own, variant) if o)}): kept the "
                          f"newest {path.relative_to(folder)}, ignored {older}")
         if own:
             other_worlds.setdefault(own, []).append(f"{method} ({scenario}, seed {seed})")
         lo, hi = rec["success_ci95"]
         rows.append({
-            "scenario": scenario, "method": method, "episode_overrides": own, "episodes": rec["episodes"],
+            "scenario": scenario, "method": method, "episode_overrides": own, "variant_overrides": variant,
+            "episodes": rec["episodes"],
             "seed": rec["seed"],
             "success_rate": rec["success_rate"], "success_ci_low": lo, "success_ci_high": hi,
             "mean_time_s": math.nan if rec["mean_time_s"] is None else rec["mean_time_s"],
@@ -250,7 +271,7 @@ def collect(folder: Path) -> tuple[pd.DataFrame, list[str]]:
         whose = "their scenarios'" if len(where) > 1 else "its scenario's"
         notes.append(f"{', '.join(where)} ran with {own}: not {whose} own episodes (rows named by it)")
     rows.sort(key=lambda r: (_rank(r["scenario"], SCENARIO_ORDER), _rank(r["method"], METHOD_ORDER),
-                             _natural(r["episode_overrides"]), r["seed"]))
+                             _natural(r["episode_overrides"]), _natural(r["variant_overrides"]), r["seed"]))
     table = pd.DataFrame(rows, columns=list(CSV_COLUMNS))
     protocols = sorted({(int(r["episodes"]), int(r["seed"])) for r in rows})
     if len({e for e, _ in protocols}) > 1:  # several seeds of one length are a protocol, not a mismatch
@@ -263,8 +284,9 @@ def add_paper(table: pd.DataFrame) -> pd.DataFrame:
     """SPEC 10 beside ours: columns paper_success_rate, paper_mean_time_s, paper_in_ci (NaN/None: absent, and for
     a cell whose overrides drew other episodes than its scenario's)."""
     out = table.copy()
-    paper = [None if own else PAPER.get((s, m))
-             for s, m, own in zip(out["scenario"], out["method"], out["episode_overrides"], strict=True)]
+    paper = [None if own or variant else PAPER.get((s, m))  # a variant (another checkpoint, ...) is not the method
+             for s, m, own, variant in zip(out["scenario"], out["method"], out["episode_overrides"],
+                                           out["variant_overrides"], strict=True)]
     out["paper_success_rate"] = [math.nan if p is None else p[0] for p in paper]
     out["paper_mean_time_s"] = [math.nan if p is None or p[1] is None else p[1] for p in paper]
     out["paper_in_ci"] = [None if p is None else bool(lo - 1e-12 <= p[0] <= hi + 1e-12) for p, lo, hi in
@@ -304,7 +326,8 @@ def main_table(table: pd.DataFrame) -> str:
     several = _several_seeds(table)
     main = pd.DataFrame({
         "scenario": table["scenario"],
-        "method": [_label(m, o) for m, o in zip(table["method"], table["episode_overrides"], strict=True)],
+        "method": [_label(m, " ".join(x for x in (o, v) if x)) for m, o, v in
+                   zip(table["method"], table["episode_overrides"], table["variant_overrides"], strict=True)],
         **({"seed": table["seed"].astype(str)} if several else {}),
         "episodes": table["episodes"],
         "success [95 % CI]": [f"{_pct(p)} [{100 * lo:.1f}, {100 * hi:.1f}]" for p, lo, hi in
@@ -405,8 +428,18 @@ def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFr
     rows, notes = [], []
     for scenario in table["scenario"].drop_duplicates():
         here = table[table["scenario"] == scenario]
-        cells_a, cells_b = ({(int(r["seed"]), r["episode_overrides"]): r
-                             for _, r in here[here["method"] == m].iterrows()} for m in (a, b))
+        cells_a, cells_b = {}, {}
+        for m, cells in ((a, cells_a), (b, cells_b)):
+            variants: dict[tuple[int, str], list[Any]] = {}
+            for _, r in here[here["method"] == m].iterrows():
+                variants.setdefault((int(r["seed"]), r["episode_overrides"]), []).append(r)
+            for k, found in variants.items():
+                if len(found) > 1:  # which of them to pair is the user's choice: eval.label names each apart
+                    notes.append(f"paired {a},{b} in {scenario}: {m} has {len(found)} variants on {_cell(*k)} ("
+                                 + "; ".join(r["variant_overrides"] or "no overrides" for r in found)
+                                 + "), skipped; name them apart with eval.label")
+                else:
+                    cells[k] = found[0]
         if not cells_a or not cells_b:
             continue
         keys = [k for k in cells_a if k in cells_b]  # the same seed and the same episode-changing overrides
@@ -475,7 +508,8 @@ def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -
     several = _several_seeds(table)  # then one bar per (method, episode overrides, seed)
 
     def series(r: Any) -> str:  # a bar's name: the method, its cell's episode overrides and (several) seed
-        return _label(r.method, ", ".join(x for x in (r.episode_overrides, f"seed {r.seed}" if several else "") if x))
+        return _label(r.method, ", ".join(x for x in (r.episode_overrides, r.variant_overrides,
+                                                      f"seed {r.seed}" if several else "") if x))
 
     rows = sorted(table.itertuples(index=False), key=lambda r: (_rank(r.method, METHOD_ORDER),
                                                                   _natural(r.episode_overrides), r.seed))
@@ -498,7 +532,8 @@ def bar_chart(table: pd.DataFrame, path: Path, compare_to_paper: bool = False) -
             ys.append(100 * r.success_rate)
             lo.append(100 * (r.success_rate - r.success_ci_low))
             hi.append(100 * (r.success_ci_high - r.success_rate))
-            if compare_to_paper and not r.episode_overrides and (scenario, r.method) in PAPER:
+            if (compare_to_paper and not r.episode_overrides and not r.variant_overrides
+                    and (scenario, r.method) in PAPER):
                 paper_x.append(x)
                 paper_y.append(100 * PAPER[(scenario, r.method)][0])
         # tab10 repeats after ten methods (the full table has eleven); tab20 keeps every bar its own colour

@@ -9,7 +9,9 @@ cfg.reward, cfg.robot)``) with only the four sim-to-real fields replaced, so the
 ideal) reproduces ``mode=eval`` episode for episode, and every method faces the same episodes; the noise draws
 are a function of seed, episode, step and the number of sensed entities, so methods with the same K see the same.
 The command line's ``env.*`` settings apply to every cell, except that the arena cells keep the keys the arena's
-own env block sets (its lengths: they were given for the composed scenario).
+own env block sets (its lengths: they were given for the composed scenario); the four the grid sets
+(``env.obs_noise_pos``, ``env.obs_noise_vel``, ``env.action_delay``, ``env.dynamics``) are refused, since every cell
+replaces them (give ``robustness.obs_noise`` and the other axes instead).
 
 Writes into the run folder: ``robustness.csv`` (one row per cell: the results.json metrics),
 ``robustness_episodes.csv`` (every episode of every cell), ``robustness.md`` (tables) and
@@ -38,10 +40,13 @@ import pandas as pd
 from omegaconf import DictConfig, OmegaConf
 
 from formation.env import ConfigError, EnvConfig, build_env_config, config_number
-from formation.env.config import CONF_DIR, validate
+from formation.env.config import CONF_DIR, command_line_keys, validate
 from formation.report import METHOD_ORDER, outcome_rates
 
 CELL_KEYS = ("scenario", "dynamics", "obs_noise_pos", "obs_noise_vel", "action_delay")
+# the env settings every cell replaces, and the grid axis (robustness.<axis>) that sets them instead
+GRID_SETTINGS = {"env.obs_noise_pos": "obs_noise", "env.obs_noise_vel": "obs_noise", "env.action_delay": "action_delay",
+                 "env.dynamics": "dynamics"}
 
 
 @dataclass(frozen=True)
@@ -162,6 +167,11 @@ def robustness(cfg: DictConfig, out_dir: Path) -> pd.DataFrame:
     from formation.methods import run_label
 
     rc = suite_config(cfg)
+    given = sorted(k for k in command_line_keys() if k in GRID_SETTINGS)
+    if given:  # every cell sets these itself: env.action_delay=2 ran each cell at the grid's delays instead
+        shown = ", ".join(f"{k}={OmegaConf.select(cfg, k)}" for k in given)
+        raise ConfigError(f"{shown}: every robustness cell sets its own value (the grid's axes); give "
+                          f"{', '.join(sorted({'robustness.' + GRID_SETTINGS[k] for k in given}))}=[...] instead")
     method = run_label(cfg)  # eval.label names a variant, as in mode=eval
     episodes, seed, num_envs = int(rc["episodes"]), int(rc["seed"]), int(rc["num_envs"])
     cells = grid_cells(rc)

@@ -438,7 +438,12 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     }
     if net.get("max_entities"):
         overrides["max_entities"] = int(net["max_entities"])
-    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, **overrides)
+    # cfg.robot: with env.dynamics=mecanum the wheel model of conf/robot (robot.* overrides included), not the
+    # built-in defaults
+    env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot, **overrides)
+    from formation.policies.models import check_action_space
+
+    check_action_space(env_cfg, f"method={cfg.method.name}'s actor")
     spec = network_spec(net, env_cfg.num_agents, env_cfg.max_entities)
     if ckpt is not None:
         check_network(ckpt, spec, resume)  # one-line error before any work

@@ -352,3 +352,55 @@ def test_a_sweep_preset_runs_alone_when_the_command_line_pins_what_it_sweeps(tmp
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-800:]
     assert (tmp_path / "results.json").is_file()
+
+
+def _compose(*overrides: str):  # noqa: ANN202
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+@pytest.mark.parametrize("override", [{"num_directions": 16}, {"speed_levels": [0.0, 0.5, 1.0]}])
+def test_a_learned_policy_refuses_another_action_space(override: dict) -> None:
+    """env.num_directions=16 ran the shipped policy on the first 40 of 80 moves (other moves than it learned, no
+    word said); env.speed_levels=[0,0.5,1] failed mid-episode with "action indices must lie in 0..23"."""
+    import formation
+    from formation.env import ConfigError
+    from formation.policies.learned import load_learned_policy
+
+    env_cfg = formation.load_env_config("dense", **override)
+    with pytest.raises(ConfigError, match=r"^env\.num_directions=.*: ours .* has 40 actions, 5 speed levels x 8"):
+        load_learned_policy(_compose("method=ours"), env_cfg)
+
+
+def test_training_and_export_refuse_another_action_space_before_they_start(tmp_path: Path) -> None:
+    """Training with 16 directions trained a 40-logit actor on 80 moves; the export's policy.json said 16 directions
+    beside logits decoded as speed * 8 + direction."""
+    from formation.env import ConfigError, build_env_config
+    from formation.export import load_actor
+    from formation.train import train
+
+    cfg = _compose("mode=train", "method=ours", "env.num_directions=16", f"train.out_dir={tmp_path}",
+                   "train.iterations=1", "train.num_envs=8")
+    with pytest.raises(ConfigError, match=r"^env\.num_directions=16.*40 actions"):
+        train(cfg)
+    assert not (tmp_path / "last.pt").exists()
+    cfg = _compose("mode=export", "method=ours", "env.num_directions=16")
+    with pytest.raises(ConfigError, match=r"^env\.num_directions=16.*40 actions"):
+        load_actor(cfg, build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot))
+
+
+def test_settings_a_mode_does_not_read_are_named_in_a_note(tmp_path: Path) -> None:
+    """reward.avoid_weight=25 on an evaluation (the README's own example once) changed nothing, unsaid."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "run.py", "method=straight", "scenario=sparse", "eval.episodes=1",
+                           "eval.record=0", "eval.figure=false", "reward.avoid_weight=25", "network.encoder_hidden=8",
+                           f"hydra.run.dir={tmp_path}"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-500:]
+    notes = [line for line in proc.stderr.splitlines() if line.startswith("note:")]
+    assert len(notes) == 1 and notes[0].startswith("note: network.encoder_hidden, reward.avoid_weight: mode=eval "
+                                                   "does not read"), proc.stderr
+

@@ -211,3 +211,20 @@ def test_the_command_lines_reward_keys_win_over_the_scenarios() -> None:
         assert (other.danger_distance, other.danger_c) == (0.15, 0.15)
     finally:
         HydraConfig.instance().cfg = None
+
+
+def test_too_many_static_obstacles_fail_at_once() -> None:
+    """scenario.num_static=40 searched 512 spawn rounds for about six minutes before its error; the corridor's area
+    bounds how many obstacles a clearance apart fit in it."""
+    import time
+
+    import formation
+
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError, match=r"^scenario\.num_static=40: at most 14 static obstacles"):
+        formation.make_env("dense", num_envs=4, num_static=40)
+    assert time.perf_counter() - t0 < 5
+    for scenario in ("sparse", "medium", "dense", "extreme", "arena"):  # the shipped counts pass
+        formation.load_env_config(scenario)
+    formation.make_env("dense", num_envs=2, num_static=8)  # under the bound: spawning decides
+

@@ -308,10 +308,9 @@ def test_a_sweep_over_the_world_gives_a_cell_per_setting(tmp_path: Path, capsys:
                         real_plot(self, x, y, *a, **k))
     flags = [True] * 6 + [False] * 4
     _episodes_csv(put(tmp_path / "old", "orca_f", "sparse", 9, n=10), [True] * 9 + [False])  # no "overrides"
-    for i, n in enumerate((3, 4, 5)):  # sensing overrides keep the episodes, so they name no cell
+    for i, n in enumerate((3, 4, 5)):  # (a sensing override makes a variant row: test_a_sweep_over_a_setting_...)
         _episodes_csv(put(tmp_path / "sweep" / f"{i}_orca_f_sparse", "orca_f", "sparse", 6, n=10,
-                          overrides=["method=orca_f", "scenario=sparse", f"env.num_agents={n}",
-                                     "env.sensing_radius=8"]), flags)
+                          overrides=["method=orca_f", "scenario=sparse", f"env.num_agents={n}"]), flags)
     older = put(tmp_path / "again", "orca_f", "sparse", 1, n=10, overrides=["env.num_agents=4"])
     os.utime(older, (1_000_000, 1_000_000))
     for n, seed in ((3, 0), (4, 0), (3, 1000)):
@@ -598,3 +597,31 @@ def test_the_failure_outcomes_are_the_envs() -> None:
     from formation.report import FAILURES
 
     assert FAILURES == CAUSES[1:]
+
+
+def test_a_sweep_over_a_setting_that_keeps_the_episodes_gives_a_row_per_value(tmp_path: Path) -> None:
+    """run.py -m method=orca_f env.sensing_radius=2,6 (or eval.checkpoint=a.pt,b.pt, method.formation_gain=...)
+    wrote one row, the newest, and a note; with --compare-to-paper another checkpoint of ours sat beside the
+    paper's ours. Each value is a row named by it, never beside the paper; --paired skips a method with two."""
+    for i, r in enumerate((2, 6)):
+        _episodes_csv(put(tmp_path / f"{i}_orca_f_sparse", "orca_f", "sparse", 6 + 3 * i, n=10,
+                          overrides=["method=orca_f", "scenario=sparse", f"env.sensing_radius={r}"]),
+                      [True] * (6 + 3 * i) + [False] * (4 - 3 * i))
+    _episodes_csv(put(tmp_path / "2_ours_sparse", "ours", "sparse", 2, n=10,
+                      overrides=["method=ours", "eval.checkpoint=mine.pt"]), [True] * 2 + [False] * 8)
+    assert main([str(tmp_path), "--compare-to-paper"]) == 0
+    t = pd.read_csv(tmp_path / "results.csv").fillna({"variant_overrides": ""})
+    assert list(zip(t["method"], t["variant_overrides"], t["success_rate"], strict=True)) == [
+        ("ours", "eval.checkpoint=mine.pt", 0.2), ("orca_f", "env.sensing_radius=2", 0.6),
+        ("orca_f", "env.sensing_radius=6", 0.9)]
+    assert t["paper_success_rate"].isna().all()
+    md = (tmp_path / "results.md").read_text()
+    assert "ORCA-F (env.sensing_radius=2)" in md and "duplicate cell" not in md
+    assert "None of these cells is in the paper's tables." in md
+    assert main([str(tmp_path), "--paired", "ours,orca_f"]) == 2  # which orca_f to pair is ambiguous
+    # eval.label names a variant itself: its row carries the label alone
+    put(tmp_path / "3_mine_sparse", "mine", "sparse", 5, n=10,
+        overrides=["method=ours", "eval.checkpoint=mine.pt", "eval.label=mine"])
+    t = report(tmp_path).table.fillna({"variant_overrides": ""})
+    assert t.loc[t["method"] == "mine", "variant_overrides"].tolist() == [""]
+

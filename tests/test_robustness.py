@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pandas as pd
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
-from formation.env import build_env_config
+from formation.env import ConfigError, build_env_config
 from formation.env.config import CONF_DIR
 from formation.evaluate import evaluate
 from formation.methods import make_method
@@ -138,3 +140,17 @@ def test_combining_reads_the_failure_rates_from_the_outcome_counts(tmp_path) -> 
     cell = combine([tmp_path / "old"], tmp_path / "all", figure=False).iloc[0]
     assert (cell["collision_rate"], cell["timeout_rate"], cell["out_of_bounds_rate"]) == pytest.approx((0.34, 0.06,
                                                                                                           0.04))
+
+
+def test_robustness_refuses_a_sim_to_real_setting_its_grid_replaces(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """mode=robustness env.action_delay=2 ran every cell at the grid's delays: the override was dropped unsaid."""
+    import formation.robustness as rob
+
+    cfg = _cfg("method=straight", "robustness.episodes=1", "env.action_delay=2")
+    monkeypatch.setattr(rob, "command_line_keys", lambda: {"env.action_delay"})  # as run.py's command line
+    with pytest.raises(ConfigError, match=r"^env\.action_delay=2: every robustness cell sets its own value.*"
+                                          r"robustness\.action_delay=\[\.\.\.\] instead"):
+        robustness(cfg, tmp_path)
+    assert not (tmp_path / "robustness.csv").exists()
+

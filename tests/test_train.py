@@ -746,3 +746,13 @@ def test_the_shared_actor_sweep_trains_both_kinds(tmp_path: Path) -> None:
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-800:]
     kinds = {p.parent.name: load_checkpoint(p)["network"]["shared_actor"] for p in tmp_path.glob("*/last.pt")}
     assert kinds == {"0_sharedTrue_seed31": True, "1_sharedFalse_seed31": False}, kinds
+
+
+def test_training_with_the_wheel_model_takes_the_robot_group(tmp_path: Path) -> None:
+    """mode=train env.dynamics=mecanum robot.K_p=0.05 trained with the built-in K_p (0.025): the training world
+    was built without cfg.robot."""
+    from formation.train import setup
+
+    st = setup(_cfg(tmp_path, "scenario=empty", "env.dynamics=mecanum", "robot.K_p=0.05"))
+    assert st["env"].dynamics is not None and st["env"].dynamics.K_p == 0.05
+

@@ -424,6 +424,15 @@ def validate(cfg: EnvConfig) -> None:
         raise ConfigError(
             f"obstacle counts {cfg.num_dynamic}+{cfg.num_static} exceed capacity max_dynamic={cfg.max_dynamic}, "
             f"max_static={cfg.max_static}")
+    lo, hi = cfg.static_progress_range
+    long, wide, r = max(hi - lo, 0.0) * cfg.goal_distance, 2 * cfg.static_lateral, cfg.static_clear_static / 2
+    if cfg.num_static > 1 and r > 0:  # discs of radius r round the obstacles are disjoint inside the corridor + r:
+        fit = math.floor((long * wide + 2 * r * (long + wide) + math.pi * r * r) / (math.pi * r * r))
+        if cfg.num_static > fit:  # an upper bound; spawning would try 512 rounds (minutes) before it gave up
+            raise ConfigError(f"scenario.num_static={cfg.num_static}: at most {fit} static obstacles "
+                              f"env.static_clear_static={cfg.static_clear_static} m apart fit in the corridor "
+                              f"({long:.1f} m x {wide:.1f} m: env.static_progress_range of env.goal_distance, "
+                              "2 x env.static_lateral)")
     if not 0 <= cfg.obstacle_speed_min <= cfg.obstacle_speed_max:
         raise ConfigError(f"env.obstacle_speed range [{cfg.obstacle_speed_min}, {cfg.obstacle_speed_max}] is invalid")
     for name in ("dyn_progress_range", "static_progress_range"):

@@ -211,6 +211,10 @@ def load_learned_policy(
         name = str(cfg.method.name)
     else:
         path = Path(source)
+    if env_cfg is not None:  # before the checkpoint is read: its 40 logits fit no other action space
+        from formation.policies.models import check_action_space
+
+        check_action_space(env_cfg, f"{name or 'a learned policy'} ({path})")
     ckpt, digest = read_checkpoint(path, map_location=device)
     spec = dict(ckpt["network"])
     if expect:

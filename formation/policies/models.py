@@ -24,9 +24,22 @@ from rsl_rl.modules.distribution import Distribution
 from rsl_rl.utils import unpad_trajectories
 from tensordict import TensorDict
 
+from formation.env.config import ConfigError
 from formation.policies.encoder import entity_feature_dim, make_encoder
 
 NUM_ACTIONS = 40
+
+
+def check_action_space(env_cfg, who: str) -> None:
+    """A one-line ConfigError unless ``env_cfg`` has the learned policies' 40 actions (5 speed levels x 8
+    directions): the actor's 40 logits are fixed, and its goal frame rotates by multiples of 45 degrees. With
+    more actions the policy ran silently on the first 40 of them (other moves than it learned); with fewer it
+    failed mid-episode with "action indices must lie in 0..23", naming no setting."""
+    levels, dirs = len(env_cfg.speed_levels), int(env_cfg.num_directions)
+    if dirs != 8 or levels * dirs != NUM_ACTIONS:
+        raise ConfigError(f"env.num_directions={dirs}, env.speed_levels={list(env_cfg.speed_levels)}: {who} has "
+                          f"{NUM_ACTIONS} actions, 5 speed levels x 8 directions; this world has {levels} x {dirs} = "
+                          f"{levels * dirs} (a baseline acts by velocity and takes any)")
 
 
 class _ArgmaxOutput(nn.Module):
