@@ -79,6 +79,12 @@ def check_run(cfg: DictConfig) -> None:
               f"{', '.join(g + '.*' for g in UNREAD_GROUPS[str(cfg.mode)])} (rewards, networks and training settings "
               "shape a policy in mode=train or mode=distill; a checkpoint carries its network), so this run ignores "
               "them", file=sys.stderr)
+    keys = command_line_keys()
+    dt0, dt, steps = float(base["env"]["dt"]), float(cfg.env.dt), int(cfg.env.max_steps)  # type: ignore[index]
+    if "env.dt" in keys and "env.max_steps" not in keys and dt != dt0:  # the limit counts steps, not seconds
+        print(f"note: env.dt={dt:g}: episodes still end after env.max_steps={steps} steps, now {steps * dt:g} s "
+              f"({steps * dt0:g} s at env.dt={dt0:g}); env.max_steps={round(steps * dt0 / dt)} keeps the time limit",
+              file=sys.stderr)
     if cfg.viewer.live and cfg.mode not in ("eval", "train"):
         print(f"note: viewer.live=true: mode={cfg.mode} has no live view (eval and train have)", file=sys.stderr)
 

@@ -40,7 +40,7 @@ import pandas as pd
 from omegaconf import DictConfig, OmegaConf
 
 from formation.env import ConfigError, EnvConfig, build_env_config, config_number
-from formation.env.config import CONF_DIR, command_line_keys, validate
+from formation.env.config import CONF_DIR, command_line_keys, command_line_overrides, validate
 from formation.report import METHOD_ORDER, outcome_rates
 
 CELL_KEYS = ("scenario", "dynamics", "obs_noise_pos", "obs_noise_vel", "action_delay")
@@ -179,10 +179,12 @@ def robustness(cfg: DictConfig, out_dir: Path) -> pd.DataFrame:
     out_dir.mkdir(parents=True, exist_ok=True)
     print(f"robustness of {method}: {len(cells)} cells x {episodes} episodes (seed {seed}) -> {out_dir}")
     rows, per_episode = [], []
+    overrides = " ".join(command_line_overrides())
     t0 = time.perf_counter()
     for i, cell in enumerate(cells):
         df, wall, checkpoint, k = run_cell(cfg, cell, episodes, seed, num_envs)
-        row = cell_row(method, cell, df, seed, wall, checkpoint) | {"max_entities": k}
+        # overrides: which run this was (env.num_agents=4, method.* gains), since combine keys cells by method alone
+        row = cell_row(method, cell, df, seed, wall, checkpoint) | {"max_entities": k, "overrides": overrides}
         rows.append(row)
         ep = df.reset_index()
         for key, value in zip(CELL_KEYS, (cell.scenario, cell.dynamics, cell.noise, cell.noise, cell.delay),

@@ -404,3 +404,20 @@ def test_settings_a_mode_does_not_read_are_named_in_a_note(tmp_path: Path) -> No
     assert len(notes) == 1 and notes[0].startswith("note: network.encoder_hidden, reward.avoid_weight: mode=eval "
                                                    "does not read"), proc.stderr
 
+
+def test_a_shorter_time_step_says_the_step_limit_is_a_shorter_time(tmp_path: Path) -> None:
+    """env.dt=0.05 halved the episodes' time limit (600 steps: 30 s), unsaid: ORCA-F timed out 8 times in 10."""
+    import subprocess
+    import sys
+
+    base = [sys.executable, "run.py", "method=straight", "scenario=sparse", "eval.episodes=1", "eval.record=0",
+            "eval.figure=false", "env.dt=0.05"]
+    proc = subprocess.run([*base, f"hydra.run.dir={tmp_path / 'a'}"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr[-500:]
+    assert ("note: env.dt=0.05: episodes still end after env.max_steps=600 steps, now 30 s (60 s at env.dt=0.1); "
+            "env.max_steps=1200 keeps the time limit") in proc.stderr
+    proc = subprocess.run([*base, "env.max_steps=1200", f"hydra.run.dir={tmp_path / 'b'}"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "note:" not in proc.stderr, proc.stderr[-500:]
+

@@ -56,9 +56,13 @@ def test_nominal_cell_reproduces_plain_evaluation(method: str, tmp_path) -> None
     assert cell_env_config(cfg, Cell("sparse", "ideal", 0.0, 0)) == env_cfg
 
 
-def test_grid_and_outputs(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    cfg = _cfg("method=straight", "scenario=sparse", "robustness.episodes=2", "eval.num_envs=2",
-               "robustness.obs_noise=[0.0,0.1]", "robustness.action_delay=[0,2]")
+def test_grid_and_outputs(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import formation.robustness as rob
+
+    given = ["method=straight", "scenario=sparse", "robustness.episodes=2", "eval.num_envs=2",
+             "robustness.obs_noise=[0.0,0.1]", "robustness.action_delay=[0,2]"]
+    cfg = _cfg(*given)
+    monkeypatch.setattr(rob, "command_line_overrides", lambda: given)  # as run.py's command line
     rc = suite_config(cfg)
     assert rc["scenarios"] == ["sparse", "arena"] and rc["dynamics"] == ["ideal", "mecanum"]
     assert len(grid_cells(rc)) == 16
@@ -71,6 +75,8 @@ def test_grid_and_outputs(tmp_path) -> None:  # type: ignore[no-untyped-def]
     assert len(table) == 16
     for name in ("robustness.csv", "robustness_episodes.csv", "robustness.md", "robustness.png"):
         assert (tmp_path / "straight" / name).stat().st_size > 0
+    # every row says which run it came from (combine keys a cell by method alone)
+    assert set(pd.read_csv(tmp_path / "straight" / "robustness.csv")["overrides"]) == {" ".join(given)}
     eps = pd.read_csv(tmp_path / "straight" / "robustness_episodes.csv")
     assert len(eps) == 32
     # the factors reach the world: each changes what happens in an episode
