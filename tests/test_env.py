@@ -544,8 +544,12 @@ def test_bad_config_fails_with_one_line(kw, msg):
 
 
 def test_crowded_scenario_cannot_be_placed():
-    with pytest.raises(ConfigError, match="cannot place 40 static obstacles"):
+    # more than the corridor's area holds: refused before any spawning (test_env_config)
+    with pytest.raises(ConfigError, match="scenario.num_static=40: at most 14 static obstacles"):
         make_env("dense", num_envs=4, num_static=40, max_static=40).reset()
+    # within that bound, but no place is clear of the formation's slots: the spawner gives up, naming the count
+    with pytest.raises(ConfigError, match="cannot place 4 static obstacles without overlap"):
+        make_env("dense", num_envs=4, static_clear_slot=30.0).reset()
 
 
 def test_unknown_scenario():
