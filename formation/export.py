@@ -359,8 +359,11 @@ def export_actor(actor: EntityActor, out_dir: str | Path, k: int, meta: dict[str
     export_torchscript(module, paths.torchscript, k)
     info: dict[str, Any] = {
         "format": FORMAT,
-        "inputs": {"own": "f32 [B, 6] g_x, g_y, speed, heading, v_fx, v_fy",
-                   "entities": "f32 [B, K, 4] rel_x, rel_y, v_x, v_y; far to near, zero right-padded",
+        "inputs": {"own": "f32 [B, 6] g_x, g_y (goal slot minus position, m), speed (m/s), heading (rad: atan2 of "
+                          "the measured velocity, not the yaw), v_fx, v_fy (consensus velocity, m/s); world frame",
+                   "entities": "f32 [B, K, 4] rel_x, rel_y (entity minus robot, m), v_x, v_y (the entity's own "
+                               "velocity, m/s, not relative; 0 for walls); world frame; far to near, zero "
+                               "right-padded",
                    "entity_count": "i64 [B] valid entities per row",
                    **({} if actor.shared else {AGENT_INPUT: "i64 [B] the row's agent index (separate actors)"})},
         "outputs": {"logits": "f32 [B, 40] scores of the env's world action indices (speed_idx * 8 + dir_idx)",
@@ -374,6 +377,10 @@ def export_actor(actor: EntityActor, out_dir: str | Path, k: int, meta: dict[str
         "torch": torch.__version__,
         **(meta or {}),
     }
+    from formation.runtime import file_sha256
+
+    # the runtime refuses a model that is not the one this JSON describes (a policy.json of another export)
+    info["files"] = {"onnx": file_sha256(paths.onnx), "torchscript": file_sha256(paths.torchscript)}
     if check:
         info["check"] = check_export(actor, paths, k)
     paths.meta.write_text(json.dumps(info, indent=2))

@@ -29,8 +29,10 @@ which also picks its weights and body radii (``bound=`` alone moves only the wal
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import operator
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -47,6 +49,15 @@ from formation.env.world import ENTITY_DYNAMIC, ENTITY_STATIC
 from formation.robot import DEFAULT_CONFIG, wheel_speeds
 
 ArrayLike = Sequence[float] | Sequence[Sequence[float]] | np.ndarray | torch.Tensor
+
+# policy.json formats this runtime reads (formation.export.FORMAT writes the newest)
+FORMATS = ("formation-policy-v1",)
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 of a file (policy.json records the model files' digests, so a model and another export's JSON are
+    not run together)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 # The env's defaults (conf/env/default.yaml), used when neither the caller nor policy.json gives a value.
 DEFAULTS: dict[str, Any] = {
@@ -218,6 +229,18 @@ class FormationRuntime:
             raise ValueError(f"{meta_file}: not the export's JSON ({err})") from None
         if not isinstance(self.meta, dict):
             raise ValueError(f"{meta_file}: not the export's JSON (expected an object)")
+        # a JSON that is not an export's (another tool's, an empty one) would run on the env's defaults, as a
+        # missing one would: K = 16, no masks, the field's walls
+        fmt = self.meta.get("format")
+        if fmt not in FORMATS or "max_entities" not in self.meta or not isinstance(self.meta.get("env", {}), dict):
+            raise ValueError(f"{meta_file}: not the export's JSON (format {fmt!r}, expected one of {list(FORMATS)} "
+                             "with max_entities and an env object): use the policy.json mode=export wrote beside "
+                             "the model")
+        kind = backend or ("onnx" if self.model_path.suffix == ".onnx" else "torchscript")
+        digest = (self.meta.get("files") or {}).get(kind)
+        if digest is not None and self.model_path.is_file() and file_sha256(self.model_path) != digest:
+            raise ValueError(f"{self.model_path}: not the model {meta_file.name} was written for (its {kind} sha256 "
+                             f"is {digest[:12]}...): copy the model and its policy.json from the same export")
         env_meta = self.meta.get("env", {})
 
         def pick(name: str, given: Any, meta_key: str | None = None) -> Any:
@@ -256,9 +279,19 @@ class FormationRuntime:
         self.yaw_gain, self.yaw_ref = float(yaw_gain), float(yaw_ref)
         self.offsets = _t(offsets, (-1, 2), "offsets").clone()  # the caller's array may change under it
         self.num_agents = self.offsets.shape[0]
+        if self.num_agents < 2:  # as env.num_agents: a formation (and its consensus term) needs two robots
+            raise ValueError(f"offsets give {self.num_agents} robot(s): a formation needs at least 2")
+        try:
+            index = operator.index(index)  # 1.5 was taken for robot 1
+        except TypeError:
+            raise ValueError(f"index={index!r}: give the robot's formation index, an integer") from None
         if not 0 <= index < self.num_agents:
             raise ValueError(f"index={index} outside 0..{self.num_agents - 1}")
         self.index = int(index)
+        exported_k = self.meta.get("max_entities")
+        if max_entities is not None and exported_k is not None and int(max_entities) != int(exported_k):
+            warnings.warn(f"FormationRuntime: max_entities={max_entities}: the policy was trained on the "
+                          f"{exported_k} nearest entities (policy.json)", stacklevel=2)
         # Action table exactly as FormationEnv builds it (float64, then float32).
         self.action_table = action_table(levels, self.num_directions).to(torch.float32)
         if max(levels) > self.max_speed + 1e-9:
@@ -269,6 +302,12 @@ class FormationRuntime:
         if separate and trained != self.num_agents:
             raise ValueError(f"offsets give {self.num_agents} robots: this policy has separate actors for {trained} "
                              "agents (network.shared_actor=false), one per formation index")
+        network = self.meta.get("network")
+        team = network.get("num_agents") if isinstance(network, dict) else None
+        if not separate and team is not None and int(team) != self.num_agents:  # mode=eval notes it too
+            warnings.warn(f"FormationRuntime: offsets give {self.num_agents} robots; the policy was trained with "
+                          f"{int(team)} (it acts per robot, so it runs, but that team size was never trained)",
+                          stacklevel=2)
         self.policy = _Backend(self.model_path, backend, threads, separate)
         def setting(key: str, given: Any, default: Any) -> Any:  # the masks' keys sit at policy.json's top level
             return self.meta.get(key, default) if given is None else given
@@ -342,7 +381,14 @@ class FormationRuntime:
             _t(obstacle_velocities, (op.shape[1], 2), "obstacle_velocities").unsqueeze(0)
         if ov.shape != op.shape:
             raise ValueError(f"obstacle velocities {tuple(ov.shape[1:])} do not match positions {tuple(op.shape[1:])}")
-        sel = torch.arange(n) if rows is None else torch.as_tensor(list(rows), dtype=torch.long)
+        if rows is not None:  # a negative row read another robot and fed a separate-actor graph agent -1
+            try:
+                rows = [operator.index(r) for r in rows]
+            except TypeError:
+                raise ValueError(f"rows={list(rows)}: expected robot indices in 0..{n - 1}") from None
+            if not rows or not all(0 <= r < n for r in rows):
+                raise ValueError(f"rows={rows}: expected robot indices in 0..{n - 1}")
+        sel = torch.arange(n) if rows is None else torch.as_tensor(rows, dtype=torch.long)
         if gp.shape[0] == len(sel) and gp.shape[0] != n:
             full = torch.zeros(n, 2)
             full[sel] = gp

@@ -59,6 +59,7 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, LearnedPol
 
 
 @pytest.mark.parametrize("scenario,overrides", [("dense", {}), ("arena", {}), ("dense", {"max_entities": 4})])
+@pytest.mark.filterwarnings("ignore:FormationRuntime. max_entities=.*trained on:UserWarning")  # the env's K here
 def test_observation_equals_env(exported: tuple[Path, LearnedPolicy], scenario: str, overrides: dict) -> None:
     env = _stepped_env(scenario, num_envs=6, seed=11, steps=15, **overrides)
     obs = env._observe()
@@ -385,3 +386,62 @@ def test_separate_actors_run_on_the_robot_with_their_formation_index(tmp_path: P
         rts[1].policy(obs.own, obs.entities, obs.entity_count)
     with pytest.raises(ValueError, match="offsets give 4 robots: .* separate actors for 3 agents"):
         FormationRuntime(paths.onnx, np.zeros((4, 2)), index=0)
+
+
+def test_a_json_that_is_not_this_export_s_is_refused(exported: tuple[Path, LearnedPolicy], tmp_path: Path) -> None:
+    """An empty or foreign policy.json ran on the env's defaults (K = 16, no masks, the field's walls), and another
+    export's policy.json beside a model ran with that export's walls, radii and masks, without a word."""
+    model = exported[0]
+    offsets = [[1.0, 0.0], [-0.5, 0.87], [-0.5, -0.87]]
+    alone = tmp_path / "policy.onnx"
+    shutil.copy(model, alone)
+    meta = json.loads(model.with_suffix(".json").read_text())
+    for bad in ({}, {"format": "something-else", "max_entities": 8}, {**meta, "env": None}):
+        (tmp_path / "policy.json").write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match=r"policy.json: not the export's JSON \(format"):
+            FormationRuntime(alone, offsets)
+    other = tmp_path / "other"
+    other.mkdir()
+    paths = export_actor(random_actor(SPEC, seed=8), other, K, {"env": {"sensing_radius": 6.0}}, check=False)
+    written = json.loads(paths.meta.read_text())
+    assert set(written["files"]) == {"onnx", "torchscript"}
+    # a robot program outside Python reads the inputs' frame and units here: the entities' velocities are absolute
+    assert "world frame" in written["inputs"]["own"] and "not the yaw" in written["inputs"]["own"]
+    assert "world frame" in written["inputs"]["entities"] and "not relative" in written["inputs"]["entities"]
+    shutil.copy(paths.meta, tmp_path / "policy.json")  # another export's JSON beside this model
+    with pytest.raises(ValueError, match=r"policy.onnx: not the model policy.json was written for"):
+        FormationRuntime(alone, offsets)
+    FormationRuntime(paths.onnx, offsets)  # its own model is fine
+    FormationRuntime(paths.torchscript, offsets)
+
+
+def test_team_size_and_rows_are_checked(exported: tuple[Path, LearnedPolicy], tmp_path: Path) -> None:
+    """One robot (no formation) was accepted, index=1.5 ran as robot 1, another team size than trained ran silently
+    (mode=eval notes it), and rows=[-1] read the last robot but told a separate-actor graph agent -1."""
+    model = exported[0]
+    with pytest.raises(ValueError, match="a formation needs at least 2"):
+        FormationRuntime(model, [[0.0, 0.0]])
+    with pytest.raises(ValueError, match=r"index=1.5: give the robot's formation index"):
+        FormationRuntime(model, [[1.0, 0.0], [-0.5, 0.87], [-0.5, -0.87]], index=1.5)
+    meta = json.loads(model.with_suffix(".json").read_text())
+    trained = tmp_path / "trained.json"
+    trained.write_text(json.dumps(meta | {"network": {"num_agents": 3}}))
+    with pytest.warns(UserWarning, match="offsets give 4 robots; the policy was trained with 3"):
+        FormationRuntime(model, [[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], meta_path=trained)
+    with pytest.warns(UserWarning, match="max_entities=16: the policy was trained on the 8 nearest"):
+        FormationRuntime(model, [[1.0, 0.0], [-0.5, 0.87], [-0.5, -0.87]], max_entities=16)
+    rt = FormationRuntime(model, [[1.0, 0.0], [-0.5, 0.87], [-0.5, -0.87]])
+    w = {"team_positions": [[1.0, 0.0], [-0.5, 0.87], [-0.5, -0.87]], "team_velocities": np.zeros((3, 2)),
+         "goals": np.full((3, 2), 5.0)}
+    for rows in ([-1], [3], [0.5]):
+        with pytest.raises(ValueError, match=r"rows=.*: expected robot indices in 0..2"):
+            rt.observe_team(**w, rows=rows)
+    assert rt.observe_team(**w, rows=np.array([2])).agent.tolist() == [2]
+
+
+def test_the_runtime_reads_the_format_the_export_writes() -> None:
+    from formation.export import FORMAT
+    from formation.runtime import FORMATS
+
+    assert FORMAT in FORMATS
+
