@@ -550,7 +550,16 @@ def train(cfg: DictConfig) -> Path:
     if ckpt is not None:
         alg._raw_actor.load_state_dict(ckpt["actor_state_dict"])
         alg._raw_critic.load_state_dict(ckpt["critic_state_dict"])
+        configured_lr = float(alg.learning_rate)  # train.ppo.learning_rate of this command
         alg.optimizer.load_state_dict(ckpt["optimizer_state_dict"])
+        saved_lr = float(alg.optimizer.param_groups[0]["lr"])
+        if alg.schedule != "adaptive" and configured_lr != saved_lr:
+            # the optimiser state carries the run's rate; with a fixed schedule the config's rate is the one asked
+            # for (an adaptive schedule's saved rate is its own adapted value, which the resume keeps)
+            print(f"note: train.resume: train.ppo.learning_rate={configured_lr:g} here, {saved_lr:g} when the run was "
+                  f"trained (the resume trains with {configured_lr:g})")
+            for group in alg.optimizer.param_groups:
+                group["lr"] = configured_lr
         alg.learning_rate = alg.optimizer.param_groups[0]["lr"]
         if "rng_state" in ckpt:
             torch.set_rng_state(ckpt["rng_state"])

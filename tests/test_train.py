@@ -87,7 +87,11 @@ def test_resume_continues_iteration_and_state(tmp_path: Path) -> None:
     for key in ("actor_state_dict", "critic_state_dict"):
         for name, t in before[key].items():
             assert torch.equal(t, again[key][name]), name
-    assert again["optimizer_state_dict"]["state"][0]["step"] == before["optimizer_state_dict"]["state"][0]["step"]
+    saved, restored = before["optimizer_state_dict"], again["optimizer_state_dict"]
+    assert saved["state"].keys() == restored["state"].keys() and saved["param_groups"] == restored["param_groups"]
+    for index, moments in saved["state"].items():  # Adam's step and both moments of every parameter
+        for name, t in moments.items():
+            assert torch.equal(torch.as_tensor(t), torch.as_tensor(restored["state"][index][name])), (index, name)
     assert again["curriculum"] == before["curriculum"]
     assert torch.equal(again["rng_state"], before["rng_state"])  # torch's generator is the one the run saved
     # and resuming further continues the count in the same folder
@@ -534,6 +538,39 @@ def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path: Path, mon
     assert load_checkpoint(train(_cfg(tmp_path, "train.iterations=3", f"train.resume={path}")))["iteration"] == 3
 
 
+def test_a_run_killed_with_sigkill_resumes_from_its_last_checkpoint(tmp_path: Path) -> None:
+    """A real kill -9 (no handler runs, as with the out-of-memory killer) while run.py trains: last.pt is whole
+    (atomic writes), no temporary file is left once the resume writes, and the resume continues the iteration
+    count with one metrics row per iteration."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "run"
+    args = [sys.executable, "run.py", *SMALL, "method=ours", "train.iterations=400", f"hydra.run.dir={run}"]
+    proc = subprocess.Popen(args, cwd=Path(CONF).parent, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (run / "last.pt").is_file() and load_checkpoint(run / "last.pt")["iteration"] >= 3:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.stderr.read().decode()[-800:] if proc.stderr else ""
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    killed = load_checkpoint(run / "last.pt")  # whole, whichever write the kill met
+    k = int(killed["iteration"])
+    assert 3 <= k < 400
+    resumed = load_checkpoint(train(_cfg(run, f"train.iterations={k + 2}", f"train.resume={run / 'last.pt'}")))
+    assert resumed["iteration"] == k + 2
+    assert [r["iteration"] for r in _metrics(run)] == list(range(1, k + 3))
+    assert not list(run.glob(".last.pt.tmp*"))
+
+
 def test_a_resume_neither_branches_over_later_checkpoints_nor_repeats_metrics(tmp_path: Path) -> None:
     """From a snapshot older than its folder's last.pt, a resume overwrote the later checkpoints and interleaved
     metrics.jsonl: refused. After a hard kill, rows past the checkpoint were written twice: dropped."""
@@ -546,6 +583,19 @@ def test_a_resume_neither_branches_over_later_checkpoints_nor_repeats_metrics(tm
     train(_cfg(tmp_path, "train.iterations=5", f"train.resume={tmp_path / 'last.pt'}"))
     rows = _metrics(tmp_path)
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4, 5] and "Train/mean_step_reward" in rows[-1]
+
+
+def test_a_resume_with_another_fixed_learning_rate_trains_with_it(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture) -> None:
+    """The optimiser state holds the run's rate: loading it silently overrode train.ppo.learning_rate of the resume
+    (the log and the checkpoint kept 5e-4). With the fixed schedule the resume trains with the rate it is given."""
+    first = train(_cfg(tmp_path, "train.iterations=1"))
+    capsys.readouterr()
+    again = load_checkpoint(train(_cfg(tmp_path, "train.iterations=2", "train.ppo.learning_rate=1e-4",
+                                       f"train.resume={first}")))
+    assert "train.ppo.learning_rate=0.0001 here, 0.0005 when the run was trained" in capsys.readouterr().out
+    assert again["optimizer_state_dict"]["param_groups"][0]["lr"] == pytest.approx(1e-4)
+    assert _metrics(tmp_path)[-1]["Loss/learning_rate"] == pytest.approx(1e-4)
 
 
 def test_a_resume_says_which_world_settings_it_changes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
