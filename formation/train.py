@@ -286,6 +286,10 @@ class FormationRunner(OnPolicyRunner):
                     _thaw_actor(alg, frozen)
                 t2 = time.time()
                 self.current_learning_iteration = it + 1
+                # the row describes the iteration's own episodes: the stage they were played on, before a switch
+                played = {"Curriculum/stage": curriculum.stage,
+                          "Curriculum/stage_success_rate": curriculum.success_rate}
+                played["Curriculum/num_dynamic"], played["Curriculum/num_static"] = curriculum.counts()
                 advanced = curriculum.maybe_advance(env.env)
 
                 # ---- logging
@@ -293,9 +297,7 @@ class FormationRunner(OnPolicyRunner):
                 row: dict[str, float] = stats.summary()
                 row.update({f"Loss/{k}": v for k, v in losses.items()})
                 row["Loss/learning_rate"] = alg.learning_rate
-                row["Curriculum/stage"] = curriculum.stage
-                row["Curriculum/num_dynamic"], row["Curriculum/num_static"] = curriculum.counts()
-                row["Curriculum/stage_success_rate"] = curriculum.success_rate
+                row.update(played)
                 row["Perf/collect_s"] = t1 - t0
                 row["Perf/update_s"] = t2 - t1
                 row["Perf/iteration_s"] = t2 - t0

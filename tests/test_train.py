@@ -806,3 +806,14 @@ def test_training_with_the_wheel_model_takes_the_robot_group(tmp_path: Path) -> 
     st = setup(_cfg(tmp_path, "scenario=empty", "env.dynamics=mecanum", "robot.K_p=0.05"))
     assert st["env"].dynamics is not None and st["env"].dynamics.K_p == 0.05
 
+
+def test_a_metrics_row_names_the_stage_its_episodes_were_played_on(tmp_path: Path) -> None:
+    """The iteration that switched stages logged the new stage and its counts beside the old stage's rates."""
+    train(_cfg(tmp_path, "scenario=sparse", "train.curriculum.stages=[[0,0],[1,0]]", "train.curriculum.threshold=0.0",
+               "train.curriculum.min_episodes=1", "train.curriculum.window=1", "train.iterations=3"))
+    rows = _metrics(tmp_path)
+    switched = next(r["iteration"] for r in rows if r["Curriculum/num_dynamic"] == 1)  # first row played on stage 1
+    assert switched > 1 and (tmp_path / "stage_01.pt").is_file()
+    assert load_checkpoint(tmp_path / "stage_01.pt")["iteration"] == switched - 1  # written when the switch happened
+    assert [r["Curriculum/stage"] for r in rows[:switched - 1]] == [0] * (switched - 1)
+
