@@ -73,13 +73,13 @@ def check_run(cfg: DictConfig) -> None:
     for name in ("device", "train.device"):
         if OmegaConf.select(cfg, name) is not None:
             check_device(name, OmegaConf.select(cfg, name))
-    unread = sorted(k for k in command_line_keys() if k.split(".", 1)[0] in UNREAD_GROUPS.get(str(cfg.mode), ()))
+    keys = command_line_keys()
+    unread = sorted(k for k in keys if k.split(".", 1)[0] in UNREAD_GROUPS.get(str(cfg.mode), ()))
     if unread:  # reward.avoid_weight=25 on an evaluation ran as if it were not there
         print(f"note: {', '.join(unread)}: mode={cfg.mode} does not read "
               f"{', '.join(g + '.*' for g in UNREAD_GROUPS[str(cfg.mode)])} (rewards, networks and training settings "
               "shape a policy in mode=train or mode=distill; a checkpoint carries its network), so this run ignores "
               "them", file=sys.stderr)
-    keys = command_line_keys()
     dt0, dt, steps = float(base["env"]["dt"]), float(cfg.env.dt), int(cfg.env.max_steps)  # type: ignore[index]
     if "env.dt" in keys and "env.max_steps" not in keys and dt != dt0:  # the limit counts steps, not seconds
         print(f"note: env.dt={dt:g}: episodes still end after env.max_steps={steps} steps, now {steps * dt:g} s "
