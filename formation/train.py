@@ -613,6 +613,11 @@ def train(cfg: DictConfig) -> Path:
     if ckpt is not None and "world" in ckpt:
         for note in world_changes(ckpt["world"], world):
             print(f"note: train.resume: {note}")
+    if ckpt is not None:  # the critic's value statistics are in the saved scale's units (0.01 before session 32)
+        saved_scale = float(ckpt.get("reward_scale", 0.01))
+        if saved_scale != float(tc["reward_scale"]):
+            print(f"note: train.resume: train.reward_scale={float(tc['reward_scale']):g} here, {saved_scale:g} when "
+                  "the run was trained (its critic's value statistics are in those units)")
     command = run_command()  # the command that started the run, and those that resumed it (each trains on)
     history = {"command": command, "resume_commands": []} if ckpt is None else {
         "command": ckpt.get("command", ""), "resume_commands": [*ckpt.get("resume_commands", []), command]}
@@ -633,6 +638,7 @@ def train(cfg: DictConfig) -> Path:
                 "world_steps": iteration * vec.num_worlds * int(tc["num_steps"]),
                 "seed": tc["seed"],
                 "stages": [list(x) for x in stages],
+                "reward_scale": float(tc["reward_scale"]),
                 **history,
                 "world": world,  # the env, scenario, reward and robot settings it was trained in
                 "critic_warmup": st["critic_warmup"],

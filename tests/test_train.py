@@ -598,6 +598,17 @@ def test_a_resume_with_another_fixed_learning_rate_trains_with_it(tmp_path: Path
     assert _metrics(tmp_path)[-1]["Loss/learning_rate"] == pytest.approx(1e-4)
 
 
+def test_a_checkpoint_keeps_its_reward_scale_and_a_resume_names_another(tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture) -> None:
+    """The critic's value statistics are in the reward scale's units: a checkpoint says which it trained with, and a
+    resume with another says so (a checkpoint without it was trained with 0.01, the default before session 32)."""
+    first = train(_cfg(tmp_path, "train.iterations=1"))
+    assert load_checkpoint(first)["reward_scale"] == 0.01
+    capsys.readouterr()
+    train(_cfg(tmp_path, "train.iterations=2", "train.reward_scale=1.0", f"train.resume={first}"))
+    assert "train.reward_scale=1 here, 0.01 when the run was trained" in capsys.readouterr().out
+
+
 def test_a_resume_says_which_world_settings_it_changes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """The checkpoint keeps the env/scenario/reward/robot settings; a resume with others trains on with them (the
     docs change the reward on purpose) but says so; the first command is kept beside the resumes'."""
