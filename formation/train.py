@@ -376,9 +376,10 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     # (iterations=0 is allowed: with train.init_from it writes the starting weights as iteration 0)
     for key, kind, bounds in (("iterations", int, {"at_least": 0}), ("num_envs", int, {"at_least": 1}),
                               ("num_steps", int, {"at_least": 1}), ("save_interval", int, {"at_least": 1}),
-                              ("log_every", int, {"at_least": 1}), ("max_minutes", float, {"at_least": 0}),
-                              ("reward_scale", float, {"above": 0})):
+                              ("log_every", int, {"at_least": 1}), ("max_minutes", float, {"at_least": 0})):
         config_number(f"train.{key}", _get(tc, key, 0), kind, **bounds)
+    if tc.get("reward_scale") is not None:  # null: chosen below, once the starting checkpoint is known
+        config_number("train.reward_scale", tc["reward_scale"], float, above=0)
     for key in ("num_learning_epochs", "num_mini_batches"):
         config_number(f"train.ppo.{key}", tc["ppo"][key], int, at_least=1)
     cur = tc.get("curriculum") or {}
@@ -419,6 +420,11 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         raise ConfigError("train.init_from and train.resume are exclusive: resume continues a run, init_from "
                           "starts a new one from another run's weights")
     init = load_checkpoint(init_from) if init_from else None
+    if tc.get("reward_scale") is None:
+        # 1.0 from scratch (session 32: unscaled learned the first obstacle stage faster than 0.01); a continuation
+        # keeps the scale its critic's value statistics are in (0.01 for every checkpoint before session 32)
+        start = ckpt if ckpt is not None else init
+        tc["reward_scale"] = 1.0 if start is None else float(start.get("reward_scale", 0.01))
     keep_every = _get(tc, "keep_every", 0) or 0
     if not isinstance(keep_every, int) or isinstance(keep_every, bool) or keep_every < 0:
         raise ConfigError(f"train.keep_every={keep_every!r}: must be a whole number of iterations >= 0 (0 = none)")

@@ -598,15 +598,29 @@ def test_a_resume_with_another_fixed_learning_rate_trains_with_it(tmp_path: Path
     assert _metrics(tmp_path)[-1]["Loss/learning_rate"] == pytest.approx(1e-4)
 
 
-def test_a_checkpoint_keeps_its_reward_scale_and_a_resume_names_another(tmp_path: Path,
-                                                                        capsys: pytest.CaptureFixture) -> None:
-    """The critic's value statistics are in the reward scale's units: a checkpoint says which it trained with, and a
-    resume with another says so (a checkpoint without it was trained with 0.01, the default before session 32)."""
-    first = train(_cfg(tmp_path, "train.iterations=1"))
-    assert load_checkpoint(first)["reward_scale"] == 0.01
+def test_the_reward_scale_is_one_from_scratch_and_the_checkpoints_on_a_continuation(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """train.reward_scale=null (the default): 1.0 from scratch; a resume or init_from keeps the scale its critic's
+    value statistics are in (0.01 for a checkpoint written before session 32, which has no reward_scale); an
+    explicit scale wins, and a resume says when it differs."""
+    from formation.policies.checkpoint import save_checkpoint
+
+    first = train(_cfg(tmp_path / "a", "train.iterations=1"))
+    assert load_checkpoint(first)["reward_scale"] == 1.0
     capsys.readouterr()
-    train(_cfg(tmp_path, "train.iterations=2", "train.reward_scale=1.0", f"train.resume={first}"))
-    assert "train.reward_scale=1 here, 0.01 when the run was trained" in capsys.readouterr().out
+    assert load_checkpoint(train(_cfg(tmp_path / "a", "train.iterations=2",
+                                      f"train.resume={first}")))["reward_scale"] == 1.0
+    assert "note: train.resume: train.reward_scale" not in capsys.readouterr().out
+    old = {k: v for k, v in load_checkpoint(first).items() if k not in ("format", "reward_scale")}
+    save_checkpoint(tmp_path / "old" / "last.pt", old)  # as written before session 32
+    assert load_checkpoint(train(_cfg(tmp_path / "old", "train.iterations=3",
+                                      f"train.resume={tmp_path / 'old' / 'last.pt'}")))["reward_scale"] == 0.01
+    assert "note: train.resume: train.reward_scale" not in capsys.readouterr().out  # it kept its own
+    fine = train(_cfg(tmp_path / "ft", "train.iterations=0", f"train.init_from={tmp_path / 'old' / 'last.pt'}"))
+    assert load_checkpoint(fine)["reward_scale"] == 0.01
+    train(_cfg(tmp_path / "a", "train.iterations=3", "train.reward_scale=0.5",
+               f"train.resume={tmp_path / 'a' / 'last.pt'}"))
+    assert "train.reward_scale=0.5 here, 1 when the run was trained" in capsys.readouterr().out
 
 
 def test_a_resume_says_which_world_settings_it_changes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

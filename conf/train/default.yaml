@@ -8,7 +8,9 @@ num_steps: null           # rollout steps per world per iteration; null = the ne
 seed: null                # null = the top-level seed
 threads: null             # null = the top-level threads (2 only on an otherwise idle machine)
 device: null              # null = the top-level device
-reward_scale: 0.01        # rewards are divided by 100 before PPO (SPEC 12: avoidance dominates)
+reward_scale: null        # rewards x this before PPO. null: 1.0 from scratch (session 32 measured it against 0.01,
+                          # the value of every run before it), and for train.resume / train.init_from the
+                          # checkpoint's own (0.01 for older checkpoints): its critic is in those units
 save_interval: 5          # iterations between atomic writes of last.pt
 keep_every: 0             # > 0: also keep a snapshot it<NNNN>.pt every this many iterations (to validate later)
 resume: null              # path of a checkpoint (last.pt) to continue a killed run in its folder
