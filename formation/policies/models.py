@@ -24,13 +24,13 @@ from rsl_rl.modules.distribution import Distribution
 from rsl_rl.utils import unpad_trajectories
 from tensordict import TensorDict
 
-from formation.env.config import ConfigError
+from formation.env.config import ConfigError, EnvConfig
 from formation.policies.encoder import entity_feature_dim, make_encoder
 
 NUM_ACTIONS = 40
 
 
-def check_action_space(env_cfg, who: str) -> None:
+def check_action_space(env_cfg: EnvConfig, who: str) -> None:
     """A one-line ConfigError unless ``env_cfg`` has the learned policies' 40 actions (5 speed levels x 8
     directions): the actor's 40 logits are fixed, and its goal frame rotates by multiples of 45 degrees. With
     more actions the policy ran silently on the first 40 of them (other moves than it learned); with fewer it
