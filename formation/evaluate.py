@@ -213,8 +213,12 @@ def write_results(result: EvalResult, out_dir: Path, method: str, scenario: str,
     # one's results.json, so a write that stops halfway leaves no results.json beside a mix of old and new files
     (out_dir / "results.json").unlink(missing_ok=True)
     write_atomically(out_dir / "episodes.csv", lambda tmp: result.episodes.to_csv(tmp))
+    # an earlier run's recordings and figure in this folder are not this run's episodes (the viewer would show them)
     rec_dir = out_dir / "episodes"
-    written: set[str] = set()
+    for old in rec_dir.glob("*.npz"):
+        if RECORDING_NAME.fullmatch(old.name):
+            old.unlink()
+    (out_dir / "trajectory.png").unlink(missing_ok=True)
     for k, rec in result.recordings.items():
         meta = {"method": method, "scenario": scenario, "seed": seed, "episode": k, "dt": cfg.dt,
                 "agent_radius": cfg.agent_radius, "obstacle_radius": cfg.obstacle_radius, "bound": cfg.bound,
@@ -222,14 +226,7 @@ def write_results(result: EvalResult, out_dir: Path, method: str, scenario: str,
                 "time_s": rec["time_s"], "collision": rec["collision"]}
         arrays = {key: rec[key] for key in ("agent_pos", "agent_vel", "obstacle_pos", "obstacle_vel",
                                             "obstacle_static", "goals", "formation_error", "min_clearance")}
-        written.add(write_recording(rec_dir / f"{method}_{scenario}_seed{seed}_ep{k:04d}.npz", meta=meta,
-                                    **arrays).name)
-    # an earlier run's recordings and figure in this folder are not this run's episodes (the viewer would show them)
-    if rec_dir.is_dir():
-        for old in rec_dir.glob("*.npz"):
-            if old.name not in written and RECORDING_NAME.fullmatch(old.name):
-                old.unlink()
-    (out_dir / "trajectory.png").unlink(missing_ok=True)
+        write_recording(rec_dir / f"{method}_{scenario}_seed{seed}_ep{k:04d}.npz", meta=meta, **arrays)
     if figure and result.recordings:
         from formation.figures import trajectory_figure
 

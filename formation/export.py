@@ -26,7 +26,6 @@ observations that include rows with no entity and rows with all K slots valid.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import io
 import json
 import logging
@@ -48,6 +47,7 @@ from formation.policies.models import (
     ExportedActor,
     build_actor,
     canonical_own,
+    check_action_space,
     network_spec,
     to_world_actions,
 )
@@ -148,14 +148,11 @@ def load_actor(cfg: DictConfig, env_cfg: EnvConfig) -> tuple[EntityActor, dict[s
     """
     if str(OmegaConf.select(cfg, "method.kind", default="")) != "learned":
         raise ConfigError(f"mode=export applies to learned methods (ours, mappo), not method={cfg.method.name}")
-    from formation.policies.models import check_action_space
-
-    check_action_space(env_cfg, f"method={cfg.method.name}'s actor")  # policy.json would decode its 40 logits wrongly
     if bool(OmegaConf.select(cfg, "export.random_init", default=False)):
+        check_action_space(env_cfg, f"method={cfg.method.name}'s actor")  # (load_learned_policy checks a checkpoint)
         spec = spec_from_config(cfg, env_cfg)
         seed = int(OmegaConf.select(cfg, "seed", default=0))
         return random_actor(spec, seed), {"checkpoint": None, "random_init": True, "network": spec}
-    from formation.policies.checkpoint import load_checkpoint
     from formation.policies.learned import REPO_ROOT, load_learned_policy
 
     try:
@@ -168,9 +165,8 @@ def load_actor(cfg: DictConfig, env_cfg: EnvConfig) -> tuple[EntityActor, dict[s
     path = Path(policy.checkpoint)  # the file load_learned_policy chose (eval, per-scenario or shipped)
     if not path.is_absolute():
         path = REPO_ROOT / path
-    spec = dict(load_checkpoint(path)["network"])
-    sha = hashlib.sha256(path.read_bytes()).hexdigest()
-    return policy.actor, {"checkpoint": str(path), "checkpoint_sha256": sha, "random_init": False, "network": spec}
+    return policy.actor, {"checkpoint": str(path), "checkpoint_sha256": policy.checkpoint_sha256,
+                          "random_init": False, "network": dict(policy.network)}
 
 
 # --------------------------------------------------------------------------------------

@@ -83,15 +83,22 @@ SAME_EPISODES = frozenset({"sensing_radius", "max_entities", "sense_walls", "com
                            "num_directions", "terminate_on_collision"})  # not max_speed: spawn times obstacles by it
 
 
-def episode_overrides(rec: dict[str, Any]) -> tuple[str, ...]:
-    """The command-line overrides of a results.json that change the episodes its seed draws (sorted)."""
+def _overrides(rec: dict[str, Any]) -> list[tuple[str, str, str, str]]:
+    """(override without its +/~, key, group, the key's first part after the group) of each command-line override
+    of a results.json."""
     out = []
     for override in rec.get("overrides") or []:
-        key, _, _ = override.lstrip("+~").partition("=")
+        override = override.lstrip("+~")
+        key = override.partition("=")[0]
         group, _, name = key.partition(".")
-        if name and (group == "scenario" or (group == "env" and name.split(".")[0] not in SAME_EPISODES)):
-            out.append(override.lstrip("+~"))
-    return tuple(sorted(out))
+        out.append((override, key, group, name.split(".")[0]))
+    return out
+
+
+def episode_overrides(rec: dict[str, Any]) -> tuple[str, ...]:
+    """The command-line overrides of a results.json that change the episodes its seed draws (sorted)."""
+    return tuple(sorted(o for o, _, group, name in _overrides(rec)
+                        if name and (group == "scenario" or (group == "env" and name not in SAME_EPISODES))))
 
 
 def variant_overrides(rec: dict[str, Any]) -> tuple[str, ...]:
@@ -99,16 +106,12 @@ def variant_overrides(rec: dict[str, Any]) -> tuple[str, ...]:
     method's settings, another checkpoint, sampling, the sensing and execution settings of SAME_EPISODES, the robot
     (sorted). Runs that differ in them are different rows (a sweep env.sensing_radius=2,6 kept only the newest).
     A run given ``eval.label`` has none: the label names the variant."""
-    out = []
-    if any(o.lstrip("+~").partition("=")[0] == "eval.label" for o in rec.get("overrides") or []):
+    parsed = _overrides(rec)
+    if any(key == "eval.label" for _, key, _, _ in parsed):
         return ()
-    for override in rec.get("overrides") or []:
-        key, _, _ = override.lstrip("+~").partition("=")
-        group, _, name = key.partition(".")
-        if name and (group in ("method", "robot") or key in ("eval.checkpoint", "eval.greedy")
-                     or (group == "env" and name.split(".")[0] in SAME_EPISODES)):
-            out.append(override.lstrip("+~"))
-    return tuple(sorted(out))
+    return tuple(sorted(o for o, key, group, name in parsed
+                        if name and (group in ("method", "robot") or key in ("eval.checkpoint", "eval.greedy")
+                                     or (group == "env" and name in SAME_EPISODES))))
 
 
 def outcome_rates(causes: Mapping[str, Any], episodes: Any) -> dict[str, Any]:

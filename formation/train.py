@@ -48,6 +48,7 @@ from formation.policies.models import (
     CRITIC_GROUPS,
     actor_cfg,
     actor_groups,
+    check_action_space,
     critic_cfg,
     network_spec,
     separate_actor_state,
@@ -424,7 +425,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
         # 1.0 from scratch (session 32: unscaled learned the first obstacle stage faster than 0.01); a continuation
         # keeps the scale its critic's value statistics are in (0.01 for every checkpoint before session 32)
         start = ckpt if ckpt is not None else init
-        tc["reward_scale"] = 1.0 if start is None else float(start.get("reward_scale", 0.01))
+        tc["reward_scale"] = 1.0 if start is None else saved_reward_scale(start)
     keep_every = _get(tc, "keep_every", 0) or 0
     if not isinstance(keep_every, int) or isinstance(keep_every, bool) or keep_every < 0:
         raise ConfigError(f"train.keep_every={keep_every!r}: must be a whole number of iterations >= 0 (0 = none)")
@@ -449,8 +450,6 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     # cfg.robot: with env.dynamics=mecanum the wheel model of conf/robot (robot.* overrides included), not the
     # built-in defaults
     env_cfg = build_env_config(cfg.env, cfg.scenario, cfg.reward, cfg.robot, **overrides)
-    from formation.policies.models import check_action_space
-
     check_action_space(env_cfg, f"method={cfg.method.name}'s actor")
     spec = network_spec(net, env_cfg.num_agents, env_cfg.max_entities)
     if ckpt is not None:
@@ -620,7 +619,7 @@ def train(cfg: DictConfig) -> Path:
         for note in world_changes(ckpt["world"], world):
             print(f"note: train.resume: {note}")
     if ckpt is not None:  # the critic's value statistics are in the saved scale's units (0.01 before session 32)
-        saved_scale = float(ckpt.get("reward_scale", 0.01))
+        saved_scale = saved_reward_scale(ckpt)
         if saved_scale != float(tc["reward_scale"]):
             print(f"note: train.resume: train.reward_scale={float(tc['reward_scale']):g} here, {saved_scale:g} when "
                   "the run was trained (its critic's value statistics are in those units)")
@@ -837,6 +836,12 @@ def _warm_start(cfg: DictConfig, st: dict[str, Any], bc: dict[str, Any], writer:
 
 
 WORLD_GROUPS = ("env", "scenario", "reward", "robot")  # the config groups that define what a run trains on
+
+
+def saved_reward_scale(ckpt: dict) -> float:
+    """The reward scale a checkpoint was trained with: its own record, or 0.01, the default until session 32, when
+    checkpoints began to record it."""
+    return float(ckpt.get("reward_scale", 0.01))
 
 
 def world_changes(saved: dict, now: dict, prefix: str = "") -> list[str]:

@@ -18,6 +18,7 @@ from formation.policies.models import (
     ExportedActor,
     build_actor,
     canonical_own,
+    check_action_space,
     to_local_mask,
     to_world_actions,
 )
@@ -212,8 +213,6 @@ def load_learned_policy(
     else:
         path = Path(source)
     if env_cfg is not None:  # before the checkpoint is read: its 40 logits fit no other action space
-        from formation.policies.models import check_action_space
-
         check_action_space(env_cfg, f"{name or 'a learned policy'} ({path})")
     ckpt, digest = read_checkpoint(path, map_location=device)
     spec = dict(ckpt["network"])
@@ -236,6 +235,7 @@ def load_learned_policy(
     # which weights these are: last.pt is rewritten while a run trains on, and a resume after a hard kill replays
     # iterations, so the path alone does not name them
     policy.checkpoint_sha256 = digest
+    policy.network = spec  # the checkpoint's own network block (mode=export's policy.json)
     policy.checkpoint_iteration = int(ckpt["iteration"]) if isinstance(ckpt.get("iteration"), int) else None
     try:  # provenance for results.json and the robustness tables
         policy.checkpoint = str(Path(path).resolve().relative_to(REPO_ROOT))
