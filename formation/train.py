@@ -839,9 +839,21 @@ WORLD_GROUPS = ("env", "scenario", "reward", "robot")  # the config groups that 
 
 
 def saved_reward_scale(ckpt: dict) -> float:
-    """The reward scale a checkpoint was trained with: its own record, or 0.01, the default until session 32, when
-    checkpoints began to record it."""
-    return float(ckpt.get("reward_scale", 0.01))
+    """The reward scale a checkpoint was trained with: its own record; for a checkpoint written before session 32,
+    when checkpoints began to record it, the last ``train.reward_scale=`` its recorded commands passed (session 32's
+    own runs passed 1.0), else 0.01, the default until then."""
+    if "reward_scale" in ckpt:
+        return float(ckpt["reward_scale"])
+    scale = 0.01
+    for command in [ckpt.get("command", ""), *ckpt.get("resume_commands", [])]:
+        for token in str(command).split():
+            key, _, value = token.lstrip("+").partition("=")
+            if key == "train.reward_scale":
+                try:
+                    scale = float(value)
+                except ValueError:  # null: that run's default, which was 0.01 before the record began
+                    pass
+    return scale
 
 
 def world_changes(saved: dict, now: dict, prefix: str = "") -> list[str]:

@@ -623,6 +623,19 @@ def test_the_reward_scale_is_one_from_scratch_and_the_checkpoints_on_a_continuat
     assert "train.reward_scale=0.5 here, 1 when the run was trained" in capsys.readouterr().out
 
 
+def test_a_checkpoint_without_its_scale_takes_the_one_its_commands_passed() -> None:
+    """Session 32's own runs passed train.reward_scale=1.0 before checkpoints recorded the scale: resuming one at
+    0.01 trained on in the wrong units (found in session 33). The last scale its commands passed wins; none: 0.01."""
+    from formation.train import saved_reward_scale
+
+    cmd = "run.py mode=train method=ours train.seed=31 train.reward_scale=1.0 hydra.run.dir=outputs/s32/x"
+    assert saved_reward_scale({"command": cmd}) == 1.0
+    assert saved_reward_scale({"command": "run.py mode=train method=ours"}) == 0.01
+    assert saved_reward_scale({"command": cmd, "resume_commands": ["run.py ++train.reward_scale=0.1"]}) == 0.1
+    assert saved_reward_scale({"command": "run.py train.reward_scale=null"}) == 0.01
+    assert saved_reward_scale({"command": cmd, "reward_scale": 0.5}) == 0.5  # a record wins
+
+
 def test_a_resume_says_which_world_settings_it_changes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """The checkpoint keeps the env/scenario/reward/robot settings; a resume with others trains on with them (the
     docs change the reward on purpose) but says so; the first command is kept beside the resumes'."""
