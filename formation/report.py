@@ -15,6 +15,10 @@ subfolder per run), but any folder works: results.json files are found recursive
 sees the same episode k of a seed): the episodes only A solved, only B solved, and the exact McNemar test
 on them (a two-sided binomial test of the discordant pairs), which is far more sensitive than comparing two
 intervals; a section of results.md and ``paired.csv``.
+``--paired 'A_*,B_*'`` does that for every training run the ``*`` names in both (labels ``A_31`` / ``B_31``,
+``A_32`` / ``B_32``, ...), then compares the two recipes across the runs: how many runs favour each and the exact
+sign test on them (``paired_runs.csv``). A McNemar p says which of two checkpoints solves more of these episodes;
+only the spread over training runs says whether that holds for the recipe.
 A cell is one (scenario, method, evaluation seed, episode-changing overrides); where a folder holds several seeds,
 the tables get a seed column and ``--paired`` adds a pooled row per scenario (the discordant episodes of every seed
 together, per set of overrides). Runs whose command-line overrides change the episodes (:func:`episode_overrides`,
@@ -134,6 +138,7 @@ class Report:
     notes: list[str] = field(default_factory=list)
     paths: dict[str, Path] = field(default_factory=dict)
     paired: pd.DataFrame | None = None  # --paired A,B: a row per scenario, overrides and seed, + pooled (see paired)
+    runs: pd.DataFrame | None = None  # --paired 'A_*,B_*': a row per scenario and overrides (see across_runs)
 
 
 # ----------------------------------------------------------------------------------------------- reading
@@ -480,7 +485,72 @@ def paired(table: pd.DataFrame, folder: Path, a: str, b: str) -> tuple[pd.DataFr
     return pd.DataFrame(rows), notes
 
 
+def expand_pair(methods: Sequence[str], a: str, b: str) -> list[tuple[str, str]]:
+    """``(a, b)`` itself, or for patterns with one ``*`` each, the pairs of method labels whose ``*`` part (a
+    training run: ``ours_*`` matches ``ours_31``) is the same, in natural order."""
+    if "*" not in a + b:
+        return [(a, b)]
+    if a.count("*") != 1 or b.count("*") != 1:
+        raise ReportError(f"--paired {a},{b}: a pair of patterns needs one * in each, standing for the same training "
+                          "run in both (e.g. --paired 'candidate_*,baseline_*')")
+    found = []
+    for pattern in (a, b):
+        regex = re.compile(re.escape(pattern).replace(r"\*", "(.+)"))
+        found.append({m.group(1): name for name in methods if (m := regex.fullmatch(name))})
+    runs = sorted(set(found[0]) & set(found[1]), key=_natural)
+    if not runs:
+        def named(f: dict[str, str]) -> str:
+            return ", ".join(sorted(f.values(), key=_natural)) or "nothing"
+        raise ReportError(f"--paired {a},{b}: no run that both patterns name ({a} matches {named(found[0])}; {b} "
+                          f"matches {named(found[1])})")
+    return [(found[0][r], found[1][r]) for r in runs]
+
+
+def across_runs(pairs: pd.DataFrame, a: str, b: str) -> pd.DataFrame:
+    """Per scenario and episode overrides: each training run's difference in success (its pooled row where it ran
+    several seeds), the runs that favour each pattern, and the exact two-sided sign test over the runs that differ
+    (no more than 0.5 from two runs, however many episodes each played)."""
+    from scipy.stats import binomtest
+
+    rows = []
+    for (scenario, own), here in pairs.groupby(["scenario", "episode_overrides"], sort=False):
+        per_run = []
+        for (ra, rb), rows_ab in here.groupby(["a", "b"], sort=False):
+            pooled = rows_ab[rows_ab["seed"].astype(str) == "pooled"]
+            per_run.append((ra, rb, float((pooled if len(pooled) else rows_ab).iloc[0]["difference"])))
+        diffs = [d for *_, d in per_run]
+        favour_a, favour_b = sum(d > 0 for d in diffs), sum(d < 0 for d in diffs)
+        rows.append({"scenario": scenario, "episode_overrides": own, "a": a, "b": b, "runs": len(per_run),
+                     "runs_a": ";".join(x for x, *_ in per_run), "runs_b": ";".join(x for _, x, *_ in per_run),
+                     "differences": ";".join(f"{d:+.4f}" for d in diffs),
+                     "mean_difference": sum(diffs) / len(diffs), "favour_a": favour_a, "favour_b": favour_b,
+                     "sign_test_p": (binomtest(favour_a, favour_a + favour_b).pvalue
+                                     if favour_a + favour_b else 1.0)})
+    return pd.DataFrame(rows)
+
+
+def runs_markdown(runs: pd.DataFrame) -> str:
+    a, b = runs["a"].iloc[0], runs["b"].iloc[0]
+    t = pd.DataFrame({
+        "scenario": [f"{x} ({o})" if o else x for x, o in zip(runs["scenario"], runs["episode_overrides"],
+                                                                 strict=True)],
+        "training runs": runs["runs"],
+        "difference per run": [", ".join(f"{100 * float(d):+.1f}" for d in ds.split(";")) + " pts"
+                               for ds in runs["differences"]],
+        "mean": [f"{100 * d:+.1f} pts" for d in runs["mean_difference"]],
+        f"runs favouring {a}": runs["favour_a"], f"runs favouring {b}": runs["favour_b"],
+        "sign test p": [f"{p:.3g}" for p in runs["sign_test_p"]],
+    })
+    return "\n".join([f"## Across training runs: {a} against {b}", "",
+                      "Each run's difference in success on the same episodes (its pooled row where it ran several "
+                      "seeds); p is the exact two-sided sign test over the runs that differ. The McNemar tests "
+                      "above compare checkpoints; this compares the recipes, and needs at least 6 runs to reach "
+                      "p < 0.05.", "", _md(t, names=1), ""])
+
+
 def paired_markdown(pairs: pd.DataFrame) -> str:
+    if pairs[["a", "b"]].drop_duplicates().shape[0] > 1:  # --paired 'A_*,B_*': one section per training run
+        return "\n".join(paired_markdown(rows) for _, rows in pairs.groupby(["a", "b"], sort=False))
     a, b = pairs["a"].iloc[0], pairs["b"].iloc[0]
     t = pd.DataFrame({
         "scenario": [f"{x} ({o})" if o else x for x, o in zip(pairs["scenario"], pairs["episode_overrides"],
@@ -563,18 +633,29 @@ def report(folder: Path | str, compare_to_paper: bool = False, pair: tuple[str, 
     folder = Path(folder)
     table, notes = collect(folder)
     csv_table = add_paper(table) if compare_to_paper else table
-    pairs = None
+    pairs = runs = None
     if pair is not None:
-        pairs, pair_notes = paired(table, folder, *pair)
+        found, pair_notes = [], []
+        for a, b in expand_pair(list(dict.fromkeys(table["method"])), *pair):
+            rows, more = paired(table, folder, a, b)
+            found.append(rows)
+            pair_notes += more
+        pairs = pd.concat(found, ignore_index=True)
         notes = notes + pair_notes
+        if "*" in "".join(pair):
+            runs = across_runs(pairs, *pair)
     paths = {"md": folder / "results.md", "csv": folder / "results.csv", "png": folder / "success_rates.png"}
-    paired_csv = folder / "paired.csv"
+    paired_csv, runs_csv = folder / "paired.csv", folder / "paired_runs.csv"
     try:
         text = markdown(table, notes, compare_to_paper)
         if pairs is not None:
             text += "\n" + paired_markdown(pairs)
             paths["paired"] = paired_csv
             pairs.to_csv(paired_csv, index=False)
+        if runs is not None:
+            text += "\n" + runs_markdown(runs)
+            paths["runs"] = runs_csv
+            runs.to_csv(runs_csv, index=False)
         old_md = paths["md"].read_text(encoding="utf-8") if paths["md"].is_file() else ""
         paths["md"].write_text(text, encoding="utf-8")
         csv_table.to_csv(paths["csv"], index=False)
@@ -583,9 +664,12 @@ def report(folder: Path | str, compare_to_paper: bool = False, pair: tuple[str, 
             paired_csv.unlink()  # an earlier --paired run's table: the results.md written now has no such section
             notes = notes + [f"removed {paired_csv} (written by an earlier --paired run; rerun with --paired to keep "
                              "it)"]
+        if runs is None and "## Across training runs" in old_md and runs_csv.is_file():
+            runs_csv.unlink()
+            notes = notes + [f"removed {runs_csv} (written by an earlier --paired 'A_*,B_*' run)"]
     except OSError as err:
         raise ReportError(f"{err.filename or folder}: cannot write ({err.strerror or err})") from None
-    return Report(csv_table, notes, paths, pairs)
+    return Report(csv_table, notes, paths, pairs, runs)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -596,7 +680,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="put SPEC section 10's numbers (the paper's Tables II and III) beside ours")
     parser.add_argument("--paired", metavar="A,B",
                         help="compare two methods episode by episode (exact McNemar test) where both ran the same "
-                             "episodes")
+                             "episodes; 'A_*,B_*' pairs the labels of each training run and adds a sign test across "
+                             "the runs")
     args = parser.parse_args(argv)
     pair = None
     if args.paired is not None:
@@ -615,6 +700,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(main_table(rep.table))
     if rep.paired is not None:
         print("\n" + paired_markdown(rep.paired))
+    if rep.runs is not None:
+        print("\n" + runs_markdown(rep.runs))
     print("wrote " + ", ".join(str(p) for p in rep.paths.values()))
     return 0
 

@@ -217,6 +217,45 @@ def test_paired_comparison_counts_the_discordant_episodes(tmp_path: Path, capsys
     assert (tmp_path / "paired.csv").read_text() == "mine\n"
 
 
+def test_paired_patterns_compare_recipes_across_training_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """--paired 'cand_*,base_*': one McNemar block per training run the * names in both (natural order), then the
+    runs' differences and the exact sign test over them; a label with no partner is left out."""
+    win = [True] * 10 + [False] * 10       # 10 of 20
+    lose = [True] * 4 + [False] * 16       # 4 of 20: the candidate alone on 6
+    _episodes_csv(put(tmp_path / "c10", "cand_10", "dense", 10, n=20), win)
+    _episodes_csv(put(tmp_path / "b10", "base_10", "dense", 4, n=20), lose)
+    _episodes_csv(put(tmp_path / "c2", "cand_2", "dense", 4, n=20), lose)
+    _episodes_csv(put(tmp_path / "b2", "base_2", "dense", 10, n=20), win)
+    _episodes_csv(put(tmp_path / "c3", "cand_3", "dense", 10, n=20), win)  # no base_3
+    assert main([str(tmp_path), "--paired", "cand_*,base_*"]) == 0
+    out = capsys.readouterr().out
+    pairs = pd.read_csv(tmp_path / "paired.csv")
+    assert list(pairs["a"]) == ["cand_2", "cand_10"] and list(pairs["b"]) == ["base_2", "base_10"]
+    assert list(pairs["only_a"]) == [0, 6] and list(pairs["only_b"]) == [6, 0]
+    runs = pd.read_csv(tmp_path / "paired_runs.csv").iloc[0]
+    assert (runs["runs"], runs["favour_a"], runs["favour_b"], runs["sign_test_p"]) == (2, 1, 1, 1.0)
+    assert runs["differences"] == "-0.3000;+0.3000" and runs["mean_difference"] == pytest.approx(0.0)
+    assert "## Paired: cand_2 against base_2" in out and "## Paired: cand_10 against base_10" in out
+    assert "## Across training runs: cand_* against base_*" in (tmp_path / "results.md").read_text()
+    assert "-30.0, +30.0 pts" in out
+    main([str(tmp_path)])  # without --paired the sign-test table goes with its section
+    assert not (tmp_path / "paired_runs.csv").exists() and "removed" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("arg", "expected"), [
+    ("cand_*,base", "needs one * in each"),
+    ("cand_**,base_*", "needs one * in each"),
+    ("other_*,base_*", "no run that both patterns name (other_* matches nothing; base_* matches base_1)"),
+])
+def test_paired_patterns_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], arg: str,
+                                               expected: str) -> None:
+    _episodes_csv(put(tmp_path / "c1", "cand_1", "dense", 10, n=20), [True] * 10 + [False] * 10)
+    _episodes_csv(put(tmp_path / "b1", "base_1", "dense", 10, n=20), [True] * 10 + [False] * 10)
+    assert main([str(tmp_path), "--paired", arg]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --paired") and expected in err[0], err
+
+
 def test_runs_whose_overrides_change_the_episodes_are_noted_and_not_paired(tmp_path: Path,
                                                                          capsys: pytest.CaptureFixture[str]) -> None:
     """A run with scenario.* (or spawn-changing env.*) overrides drew other episodes than its seed's: the report
