@@ -836,6 +836,35 @@ def test_the_shared_actor_sweep_trains_both_kinds(tmp_path: Path) -> None:
     assert kinds == {"0_sharedTrue_seed31": True, "1_sharedFalse_seed31": False}, kinds
 
 
+def test_the_seeds_sweep_and_its_comparison_run_end_to_end(tmp_path: Path) -> None:
+    """sweeps/sweep/seeds.yaml's own comment: a folder per training seed, an evaluation sweep that names each
+    checkpoint by recipe and seed through interpolation, and report --paired 'cand_*,base_*' across the runs."""
+    import subprocess
+    import sys
+
+    import pandas as pd
+
+    root = Path(__file__).resolve().parents[1]
+
+    def run(*args: str) -> None:
+        proc = subprocess.run([sys.executable, *args], cwd=root, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, (proc.stdout + proc.stderr)[-800:]
+
+    for recipe, extra in (("cand", ["reward.formation_weight=2"]), ("base", [])):
+        run("run.py", "-m", "+sweep=seeds", "method=ours", "train.seed=31", "train.iterations=1",
+            "network.num_envs=16", "network.num_steps=8", *extra, f"hydra.sweep.dir={tmp_path / recipe}")
+        assert (tmp_path / recipe / "31" / "last.pt").is_file()
+        run("run.py", "-m", "mode=eval", "method=ours", "scenario=empty", "train.seed=31", "eval.episodes=4",
+            "eval.record=0", "eval.figure=false", f"eval.checkpoint={tmp_path / recipe}/${{train.seed}}/last.pt",
+            f"eval.label={recipe}_${{train.seed}}", f"hydra.sweep.dir={tmp_path / 'compare'}",
+            "hydra.sweep.subdir=${eval.label}")
+    run("-m", "formation.report", str(tmp_path / "compare"), "--paired", "cand_*,base_*")
+    runs = pd.read_csv(tmp_path / "compare" / "paired_runs.csv")
+    assert list(runs["runs_a"]) == ["cand_31"] and list(runs["runs_b"]) == ["base_31"]
+    ckpt = load_checkpoint(tmp_path / "cand" / "31" / "last.pt")
+    assert ckpt["world"]["reward"]["formation_weight"] == 2 and ckpt["seed"] == 31
+
+
 def test_training_with_the_wheel_model_takes_the_robot_group(tmp_path: Path) -> None:
     """mode=train env.dynamics=mecanum robot.K_p=0.05 trained with the built-in K_p (0.025): the training world
     was built without cfg.robot."""
