@@ -714,15 +714,20 @@ def _step_box(page: Any) -> Any:
 
 
 def _assert_agents_drawn(page: Any, xy: np.ndarray, timeout: float = 15.0) -> None:
-    """A screenshot shows each agent's colour where the recording puts it (page camera projection)."""
+    """A screenshot shows each agent's colour where the recording puts it (page camera projection): at its centre
+    or 4 px beside it (an agent's disc is about 30 px wide here, its neighbours some 60 px away; a line or label
+    drawn across the centre: the centre-only check failed 2 of 5 runs in session 33, agent 0 light grey there while
+    agents 1 and 2 matched)."""
     pts = [[float(x), float(y), AGENT_H] for x, y in xy]
     seen: list[Any] = []
+    around = [(0, 0), (4, 0), (-4, 0), (0, 4), (0, -4)]
 
     def drawn() -> bool:
         uv = page.evaluate(_PROJECT_JS, pts)
         img = _screenshot(page)
         seen[:] = [(i, (round(u), round(v)), _patch(img, u, v).tolist()) for i, (u, v) in enumerate(uv)]
-        return all(_hue_matches(_patch(img, u, v), AGENT_COLORS[i]) for i, (u, v) in enumerate(uv))
+        return all(any(_hue_matches(_patch(img, u + du, v + dv), AGENT_COLORS[i]) for du, dv in around)
+                   for i, (u, v) in enumerate(uv))
 
     assert _poll(drawn, timeout=timeout, interval=0.5), f"agent colours not at their places: {seen}"
 
