@@ -423,7 +423,7 @@ def setup(cfg: DictConfig) -> dict[str, Any]:
     init = load_checkpoint(init_from) if init_from else None
     if tc.get("reward_scale") is None:
         # 1.0 from scratch (session 32: unscaled learned the first obstacle stage faster than 0.01); a continuation
-        # keeps the scale its critic's value statistics are in (0.01 for every checkpoint before session 32)
+        # keeps the scale its critic's value statistics are in (saved_reward_scale: also for older checkpoints)
         start = ckpt if ckpt is not None else init
         tc["reward_scale"] = 1.0 if start is None else saved_reward_scale(start)
     keep_every = _get(tc, "keep_every", 0) or 0
@@ -618,7 +618,7 @@ def train(cfg: DictConfig) -> Path:
     if ckpt is not None and "world" in ckpt:
         for note in world_changes(ckpt["world"], world):
             print(f"note: train.resume: {note}")
-    if ckpt is not None:  # the critic's value statistics are in the saved scale's units (0.01 before session 32)
+    if ckpt is not None:  # the critic's value statistics are in the saved scale's units
         saved_scale = saved_reward_scale(ckpt)
         if saved_scale != float(tc["reward_scale"]):
             print(f"note: train.resume: train.reward_scale={float(tc['reward_scale']):g} here, {saved_scale:g} when "
